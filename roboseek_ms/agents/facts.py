@@ -64,7 +64,7 @@ GEN3_ARM_JOINTS = (
 GEN3_GRIPPER_MOUNT = JointFact("gripper_base_joint", "fixed", "end_effector_link", "robotiq_arg2f_base_link", (0.0, 0.0, 0.0), (0.0, 0.0, 1.57), None, None, None, None, None)
 
 # The continuous joints (1, 3, 5, 7) turn without end on the real arm; the simulated ones get finite
-# bounds of +-2 turns' half, i.e. +-2*pi, so that targets and randomisation stay bounded.
+# bounds of one full turn each way (+-2*pi), so that targets and randomisation stay bounded.
 GEN3_CONTINUOUS_BOUND = 2.0 * math.pi
 
 GEN3_INERTIALS = {

@@ -1,0 +1,188 @@
+"""RoboSeek-Reach-v1: the embodied actuator's training ground."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import sapien
+import torch
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import common, sapien_utils
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs.pose import Pose
+from mani_skill.utils.structs.types import SimConfig
+
+from roboseek_ms.agents import ROBOT_UIDS
+from roboseek_ms.agents.base import CONTROL_FREQ
+from roboseek_ms.tasks.attention import AttentionSpace
+from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
+from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop
+
+# Reachable tabletop regions in front of each robot, TCP pointing down (checked by IK in
+# tests/test_reach.py::test_default_attention_space_is_reachable).
+DEFAULT_ATTENTION_SPACES = {
+    "kinova_gen3": AttentionSpace(
+        center_pos=(0.5, 0.0, 0.2), center_quat=(0.0, 1.0, 0.0, 0.0),
+        half_extents=(0.15, 0.25, 0.12), cone_half_angle=0.5, twist_half_range=math.pi / 4,
+    ),
+    # The Piper's wrist pitch stops at +-1.22 rad: pointing down it reaches low and near.
+    "piper": AttentionSpace(
+        center_pos=(0.24, 0.0, 0.1), center_quat=(0.0, 0.0, 1.0, 0.0),
+        half_extents=(0.06, 0.1, 0.04), cone_half_angle=0.35, twist_half_range=math.pi / 4,
+    ),
+}
+
+
+@register_env("RoboSeek-Reach-v1", max_episode_steps=100)
+class ReachEnv(BaseEnv):
+    """
+    **Task description:** drive the TCP to a keypoint pose (position and orientation) sampled
+    from an attention space; the embodied actuator learns here to reach any keypoint.
+
+    **Randomizations:**
+    - the keypoint pose, uniform over ``attention_space`` (a box in position, a cone about the
+      approach axis plus a twist in orientation; see :class:`AttentionSpace`), in the base frame
+    - the robot's initial joint positions: the ``rest`` keyframe plus N(0, robot_init_qpos_noise)
+
+    **Success conditions:** the TCP lies within ``success_pos_tol`` metres (default 1 cm) and
+    ``success_rot_tol`` radians (default 0.1) of the keypoint.
+
+    **Observations** (``_get_obs_extra``): ``joint_sin`` and ``joint_cos`` of the arm joints,
+    ``prev_action`` (the last action applied), ``keypoint_pose`` and ``tcp_pose`` (p, wxyz).
+
+    **Reward:** the paper's dense reward (:mod:`roboseek_ms.tasks.rewards`); every term is
+    reported unweighted in ``info`` under ``reward/<term>``.
+
+    Reset options: ``keypoint_pos`` [b, 3] and ``keypoint_quat`` [b, 4] set the keypoints of the
+    reset envs instead of sampling them (CEM rolls out chosen keypoints this way).
+    """
+
+    SUPPORTED_ROBOTS = list(ROBOT_UIDS)
+    SUPPORTED_REWARD_MODES = ["dense", "normalized_dense", "sparse", "none"]
+
+    def __init__(
+        self,
+        *args,
+        robot_uids: str = "kinova_gen3",
+        attention_space: AttentionSpace | dict | None = None,
+        success_pos_tol: float = 0.01,
+        success_rot_tol: float = 0.1,
+        reward_weights: ReachRewardWeights | dict | None = None,
+        robot_init_qpos_noise: float = 0.02,
+        terminate_on_success: bool = True,
+        **kwargs,
+    ):
+        if robot_uids not in ROBOT_UIDS:
+            raise ValueError(f"RoboSeek-Reach-v1: unknown robot_uids {robot_uids!r}; valid: {list(ROBOT_UIDS)}")
+        self.attention_space = AttentionSpace.coerce(attention_space, DEFAULT_ATTENTION_SPACES[robot_uids])
+        if success_pos_tol <= 0 or success_rot_tol <= 0:
+            raise ValueError(f"success tolerances must be > 0, got {success_pos_tol}, {success_rot_tol}")
+        self.success_pos_tol = float(success_pos_tol)
+        self.success_rot_tol = float(success_rot_tol)
+        if isinstance(reward_weights, dict):
+            reward_weights = ReachRewardWeights(**reward_weights)
+        self.reward_weights = reward_weights or ReachRewardWeights()
+        self.robot_init_qpos_noise = float(robot_init_qpos_noise)
+        self.terminate_on_success = terminate_on_success
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def _default_sim_config(self):
+        return SimConfig(sim_freq=100, control_freq=CONTROL_FREQ)
+
+    @property
+    def _default_sensor_configs(self):
+        pose = sapien_utils.look_at(eye=[1.0, 0.0, 0.7], target=[0.35, 0.0, 0.1])
+        return [CameraConfig("base_camera", pose=pose, width=128, height=128, fov=np.pi / 2, near=0.01, far=10)]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at(eye=[1.1, 0.9, 0.75], target=[0.25, 0.0, 0.2])
+        return CameraConfig("render_camera", pose=pose, width=512, height=512, fov=1.0, near=0.01, far=20)
+
+    # ------------------------------------------------------------------ scene
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, sapien.Pose(p=[0, 0, 0]))
+
+    def _load_scene(self, options: dict):
+        build_tabletop(self.scene)
+        self.keypoint = build_keypoint_marker(self.scene)
+        self._init_action_buffers(self.agent.single_action_space.shape[0])
+
+    def _init_action_buffers(self, act_dim: int):
+        self._last_action = torch.zeros(self.num_envs, act_dim, device=self.device)
+        self._prev_action = torch.zeros(self.num_envs, act_dim, device=self.device)
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        with torch.device(self.device):
+            b = len(env_idx)
+            rest = torch.as_tensor(self.agent.keyframes["rest"].qpos, dtype=torch.float32)
+            qpos = rest.expand(b, -1).clone()
+            n_arm = len(self.agent.arm_joint_names)
+            qpos[:, :n_arm] += torch.randn(b, n_arm) * self.robot_init_qpos_noise
+            self.agent.reset(qpos)
+            self.agent.robot.set_pose(sapien.Pose())
+            if "keypoint_pos" in options:
+                pos = common.to_tensor(options["keypoint_pos"], device=self.device).float().reshape(b, 3)
+                quat = common.to_tensor(options["keypoint_quat"], device=self.device).float().reshape(b, 4)
+            else:
+                pos, quat = self.attention_space.sample(b)
+            self.keypoint.set_pose(Pose.create_from_pq(p=pos.to(self.device), q=quat.to(self.device)))
+            act_dim = self.agent.single_action_space.shape[0]  # the control mode may have changed
+            if self._last_action.shape[1] != act_dim:
+                self._init_action_buffers(act_dim)
+            self._last_action[env_idx] = 0
+            self._prev_action[env_idx] = 0
+
+    # ------------------------------------------------------------------ stepping
+    def _step_action(self, action):
+        if action is not None and not isinstance(action, dict):
+            a = common.to_tensor(action, device=self.device).float()
+            if a.ndim == 1:
+                a = a[None].expand(self.num_envs, -1)
+            space = self.agent.single_action_space
+            low = common.to_tensor(space.low, device=self.device)
+            high = common.to_tensor(space.high, device=self.device)
+            self._prev_action = self._last_action.clone()
+            self._last_action = torch.clamp(a, low, high)
+        return super()._step_action(action)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        if not self.terminate_on_success:
+            terminated = torch.zeros_like(terminated)
+        return obs, reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ task
+    def evaluate(self) -> dict[str, torch.Tensor]:
+        tcp = self.agent.tcp_pose
+        key = self.keypoint.pose
+        terms = reach_reward_terms(
+            tcp.p, tcp.q, key.p, key.q, self._last_action, self._prev_action, self.agent.arm_qvel
+        )
+        pos_err, rot_err = terms["dist"], terms["ori_err"]
+        success = (pos_err <= self.success_pos_tol) & (rot_err <= self.success_rot_tol)
+        info = {"success": success, "position_error": pos_err, "orientation_error": rot_err}
+        info.update({f"reward/{k}": v for k, v in terms.items()})
+        return info
+
+    def _get_obs_extra(self, info: dict):
+        q = self.agent.arm_qpos
+        return dict(
+            joint_sin=torch.sin(q),
+            joint_cos=torch.cos(q),
+            prev_action=self._last_action.clone(),
+            keypoint_pose=self.keypoint.pose.raw_pose,
+            tcp_pose=self.agent.tcp_pose.raw_pose,
+        )
+
+    def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        terms = {k.split("/", 1)[1]: v for k, v in info.items() if k.startswith("reward/")}
+        return reach_reward(terms, self.reward_weights)
+
+    def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return self.compute_dense_reward(obs, action, info) / self.reward_weights.max_reward
