@@ -46,8 +46,8 @@ class KinovaGen3(RoboSeekAgent):
 
     # Per-joint PD gains: damping near critical for each joint's reflected inertia, so that a step
     # settles without overshoot (tests/test_agents.py::test_step_response); forces from the facts.
-    arm_stiffness = np.array([400.0, 400.0, 300.0, 300.0, 100.0, 100.0, 100.0])
-    arm_damping = np.array([60.0, 60.0, 25.0, 30.0, 6.0, 6.0, 3.0])
+    arm_stiffness = np.array([1000.0, 1000.0, 500.0, 700.0, 200.0, 200.0, 100.0])
+    arm_damping = np.array([65.0, 60.0, 25.0, 30.0, 5.0, 5.0, 1.5])
     arm_force_limit = np.array([j.effort for j in F.GEN3_ARM_JOINTS if j.type != "fixed"])
     # largest joint step per control step: the facts' velocity limit over one 20 Hz period
     arm_delta_limit = np.array([j.velocity for j in F.GEN3_ARM_JOINTS if j.type != "fixed"]) / CONTROL_FREQ

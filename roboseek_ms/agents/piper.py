@@ -44,8 +44,8 @@ class Piper(RoboSeekAgent):
     finger_open_dirs = [(2, 1.0), (2, 1.0)]
     flange_link_name = "link6"
 
-    arm_stiffness = np.array([300.0, 300.0, 300.0, 80.0, 80.0, 50.0])
-    arm_damping = np.array([30.0, 40.0, 25.0, 4.0, 4.0, 2.0])
+    arm_stiffness = np.array([800.0, 800.0, 600.0, 100.0, 100.0, 50.0])
+    arm_damping = np.array([30.0, 45.0, 25.0, 2.0, 2.0, 0.8])
     arm_force_limit = np.array([j.effort for j in _ARM])
     # the facts allow 5 rad/s (3 for joint 6); steps are capped at 0.1 rad per 20 Hz period
     arm_delta_limit = np.minimum(np.array([j.velocity for j in _ARM]) / CONTROL_FREQ, 0.1)
@@ -54,7 +54,8 @@ class Piper(RoboSeekAgent):
     gripper_force_limit = 10.0  # N, the facts' finger effort
 
     keyframes = dict(
-        # fingertips 0.22 m in front of the base, 0.14 m above it, pointing (almost) down, open
-        rest=Keyframe(qpos=np.array([0.0, 1.33, -1.0, 0.0, 1.2, 0.0, 0.035, -0.035]), pose=sapien.Pose()),
+        # fingertips 0.24 m in front of the base, 0.14 m above it, approach tilted 0.5 rad
+        # forward from straight down, fingers open
+        rest=Keyframe(qpos=np.array([0.0, 1.014, -0.663, 0.0, 0.807, 0.0, 0.035, -0.035]), pose=sapien.Pose()),
         zero=Keyframe(qpos=np.zeros(8), pose=sapien.Pose()),
     )

@@ -25,13 +25,14 @@ from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop
 # tests/test_reach.py::test_default_attention_space_is_reachable).
 DEFAULT_ATTENTION_SPACES = {
     "kinova_gen3": AttentionSpace(
-        center_pos=(0.5, 0.0, 0.2), center_quat=(0.0, 1.0, 0.0, 0.0),
-        half_extents=(0.15, 0.25, 0.12), cone_half_angle=0.5, twist_half_range=math.pi / 4,
+        center_pos=(0.47, 0.0, 0.18), center_quat=(0.0, 1.0, 0.0, 0.0),
+        half_extents=(0.13, 0.25, 0.1), cone_half_angle=0.5, twist_half_range=math.pi / 4,
     ),
-    # The Piper's wrist pitch stops at +-1.22 rad: pointing down it reaches low and near.
+    # The Piper's wrist pitch stops at +-1.22 rad: straight down it reaches only low and near, so
+    # its approach axis is tilted 0.5 rad forward from vertical (its natural tabletop pose).
     "piper": AttentionSpace(
-        center_pos=(0.24, 0.0, 0.1), center_quat=(0.0, 0.0, 1.0, 0.0),
-        half_extents=(0.06, 0.1, 0.04), cone_half_angle=0.35, twist_half_range=math.pi / 4,
+        center_pos=(0.24, 0.0, 0.1), center_quat=(0.2474, 0.0, 0.9689, 0.0),
+        half_extents=(0.06, 0.1, 0.04), cone_half_angle=0.3, twist_half_range=math.pi / 4,
     ),
 }
 
