@@ -37,6 +37,13 @@ DEFAULT_ATTENTION_SPACES = {
 }
 
 
+# human render camera (eye, target) per robot: the Piper is about half the Gen3's size
+RENDER_VIEWS = {
+    "kinova_gen3": ([0.95, 0.75, 0.65], [0.25, 0.0, 0.25]),
+    "piper": ([0.55, 0.45, 0.38], [0.12, 0.0, 0.12]),
+}
+
+
 @register_env("RoboSeek-Reach-v1", max_episode_steps=100)
 class ReachEnv(BaseEnv):
     """
@@ -102,7 +109,8 @@ class ReachEnv(BaseEnv):
 
     @property
     def _default_human_render_camera_configs(self):
-        pose = sapien_utils.look_at(eye=[1.1, 0.9, 0.75], target=[0.25, 0.0, 0.2])
+        eye, target = RENDER_VIEWS[self.robot_uids]
+        pose = sapien_utils.look_at(eye=eye, target=target)
         return CameraConfig("render_camera", pose=pose, width=512, height=512, fov=1.0, near=0.01, far=20)
 
     # ------------------------------------------------------------------ scene

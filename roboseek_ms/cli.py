@@ -1,0 +1,130 @@
+"""The ``roboseek`` command."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import tyro
+
+
+@dataclass(frozen=True)
+class Render:
+    """Record an episode offscreen (CPU renderer) into an mp4."""
+
+    env: str = "RoboSeek-Reach-v1"
+    """ManiSkill env id (``RoboSeek-Reach-v1`` or ``roboseek_ms:RoboSeek-Reach-v1``)."""
+    robot: str = "kinova_gen3"
+    """Robot uid: kinova_gen3 or piper."""
+    out: Path = Path("videos/reach.mp4")
+    """Where the mp4 goes."""
+    policy: str = "ik"
+    """ik (scripted IK reacher), random or zero actions."""
+    seed: int = 0
+    episodes: int = 1
+    max_steps: int = 60
+    """Control steps per episode at 20 Hz."""
+
+
+@dataclass(frozen=True)
+class Demo:
+    """The main job on its embedded default: videos of both robots reaching keypoints."""
+
+    out_dir: Path = Path("videos")
+    seed: int = 0
+    episodes: int = 3
+    max_steps: int = 40
+    report: Path | None = None
+    """Optional JSON report with the resolved config and each video's figures."""
+
+
+@dataclass(frozen=True)
+class Check:
+    """Check that SAPIEN finds a render device (and say what to install if not)."""
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(tmp, path)
+
+
+def run_render(cfg: Render) -> int:
+    from roboseek_ms.eval.video import record_episode
+
+    t = time.time()
+    s = record_episode(cfg.env, cfg.robot, cfg.out, policy=cfg.policy, seed=cfg.seed,
+                       max_steps=cfg.max_steps, episodes=cfg.episodes)
+    print(f"wrote {s.out}: {s.frames} frames, {s.steps} steps, success={s.success}, "
+          f"position error {s.position_error_m:.4f} m, orientation error {s.orientation_error_rad:.3f} rad "
+          f"({time.time() - t:.1f} s)")
+    return 0
+
+
+def run_demo(cfg: Demo) -> int:
+    from roboseek_ms.agents import ROBOT_UIDS
+    from roboseek_ms.eval.video import record_episode
+
+    results = []
+    for uid in ROBOT_UIDS:
+        out = cfg.out_dir / f"reach_{uid}.mp4"
+        t = time.time()
+        s = record_episode("RoboSeek-Reach-v1", uid, out, policy="ik", seed=cfg.seed,
+                           max_steps=cfg.max_steps, episodes=cfg.episodes)
+        results.append({**asdict(s), "robot": uid, "seconds": round(time.time() - t, 2)})
+        print(f"{uid:12s} {s.out}: {cfg.episodes} episodes, "
+              f"{s.frames} frames, last episode success={s.success} ({time.time() - t:.1f} s)")
+    if cfg.report is not None:
+        _write_json_atomic(cfg.report, {"command": "demo", "config": {k: str(v) for k, v in asdict(cfg).items()},
+                                        "videos": results})
+    return 0
+
+
+def run_check(_: Check) -> int:
+    from roboseek_ms.utils.render_device import render_device_problem
+
+    problem = render_device_problem()
+    if problem:
+        print(problem, file=sys.stderr)
+        return 1
+    import sapien
+
+    print(f"render device OK (SAPIEN {sapien.__version__})")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    cmd = tyro.extras.subcommand_cli_from_dict(
+        {
+            "render": Render,
+            "demo": Demo,
+            "check": Check,
+        },
+        args=argv,
+        prog="roboseek",
+        description="RoboSeek on ManiSkill3: tasks, actuator training, CEM, evaluation, videos.",
+    )
+    handlers = {Render: run_render, Demo: run_demo, Check: run_check}
+    try:
+        return handlers[type(cmd)](cmd)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        print(f"roboseek: error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        from roboseek_ms.utils.render_device import RenderDeviceMissing
+
+        if isinstance(e, RenderDeviceMissing):
+            print(f"roboseek: {e}", file=sys.stderr)
+            return 3
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

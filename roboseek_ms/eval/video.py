@@ -1,0 +1,135 @@
+"""Offscreen episode videos through ManiSkill's RecordEpisode, on the CPU renderer."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from roboseek_ms.agents import ROBOT_UIDS
+from roboseek_ms.utils.render_device import require_render_device
+
+POLICIES = ("ik", "random", "zero")
+
+
+@dataclass
+class EpisodeSummary:
+    out: str
+    frames: int
+    steps: int
+    success: bool
+    position_error_m: float | None
+    orientation_error_rad: float | None
+
+
+def roboseek_env_ids() -> list[str]:
+    import roboseek_ms  # noqa: F401
+
+    return sorted(k for k in gym.registry if k.startswith("RoboSeek-") or k.startswith("roboseek_ms:"))
+
+
+def check_env_id(env_id: str) -> str:
+    import roboseek_ms  # noqa: F401
+
+    bare = env_id.split(":", 1)[1] if env_id.startswith("roboseek_ms:") else env_id
+    if bare not in gym.registry:
+        raise ValueError(f"unknown env id {env_id!r}; valid: {roboseek_env_ids()}")
+    return bare
+
+
+def check_robot_uid(uid: str) -> str:
+    if uid not in ROBOT_UIDS:
+        raise ValueError(f"unknown robot uid {uid!r}; valid: {list(ROBOT_UIDS)}")
+    return uid
+
+
+def make_env(env_id: str, robot: str, control_mode: str = "pd_joint_delta_pos", **kwargs):
+    """gym.make with clear errors for unknown ids, uids and controllers."""
+    bare = check_env_id(env_id)
+    check_robot_uid(robot)
+    from mani_skill.agents.registration import REGISTERED_AGENTS
+
+    agent_cls = REGISTERED_AGENTS[robot].agent_cls
+    try:
+        env = gym.make(bare, robot_uids=robot, control_mode=control_mode, **kwargs)
+    except AssertionError as e:
+        if "not in supported modes" in str(e) or control_mode not in str(e):
+            modes = sorted(agent_cls._controller_configs.fget(agent_cls.__new__(agent_cls)).keys())
+            raise ValueError(f"unknown controller {control_mode!r} for {robot}; valid: {modes}") from e
+        raise
+    return env
+
+
+def record_episode(
+    env_id: str,
+    robot: str,
+    out: str | os.PathLike,
+    policy: str = "ik",
+    seed: int = 0,
+    max_steps: int = 60,
+    episodes: int = 1,
+    env_kwargs: dict | None = None,
+) -> EpisodeSummary:
+    """Render ``episodes`` episodes into one mp4 at ``out`` (written to a temporary folder, then
+    moved into place)."""
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; valid: {list(POLICIES)}")
+    out = Path(out)
+    if out.suffix != ".mp4":
+        raise ValueError(f"--out must name an .mp4 file, got {str(out)!r}")
+    require_render_device()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    env = make_env(env_id, robot, obs_mode="state_dict", render_mode="rgb_array", **(env_kwargs or {}))
+    tmp = Path(tempfile.mkdtemp(prefix=".render-", dir=out.parent))
+    frames = steps = 0
+    info: dict = {}
+    try:
+        # info_on_video=False: the overlay breaks on numpy 2.4
+        env = RecordEpisode(env, output_dir=str(tmp), save_trajectory=False, save_video=True,
+                            info_on_video=False, video_fps=20, max_steps_per_video=None,
+                            save_on_reset=False, record_reward=False)
+        u = env.unwrapped
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=seed + ep)
+            ik = None
+            if policy == "ik":
+                from roboseek_ms.execute.scripted import IKReachPolicy
+
+                ik = IKReachPolicy(robot, u.agent.arm_delta_limit)
+            for _ in range(max_steps):
+                if ik is not None:
+                    kp = obs["extra"]["keypoint_pose"]
+                    action = ik(u.agent.arm_qpos, kp[:, :3], kp[:, 3:])
+                elif policy == "random":
+                    action = env.action_space.sample()
+                else:
+                    action = np.zeros(env.action_space.shape, dtype=np.float32)
+                obs, _, terminated, truncated, info = env.step(action)
+                steps += 1
+                if bool(torch.as_tensor(truncated).any()):
+                    break
+        frames = len(env.render_images)
+        env.flush_video(name="episode", save=True)
+        produced = tmp / "episode.mp4"
+        if not produced.exists():
+            raise RuntimeError(f"RecordEpisode wrote no video in {tmp}")
+        os.replace(produced, out)
+    finally:
+        env.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    def scalar(key):
+        v = info.get(key)
+        return None if v is None else float(torch.as_tensor(v).reshape(-1)[0])
+
+    succ = info.get("success")
+    return EpisodeSummary(str(out), frames, steps, bool(torch.as_tensor(succ).any()) if succ is not None else False,
+                          scalar("position_error"), scalar("orientation_error"))
