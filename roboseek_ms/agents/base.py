@@ -16,6 +16,8 @@ from mani_skill.agents.controllers import (
 from mani_skill.utils import common, sapien_utils
 from mani_skill.utils.structs.pose import Pose
 
+from roboseek_ms.agents.urdf_builder import ensure_robot_files
+
 CONTROL_FREQ = 20  # Hz, the paper's control rate
 
 
@@ -48,6 +50,15 @@ class RoboSeekAgent(BaseAgent):
     disable_self_collisions = True  # the capsule shells of neighbouring links overlap by design
 
     @property
+    def urdf_path(self) -> str:  # generated on first use (see urdf_builder)
+        return ensure_robot_files(self.uid)
+
+    @property
+    def kinematics_urdf_path(self) -> str:
+        """The URDF without collision shapes, for ManiSkill's IK (pinocchio knows no capsules)."""
+        return ensure_robot_files(self.uid, "kinematics")
+
+    @property
     def _controller_configs(self):
         common_kw = dict(stiffness=self.arm_stiffness, damping=self.arm_damping, force_limit=self.arm_force_limit)
         arm_pd_joint_pos = PDJointPosControllerConfig(
@@ -58,11 +69,12 @@ class RoboSeekAgent(BaseAgent):
         )
         arm_pd_ee_delta_pose = PDEEPoseControllerConfig(
             joint_names=self.arm_joint_names, pos_lower=-0.05, pos_upper=0.05, rot_lower=-0.1, rot_upper=0.1,
-            ee_link=self.ee_link_name, urdf_path=self.urdf_path, **common_kw,
+            ee_link=self.ee_link_name, urdf_path=self.kinematics_urdf_path, **common_kw,
         )
         arm_pd_ee_pose = PDEEPoseControllerConfig(
-            joint_names=self.arm_joint_names, pos_lower=None, pos_upper=None, ee_link=self.ee_link_name,
-            urdf_path=self.urdf_path, use_delta=False, normalize_action=False, **common_kw,
+            joint_names=self.arm_joint_names, pos_lower=-2.0, pos_upper=2.0, rot_lower=-np.pi, rot_upper=np.pi,
+            ee_link=self.ee_link_name,
+            urdf_path=self.kinematics_urdf_path, use_delta=False, normalize_action=False, **common_kw,
         )
         driven, mimic = self.gripper_joint_names
         gripper = PDJointPosMimicControllerConfig(

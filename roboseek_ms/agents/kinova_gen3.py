@@ -9,7 +9,7 @@ from mani_skill.agents.registration import register_agent
 
 from roboseek_ms.agents import facts as F
 from roboseek_ms.agents.base import CONTROL_FREQ, RoboSeekAgent
-from roboseek_ms.agents.urdf_builder import GEN3_FINGER_UPPER, ensure_robot_files
+from roboseek_ms.agents.urdf_builder import GEN3_FINGER_UPPER
 
 
 @register_agent()
@@ -23,9 +23,6 @@ class KinovaGen3(RoboSeekAgent):
 
     uid = "kinova_gen3"
 
-    @property
-    def urdf_path(self) -> str:  # generated on first use (see urdf_builder)
-        return ensure_robot_files(self.uid)
 
     urdf_config = dict(
         _materials=dict(gripper=dict(static_friction=2.0, dynamic_friction=2.0, restitution=0.0)),
@@ -47,7 +44,7 @@ class KinovaGen3(RoboSeekAgent):
     # Per-joint PD gains: damping near critical for each joint's reflected inertia, so that a step
     # settles without overshoot (tests/test_agents.py::test_step_response); forces from the facts.
     arm_stiffness = np.array([1000.0, 1000.0, 500.0, 700.0, 200.0, 200.0, 100.0])
-    arm_damping = np.array([65.0, 60.0, 25.0, 30.0, 5.0, 5.0, 1.5])
+    arm_damping = np.array([65.0, 60.0, 32.0, 32.0, 6.0, 6.0, 1.8])
     arm_force_limit = np.array([j.effort for j in F.GEN3_ARM_JOINTS if j.type != "fixed"])
     # largest joint step per control step: the facts' velocity limit over one 20 Hz period
     arm_delta_limit = np.array([j.velocity for j in F.GEN3_ARM_JOINTS if j.type != "fixed"]) / CONTROL_FREQ

@@ -9,7 +9,6 @@ from mani_skill.agents.registration import register_agent
 
 from roboseek_ms.agents import facts as F
 from roboseek_ms.agents.base import CONTROL_FREQ, RoboSeekAgent
-from roboseek_ms.agents.urdf_builder import ensure_robot_files
 
 _ARM = [j for j in F.PIPER_JOINTS if j.name in {f"joint{i}" for i in range(1, 7)}]
 
@@ -23,9 +22,6 @@ class Piper(RoboSeekAgent):
 
     uid = "piper"
 
-    @property
-    def urdf_path(self) -> str:
-        return ensure_robot_files(self.uid)
 
     urdf_config = dict(
         _materials=dict(gripper=dict(static_friction=2.0, dynamic_friction=2.0, restitution=0.0)),

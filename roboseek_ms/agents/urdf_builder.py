@@ -263,8 +263,11 @@ def _collision_xml(part) -> str:
     return ""
 
 
-def urdf_text(spec: RobotSpec, mesh_dir: str = "meshes") -> tuple[str, dict]:
-    """Returns the URDF and ``{relative mesh path: trimesh}`` to write beside it."""
+def urdf_text(spec: RobotSpec, mesh_dir: str = "meshes", collisions: bool = True) -> tuple[str, dict]:
+    """Returns the URDF and ``{relative mesh path: trimesh}`` to write beside it.
+
+    ``collisions=False`` leaves out the collision shapes: the kinematics-only variant that
+    ManiSkill's IK controllers hand to pinocchio, whose URDF parser knows no capsules."""
     import trimesh
 
     meshes: dict[str, object] = {}
@@ -294,8 +297,9 @@ def urdf_text(spec: RobotSpec, mesh_dir: str = "meshes") -> tuple[str, dict]:
                 meshes[rel] = trimesh.util.concatenate(parts)
                 out.append(f'    <visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="{rel}"/></geometry>'
                            f'<material name="{cname}"/></visual>\n')
-            for part in geom.parts:
-                out.append(_collision_xml(part))
+            if collisions:
+                for part in geom.parts:
+                    out.append(_collision_xml(part))
         out.append("  </link>\n")
     for j in spec.joints:
         jtype = j.type
@@ -324,14 +328,19 @@ def cache_root() -> Path:
     return Path(os.environ.get("ROBOSEEK_CACHE", Path.home() / ".cache" / "roboseek_ms"))
 
 
-def ensure_robot_files(uid: str) -> str:
-    """Path of the URDF for robot ``uid``, generating it (atomically) when missing."""
+def ensure_robot_files(uid: str, variant: str = "full") -> str:
+    """Path of the URDF for robot ``uid``, generating it (atomically) when missing.
+
+    ``variant``: ``"full"`` (visuals and collisions) or ``"kinematics"`` (no collision shapes)."""
+    if variant not in ("full", "kinematics"):
+        raise ValueError(f"unknown URDF variant {variant!r}; valid: ['full', 'kinematics']")
     if uid not in SPECS:
         raise KeyError(f"unknown robot uid {uid!r}; valid: {sorted(SPECS)}")
     target = cache_root() / "robots" / f"{uid}-{_fingerprint()}"
     urdf = target / f"{uid}.urdf"
-    if urdf.exists():
-        return str(urdf)
+    wanted = urdf if variant == "full" else target / f"{uid}.kinematics.urdf"
+    if wanted.exists():
+        return str(wanted)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{uid}-", dir=target.parent))
     try:
@@ -340,6 +349,7 @@ def ensure_robot_files(uid: str) -> str:
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             mesh.export(tmp / rel)
         (tmp / f"{uid}.urdf").write_text(text)
+        (tmp / f"{uid}.kinematics.urdf").write_text(urdf_text(SPECS[uid](), collisions=False)[0])
         try:
             os.rename(tmp, target)
         except OSError:  # another process won the race: use its files
@@ -348,4 +358,4 @@ def ensure_robot_files(uid: str) -> str:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    return str(urdf)
+    return str(wanted)
