@@ -12,7 +12,9 @@ if [ "$(id -u)" != "0" ]; then
     echo "setup: need root (or sudo) to install system packages" >&2; exit 1; fi
 fi
 
-PKGS="libvulkan1 mesa-vulkan-drivers libusb-1.0-0 libgl1 libegl1 libgomp1 libglib2.0-0 vulkan-tools"
+PKGS="libvulkan1 mesa-vulkan-drivers libusb-1.0-0 libgl1 libegl1 libgomp1 libglib2.0-0 make git"
+# a Python without venv/ensurepip (Debian's own python3) needs python3-venv
+if ! python3 -c "import ensurepip, venv" >/dev/null 2>&1; then PKGS="$PKGS python3-venv python3-pip"; fi
 
 if [ ! -r /etc/debian_version ]; then
   echo "setup: not a Debian system; install yourself: a Vulkan loader, Mesa >= 24.3 lavapipe, libusb-1.0" >&2

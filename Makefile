@@ -1,0 +1,33 @@
+# roboseek-ms: the README's two commands are `make demo` and `make test`; both run `setup` first.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+
+.PHONY: setup system python check demo test test-fast bench clean
+
+setup: system python check
+
+system:
+	@bash scripts/setup_system.sh
+
+python:
+	@bash scripts/setup_python.sh
+
+# ends the set-up: SAPIEN must find a render device (Mesa's lavapipe on CPU machines)
+check:
+	@$(PY) -m roboseek_ms.cli check
+
+demo: setup
+	$(PY) -m roboseek_ms.cli demo --out-dir videos --report videos/demo_report.json
+
+test: setup
+	$(PY) -m pytest -q
+
+test-fast: setup
+	$(PY) -m pytest -q -m "not slow and not render"
+
+bench: setup
+	$(PY) bench/sim_throughput.py
+
+clean:
+	rm -rf videos .pytest_cache
