@@ -1,0 +1,1 @@
+"""Batched PPO: env contract, vector envs, rollout storage, algorithm, runner."""
