@@ -87,6 +87,23 @@ def run_demo(cfg: Demo) -> int:
     return 0
 
 
+def run_train(cfg) -> int:
+    from roboseek_ms.rl.train import summary, train
+
+    print(summary(train(cfg)))
+    return 0
+
+
+def run_eval_actuator(cfg) -> int:
+    from roboseek_ms.eval.actuator import evaluate_actuator, summary
+
+    report = evaluate_actuator(cfg)
+    if cfg.report is not None:
+        _write_json_atomic(Path(cfg.report), report)
+    print(summary(report))
+    return 0
+
+
 def run_check(_: Check) -> int:
     from roboseek_ms.utils.render_device import render_device_problem
 
@@ -101,17 +118,26 @@ def run_check(_: Check) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from roboseek_ms.eval.actuator import EvalActuatorConfig
+    from roboseek_ms.rl.train import TrainConfig
+
     cmd = tyro.extras.subcommand_cli_from_dict(
         {
             "render": Render,
             "demo": Demo,
             "check": Check,
+            "train": TrainConfig,
+            "eval-actuator": EvalActuatorConfig,
         },
         args=argv,
         prog="roboseek",
         description="RoboSeek on ManiSkill3: tasks, actuator training, CEM, evaluation, videos.",
     )
-    handlers = {Render: run_render, Demo: run_demo, Check: run_check}
+    from roboseek_ms.eval.actuator import EvalActuatorConfig
+    from roboseek_ms.rl.train import TrainConfig
+
+    handlers = {Render: run_render, Demo: run_demo, Check: run_check, TrainConfig: run_train,
+                EvalActuatorConfig: run_eval_actuator}
     try:
         return handlers[type(cmd)](cmd)
     except (ValueError, KeyError, FileNotFoundError) as e:

@@ -1,22 +1,24 @@
-"""Batched environments for PPO: a multi-process ``physx_cpu`` vector env with the same batched-tensor
-contract as ManiSkill's GPU :class:`~mani_skill.vector.wrappers.gymnasium.ManiSkillVectorEnv`, and
-:func:`make_batched_env`, which picks one of the two.
+"""Batched environments for PPO: a multi-process ``physx_cpu`` vector env with the same
+batched-tensor contract as ManiSkill's GPU
+:class:`~mani_skill.vector.wrappers.gymnasium.ManiSkillVectorEnv`, and :func:`make_batched_env`,
+which picks one of the two.
 
 Each worker process holds a few single-env (``num_envs=1``) ``physx_cpu`` ManiSkill envs and steps
 them one after the other; the parent sends every worker its slice of the actions and waits for all,
 then concatenates the results leaf by leaf. Data cross the process boundary as numpy arrays (torch
-tensors are unboxed into numpy in the worker and boxed again in the parent), so no shared-memory file
-descriptors pile up.
+tensors are unboxed into numpy in the worker and boxed again in the parent), so no shared-memory
+file descriptors pile up.
 
 Randomness: ManiSkill draws the initial state of an *unseeded* reset (the auto-resets) from the
 process-global torch RNG. Each env here therefore keeps its own torch and numpy global RNG state,
-swapped in around every call into that env and re-derived from the seed on every seeded reset, so envs
-in different worker processes do not repeat each other's episodes and a run under a seed gives the
-same numbers whatever ``num_workers`` is.
+swapped in around every call into that env and re-derived from the seed on every seeded reset, so
+envs in different worker processes do not repeat each other's episodes and a run under a seed gives
+the same numbers whatever ``num_workers`` is.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -45,11 +47,8 @@ class _Packed:
     def __init__(self, array: np.ndarray):
         self.array = array
 
-    def __getstate__(self):
-        return self.array
-
-    def __setstate__(self, state):
-        self.array = state
+    def __reduce__(self):
+        return (_Packed, (self.array,))
 
 
 _MISSING = object()
@@ -125,22 +124,24 @@ def _merge(parts: list) -> Any:
         return _MISSING
     first = parts[0]
     try:
-        if all(bool(p == first) for p in parts):
-            return first
+        agree = all(bool(p == first) for p in parts)
     except Exception:  # noqa: BLE001  (comparison of exotic values)
-        pass
+        agree = False
+    if agree:
+        return first
     if all(isinstance(p, (bool, np.bool_)) for p in parts):
         return any(bool(p) for p in parts)
     return _MISSING
 
 
 def _split_options(options: dict, n: int) -> list[dict]:
-    """Per-env option dicts: tensors/arrays whose leading dim is ``n`` are split row by row (row k to
-    the k-th env being reset, shape [1, ...]); nested dicts recursively; other values go to all."""
+    """Per-env option dicts: tensors/arrays whose leading dim is ``n`` are split row by row (row k
+    to the k-th env being reset, shape [1, ...]); nested dicts recursively; other values go to
+    all."""
 
     def split(v: Any) -> list:
         if isinstance(v, dict):
-            rows = [dict() for _ in range(n)]
+            rows: list[dict] = [{} for _ in range(n)]
             for key, val in v.items():
                 for row, item in zip(rows, split(val)):
                     row[key] = item
@@ -153,13 +154,15 @@ def _split_options(options: dict, n: int) -> list[dict]:
 
 
 def _derive_seed(seed: int) -> int:
-    """The seed of an env's own global-RNG stream after a reset with ``seed`` (distinct from ``seed``
-    itself, which ManiSkill uses for the seeded episode)."""
-    return int(np.random.SeedSequence([int(seed) % 2**64, 0x726F626F]).generate_state(1, np.uint64)[0] >> 1)
+    """The seed of an env's own global-RNG stream after a reset with ``seed`` (distinct from
+    ``seed`` itself, which ManiSkill uses for the seeded episode)."""
+    return int(
+        np.random.SeedSequence([int(seed) % 2**64, 0x726F626F]).generate_state(1, np.uint64)[0] >> 1
+    )
 
 
 def registered_max_episode_steps(env_id: str) -> int | None:
-    """``max_episode_steps`` of ``env_id`` from ManiSkill's registry (gymnasium's spec as fallback)."""
+    """``max_episode_steps`` of ``env_id`` from ManiSkill's registry (else gymnasium's spec)."""
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     spec = REGISTERED_ENVS.get(env_id)
@@ -225,8 +228,11 @@ def _worker(conn, env_id: str, env_kwargs: dict, global_indices: list[int], seed
                 env = gym.make(env_id, num_envs=1, sim_backend="physx_cpu", **env_kwargs)
                 slots.append(_Slot(env, seed + g))
             base = slots[0].env.unwrapped
-            reply(("ok", dict(single_action_space=base.single_action_space,
-                              single_observation_space=base.single_observation_space)))
+            spaces = {
+                "single_action_space": base.single_action_space,
+                "single_observation_space": base.single_observation_space,
+            }
+            reply(("ok", spaces))
         except Exception:  # noqa: BLE001
             reply(("error", traceback.format_exc()))
             return
@@ -259,14 +265,10 @@ def _worker(conn, env_id: str, env_kwargs: dict, global_indices: list[int], seed
                 reply(("error", traceback.format_exc()))
     finally:
         for s in slots:
-            try:
+            with contextlib.suppress(Exception):
                 s.env.close()
-            except Exception:  # noqa: BLE001
-                pass
-        try:
+        with contextlib.suppress(OSError):
             conn.close()
-        except OSError:
-            pass
 
 
 def _worker_reset(slots: list[_Slot], jobs: list[tuple[int, int | None, dict]]) -> tuple:
@@ -287,7 +289,9 @@ def _worker_step(slots: list[_Slot], actions: np.ndarray, ignore_terminations: b
     final_obs, final_info = [], []
     for j, slot in enumerate(slots):
         obs, r, te, tr, info = slot.run(slot.env.step, torch.from_numpy(actions[j : j + 1].copy()))
-        reward[j] = float(np.asarray(r.detach().cpu() if isinstance(r, torch.Tensor) else r).reshape(-1)[0])
+        reward[j] = float(
+            np.asarray(r.detach().cpu() if isinstance(r, torch.Tensor) else r).reshape(-1)[0]
+        )
         term[j] = False if ignore_terminations else bool(_flags(te)[0])
         trunc[j] = bool(_flags(tr)[0])
         obs, info = _encode(obs, True), _encode(info, True)
@@ -298,8 +302,15 @@ def _worker_step(slots: list[_Slot], actions: np.ndarray, ignore_terminations: b
             obs, info = _encode(obs, True), _encode(info, True)
         slot.last_obs, slot.last_info = obs, info
     done = term | trunc
-    out = dict(obs=_merge([s.last_obs for s in slots]), info=_merge([s.last_info for s in slots]),
-               reward=reward, terminated=term, truncated=trunc, final_obs=None, final_info=None)
+    out = {
+        "obs": _merge([s.last_obs for s in slots]),
+        "info": _merge([s.last_info for s in slots]),
+        "reward": reward,
+        "terminated": term,
+        "truncated": trunc,
+        "final_obs": None,
+        "final_info": None,
+    }
     if done.any():
         out["final_obs"], out["final_info"] = _merge(final_obs), _merge(final_info)
     return out
@@ -326,15 +337,15 @@ class CpuVectorEnv:
 
     Contract (every tensor a CPU torch tensor with leading dim ``num_envs``, envs in a fixed order):
 
-    - ``reset(seed=, options=)`` -> ``(obs, info)``. An int seed gives env i the seed ``seed + i``, a
-      list one seed per env being reset; without one, an env's first reset uses ``__init__``'s
-      ``seed + i`` and later resets are unseeded. ``options["env_idx"]`` resets only those envs (the
-      obs returned is still the whole batch); option values that are tensors/arrays with a leading
-      dim equal to the number of envs being reset are split row by row (row k, as [1, ...], to the
-      k-th env being reset), other values go to every env.
+    - ``reset(seed=, options=)`` -> ``(obs, info)``. An int seed gives env i the seed
+      ``seed + i``, a list one seed per env being reset; without one, an env's first reset uses
+      ``__init__``'s ``seed + i`` and later resets are unseeded. ``options["env_idx"]`` resets
+      only those envs (the obs returned is still the whole batch); option values that are
+      tensors/arrays with a leading dim equal to the number of envs being reset are split row by
+      row (row k, as [1, ...], to the k-th env being reset), other values go to every env.
     - ``step(actions [N, *action_shape])`` -> ``(obs, reward float32 [N], terminated bool [N],
-      truncated bool [N], info)``. Truncation is ManiSkill's time limit. Same-step partial auto-reset:
-      a done env (terminated or truncated; terminations are forced False with
+      truncated bool [N], info)``. Truncation is ManiSkill's time limit. Same-step partial
+      auto-reset: a done env (terminated or truncated; terminations are forced False with
       ``ignore_terminations``) is reset inside the step and its obs row is the new episode's first
       obs; then ``info["final_observation"]`` / ``info["final_info"]`` are the batched obs / info of
       all envs before that reset, and ``info["_final_info"]``, ``info["_final_observation"]``,
@@ -364,7 +375,8 @@ class CpuVectorEnv:
             num_workers = min(num_envs, os.cpu_count() or 1)
         if not isinstance(num_workers, (int, np.integer)) or not 1 <= num_workers <= num_envs:
             raise ValueError(
-                f"CpuVectorEnv: num_workers must be an int in [1, num_envs={num_envs}], got {num_workers!r}"
+                "CpuVectorEnv: num_workers must be an int in "
+                f"[1, num_envs={num_envs}], got {num_workers!r}"
             )
         env_kwargs = dict(env_kwargs or {})
         env_kwargs.setdefault("obs_mode", "state_dict")
@@ -372,7 +384,9 @@ class CpuVectorEnv:
             raise ValueError("CpuVectorEnv: pass num_envs as the argument, not in env_kwargs")
         backend = env_kwargs.pop("sim_backend", "physx_cpu")
         if backend not in ("physx_cpu", "cpu", "auto"):
-            raise ValueError(f"CpuVectorEnv: env_kwargs sim_backend must be physx_cpu, got {backend!r}")
+            raise ValueError(
+                f"CpuVectorEnv: env_kwargs sim_backend must be physx_cpu, got {backend!r}"
+            )
 
         self.env_id = env_id
         self.num_envs = num_envs
@@ -399,6 +413,7 @@ class CpuVectorEnv:
         self._bounds = bounds
         self._owner = [(w, i - lo) for w, (lo, hi) in enumerate(bounds) for i in range(lo, hi)]
         self._seeded = [False] * num_envs
+        self._was_reset = [False] * num_envs
         self._obs_parts: list = [None] * self.num_workers
         self._info_parts: list = [None] * self.num_workers
 
@@ -454,7 +469,9 @@ class CpuVectorEnv:
                 results.append(None)
                 continue
             if status == "error":
-                errors.append(f"worker {w} (pid {self._procs[w].pid}) failed during {what}:\n{payload}")
+                errors.append(
+                    f"worker {w} (pid {self._procs[w].pid}) failed during {what}:\n{payload}"
+                )
                 results.append(None)
             else:
                 results.append(payload)
@@ -484,11 +501,15 @@ class CpuVectorEnv:
             idx = np.asarray(raw).reshape(-1)
             if idx.dtype == bool:
                 if idx.shape[0] != self.num_envs:
-                    raise ValueError(f"env_idx mask must have {self.num_envs} entries, got {idx.shape[0]}")
+                    raise ValueError(
+                        f"env_idx mask must have {self.num_envs} entries, got {idx.shape[0]}"
+                    )
                 idx = np.nonzero(idx)[0]
             idx = [int(i) for i in idx]
             if any(not 0 <= i < self.num_envs for i in idx) or len(set(idx)) != len(idx):
-                raise ValueError(f"env_idx must be distinct indices in [0, {self.num_envs}), got {idx}")
+                raise ValueError(
+                    f"env_idx must be distinct indices in [0, {self.num_envs}), got {idx}"
+                )
         else:
             idx = list(range(self.num_envs))
         n = len(idx)
@@ -499,7 +520,14 @@ class CpuVectorEnv:
         else:
             seeds = [int(s) for s in seed]
             if len(seeds) != n:
-                raise ValueError(f"reset: seed list has {len(seeds)} entries for {n} envs being reset")
+                raise ValueError(
+                    f"reset: seed list has {len(seeds)} entries for {n} envs being reset"
+                )
+        if not all(self._was_reset[i] or i in idx for i in range(self.num_envs)):
+            raise ValueError(
+                "reset: the first reset must reset every env (options['env_idx'] covers "
+                f"only {idx} of {self.num_envs})"
+            )
         rows = _split_options(options, n)
         jobs: dict[int, list] = {}
         for k, i in enumerate(idx):
@@ -510,14 +538,16 @@ class CpuVectorEnv:
         workers = sorted(jobs)
         for w in workers:
             self._send(w, ("reset", jobs[w]))
-        for w, (obs, info) in zip(workers, self._gather(workers, "reset")):
+        results = self._gather(workers, "reset")
+        for i in idx:
+            self._was_reset[i] = True
+        for w, (obs, info) in zip(workers, results):
             self._obs_parts[w], self._info_parts[w] = obs, info
-        if any(p is None for p in self._obs_parts):
-            missing = [w for w, p in enumerate(self._obs_parts) if p is None]
-            raise RuntimeError(f"reset: envs of workers {missing} were never reset; reset them all first")
         return _decode(_merge(self._obs_parts)), _decode(_merge(self._info_parts))
 
-    def step(self, actions: torch.Tensor | np.ndarray) -> tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+    def step(
+        self, actions: torch.Tensor | np.ndarray
+    ) -> tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         self._check_open()
         if isinstance(actions, dict):
             raise TypeError("CpuVectorEnv.step: dict actions are not supported")
@@ -527,7 +557,9 @@ class CpuVectorEnv:
         actions = np.asarray(actions, dtype=dtype)
         expected = (self.num_envs, *self.single_action_space.shape)
         if actions.shape != expected:
-            raise ValueError(f"CpuVectorEnv.step: actions must have shape {expected}, got {actions.shape}")
+            raise ValueError(
+                f"CpuVectorEnv.step: actions must have shape {expected}, got {actions.shape}"
+            )
         for w, (lo, hi) in enumerate(self._bounds):
             self._send(w, ("step", (actions[lo:hi], self.ignore_terminations)))
         replies = self._gather(range(self.num_workers), "step")
@@ -556,7 +588,11 @@ class CpuVectorEnv:
         payload = (name, _encode(args), _encode(kwargs))
         for w in range(self.num_workers):
             self._send(w, ("call", payload))
-        return [_decode(x) for part in self._gather(range(self.num_workers), f"call({name!r})") for x in part]
+        return [
+            _decode(x)
+            for part in self._gather(range(self.num_workers), f"call({name!r})")
+            for x in part
+        ]
 
     def close(self) -> None:
         if self._closed:
@@ -583,21 +619,21 @@ class CpuVectorEnv:
                 proc.join()
             conn.close()
 
-    def __enter__(self) -> CpuVectorEnv:
+    def __enter__(self) -> CpuVectorEnv:  # noqa: PYI034
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
     def __del__(self):
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:  # noqa: BLE001
-            pass
 
     def __repr__(self) -> str:
-        return (f"CpuVectorEnv({self.env_id!r}, num_envs={self.num_envs}, "
-                f"num_workers={self.num_workers}, closed={self._closed})")
+        return (
+            f"CpuVectorEnv({self.env_id!r}, num_envs={self.num_envs}, "
+            f"num_workers={self.num_workers}, closed={self._closed})"
+        )
 
 
 def make_batched_env(
@@ -610,13 +646,16 @@ def make_batched_env(
     num_workers: int | None = None,
     **env_kwargs: Any,
 ):
-    """A batched env of ``num_envs`` copies of ``env_id`` with the contract of :class:`CpuVectorEnv`.
+    """A batched env of ``num_envs`` copies of ``env_id`` with the contract of
+    :class:`CpuVectorEnv`.
 
-    ``sim_backend``: "gpu" (or "physx_cuda"), or "auto" when ``torch.cuda.is_available()``:
-    ``ManiSkillVectorEnv(gym.make(env_id, num_envs=num_envs, sim_backend="physx_cuda", **env_kwargs))``
-    with auto-reset, reset once with ``seed``, and given a ``max_episode_steps`` attribute; "cpu" (or
-    "physx_cpu"), or "auto" without CUDA: ``CpuVectorEnv(env_id, num_envs, num_workers, env_kwargs,
-    seed)``. Any other value raises ValueError.
+    ``sim_backend`` "gpu" (alias "physx_cuda"), or "auto" when ``torch.cuda.is_available()``:
+    ``ManiSkillVectorEnv(gym.make(env_id, num_envs=num_envs, sim_backend="physx_cuda",
+    **env_kwargs), auto_reset=True, ignore_terminations=ignore_terminations)``, reset once with
+    ``seed`` and given a ``max_episode_steps`` attribute (``num_workers`` is ignored). "cpu"
+    (alias "physx_cpu"), or "auto" without CUDA: ``CpuVectorEnv(env_id, num_envs, num_workers,
+    env_kwargs, seed, ignore_terminations)``. Any other value raises ValueError; "gpu" without
+    CUDA raises RuntimeError.
     """
     if sim_backend not in ("auto", *_CPU_ALIASES, *_GPU_ALIASES):
         raise ValueError(
@@ -624,20 +663,33 @@ def make_batched_env(
             f"{', '.join(repr(v) for v in VALID_SIM_BACKENDS)} (aliases 'physx_cpu', 'physx_cuda')"
         )
     if "num_envs" in env_kwargs or "sim_backend" in env_kwargs:
-        raise ValueError("make_batched_env: pass num_envs and sim_backend as arguments, not env kwargs")
+        raise ValueError(
+            "make_batched_env: pass num_envs and sim_backend as arguments, not env kwargs"
+        )
     use_gpu = sim_backend in _GPU_ALIASES or (sim_backend == "auto" and torch.cuda.is_available())
     if not use_gpu:
-        return CpuVectorEnv(env_id, num_envs, num_workers=num_workers, env_kwargs=env_kwargs,
-                            seed=seed, ignore_terminations=ignore_terminations)
+        return CpuVectorEnv(
+            env_id,
+            num_envs,
+            num_workers=num_workers,
+            env_kwargs=env_kwargs,
+            seed=seed,
+            ignore_terminations=ignore_terminations,
+        )
     if not torch.cuda.is_available():
-        raise RuntimeError(f"make_batched_env: sim_backend={sim_backend!r} needs CUDA, which torch cannot find")
-    import roboseek_ms  # noqa: F401  (registers the envs)
+        raise RuntimeError(
+            f"make_batched_env: sim_backend={sim_backend!r} needs CUDA, which torch cannot find"
+        )
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    import roboseek_ms  # noqa: F401  (registers the envs)
 
     env_kwargs.setdefault("obs_mode", "state_dict")
     env = gym.make(env_id, num_envs=num_envs, sim_backend="physx_cuda", **env_kwargs)
     venv = ManiSkillVectorEnv(env, auto_reset=True, ignore_terminations=ignore_terminations)
     steps = env_kwargs.get("max_episode_steps")
-    venv.max_episode_steps = int(steps) if steps is not None else registered_max_episode_steps(env_id)
+    venv.max_episode_steps = (
+        int(steps) if steps is not None else registered_max_episode_steps(env_id)
+    )
     venv.reset(seed=seed)
     return venv

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -44,6 +45,39 @@ RENDER_VIEWS = {
 }
 
 
+@dataclass(frozen=True)
+class ReachRandomization:
+    """Domain randomisation of the robot's dynamics and initial state (per episode on the CPU
+    simulator; per sub-scene, once at load, on the GPU simulator)."""
+
+    init_qvel_std: float = 0.05
+    """rad/s, Gaussian, on the arm joints."""
+    stiffness_scale: tuple[float, float] = (0.8, 1.2)
+    damping_scale: tuple[float, float] = (0.8, 1.2)
+    joint_friction: tuple[float, float] = (0.0, 0.05)
+    mass_scale: tuple[float, float] = (0.85, 1.15)
+
+    @classmethod
+    def coerce(cls, value) -> ReachRandomization | None:
+        if value is None or value is False:
+            return None
+        if value is True:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            known = {f.name for f in fields(cls)}
+            if set(value) - known:
+                raise ValueError(f"domain_randomization: unknown field(s) {sorted(set(value) - known)}; valid: {sorted(known)}")
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+        raise TypeError(f"domain_randomization must be a bool, a dict or ReachRandomization, got {type(value).__name__}")
+
+
+def _uniform(lo_hi, n) -> torch.Tensor:
+    lo, hi = lo_hi
+    return lo + (hi - lo) * torch.rand(n)
+
+
 @register_env("RoboSeek-Reach-v1", max_episode_steps=100)
 class ReachEnv(BaseEnv):
     """
@@ -64,6 +98,9 @@ class ReachEnv(BaseEnv):
     **Reward:** the paper's dense reward (:mod:`roboseek_ms.tasks.rewards`); every term is
     reported unweighted in ``info`` under ``reward/<term>``.
 
+    ``domain_randomization=True`` (or a dict of :class:`ReachRandomization` fields) randomises the
+    initial joint velocities, PD stiffness and damping, joint friction and link masses.
+
     Reset options: ``keypoint_pos`` [b, 3] and ``keypoint_quat`` [b, 4] set the keypoints of the
     reset envs instead of sampling them (CEM rolls out chosen keypoints this way).
     """
@@ -81,6 +118,7 @@ class ReachEnv(BaseEnv):
         reward_weights: ReachRewardWeights | dict | None = None,
         robot_init_qpos_noise: float = 0.02,
         terminate_on_success: bool = True,
+        domain_randomization: bool | dict | ReachRandomization = False,
         **kwargs,
     ):
         if robot_uids not in ROBOT_UIDS:
@@ -95,6 +133,7 @@ class ReachEnv(BaseEnv):
         self.reward_weights = reward_weights or ReachRewardWeights()
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.terminate_on_success = terminate_on_success
+        self.randomization = ReachRandomization.coerce(domain_randomization)
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # ------------------------------------------------------------------ configuration
@@ -135,6 +174,12 @@ class ReachEnv(BaseEnv):
             qpos[:, :n_arm] += torch.randn(b, n_arm) * self.robot_init_qpos_noise
             self.agent.reset(qpos)
             self.agent.robot.set_pose(sapien.Pose())
+            if self.randomization is not None:
+                qvel = torch.zeros_like(qpos)
+                qvel[:, :n_arm] = torch.randn(b, n_arm) * self.randomization.init_qvel_std
+                self.agent.robot.set_qvel(qvel)
+                if not self.gpu_sim_enabled:
+                    self._randomize_dynamics()
             if "keypoint_pos" in options:
                 pos = common.to_tensor(options["keypoint_pos"], device=self.device).float().reshape(b, 3)
                 quat = common.to_tensor(options["keypoint_quat"], device=self.device).float().reshape(b, 4)
@@ -146,6 +191,29 @@ class ReachEnv(BaseEnv):
                 self._init_action_buffers(act_dim)
             self._last_action[env_idx] = 0
             self._prev_action[env_idx] = 0
+
+    def _randomize_dynamics(self):
+        """New PD gains, joint friction and link masses for every sub-scene."""
+        r, agent = self.randomization, self.agent
+        if not hasattr(self, "_nominal_masses"):
+            self._nominal_masses = {lk.name: [o.mass for o in lk._objs] for lk in agent.robot.links}
+        k0, d0 = np.broadcast_to(agent.arm_stiffness, (len(agent.arm_joint_names),)), np.broadcast_to(agent.arm_damping, (len(agent.arm_joint_names),))
+        f0 = np.broadcast_to(agent.arm_force_limit, (len(agent.arm_joint_names),))
+        for j, name in enumerate(agent.arm_joint_names):
+            joint = agent.robot.active_joints_map[name]
+            for o in joint._objs:
+                ks, ds = float(_uniform(r.stiffness_scale, 1)), float(_uniform(r.damping_scale, 1))
+                o.set_drive_properties(float(k0[j]) * ks, float(d0[j]) * ds, float(f0[j]), "force")
+                o.set_friction(float(_uniform(r.joint_friction, 1)))
+        for lk in agent.robot.links:
+            for o, m0 in zip(lk._objs, self._nominal_masses[lk.name]):
+                if m0 > 0:
+                    o.set_mass(m0 * float(_uniform(r.mass_scale, 1)))
+
+    def _after_reconfigure(self, options: dict):
+        super()._after_reconfigure(options)
+        if self.randomization is not None and self.gpu_sim_enabled:
+            self._randomize_dynamics()
 
     # ------------------------------------------------------------------ stepping
     def _step_action(self, action):

@@ -1,0 +1,164 @@
+"""``roboseek train``: the actuator on Reach with batched PPO, as the paper trains it."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from roboseek_ms.policy.actor_critic import ActuatorConfig
+from roboseek_ms.rl.curriculum import RewardCurriculum
+from roboseek_ms.rl.ppo import PPOConfig
+from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig, save_atomic
+
+BACKENDS = ("twin", "auto", "cpu", "gpu")
+DEFAULT_NUM_ENVS = {"twin": 1024, "cpu": 4, "gpu": 2048}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    robot: str = "kinova_gen3"
+    """kinova_gen3 or piper."""
+    backend: str = "twin"
+    """twin: the batched kinematic twin (fast pre-training); auto: ManiSkill physics, physx_cuda
+    vector env with CUDA else a multi-process physx_cpu vector env; cpu / gpu to force one."""
+    total_steps: int = 2_000_000
+    num_envs: int = 0
+    """0: per backend (twin 1024, cpu 4, gpu 2048)."""
+    num_workers: int = 0
+    """CPU vector env processes (0: one per core)."""
+    seed: int = 0
+    out: Path = Path("runs/actuator")
+    """Run folder: config.json, checkpoint.pt, TensorBoard events, report."""
+    finetune_from: Path | None = None
+    """Start from these weights (a new run: counters, optimiser and RNGs start afresh)."""
+    resume: bool = False
+    """Continue the run in --out exactly where its last checkpoint left it."""
+    arch: str = "transformer"
+    joint_encoding: str = "trig"
+    embed_dim: int = 48
+    num_layers: int = 6
+    num_heads: int = 3
+    ff_dim: int = 96
+    obs_noise_std: float = 0.005
+    """Gaussian noise on the network inputs while training (sim2real)."""
+    num_steps: int = 32
+    num_epochs: int = 4
+    num_minibatches: int = 4
+    lr: float = 3e-4
+    ent_coef: float = 0.0
+    gamma: float = 0.97
+    init_log_std: float = -1.0
+    curriculum: bool = True
+    domain_randomization: bool = True
+    attention_center: tuple[float, float, float] | None = None
+    """Centre of the keypoint box (default: the robot's whole tabletop workspace)."""
+    attention_half_extents: tuple[float, float, float] | None = None
+    save_every: int = 10
+    progress: bool = True
+    threads: int = 0
+    """torch threads (0: leave torch's default)."""
+
+    def __post_init__(self):
+        from roboseek_ms.agents import ROBOT_UIDS
+
+        if self.robot not in ROBOT_UIDS:
+            raise ValueError(f"--robot: unknown robot uid {self.robot!r}; valid: {list(ROBOT_UIDS)}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"--backend: unknown {self.backend!r}; valid: {list(BACKENDS)}")
+        if self.total_steps < 1:
+            raise ValueError(f"--total-steps must be >= 1, got {self.total_steps}")
+        if self.resume and self.finetune_from is not None:
+            raise ValueError("--resume and --finetune-from exclude each other")
+
+
+def attention_kwargs(cfg: TrainConfig) -> dict | None:
+    out = {}
+    if cfg.attention_center is not None:
+        out["center_pos"] = tuple(cfg.attention_center)
+    if cfg.attention_half_extents is not None:
+        out["half_extents"] = tuple(cfg.attention_half_extents)
+    return out or None
+
+
+def make_train_env(cfg: TrainConfig):
+    n = cfg.num_envs or DEFAULT_NUM_ENVS.get(cfg.backend, DEFAULT_NUM_ENVS["gpu" if torch.cuda.is_available() else "cpu"])
+    if cfg.backend == "twin":
+        from roboseek_ms.rl.twin import KinematicReachEnv, TwinRandomization
+
+        return KinematicReachEnv(cfg.robot, n, attention_space=attention_kwargs(cfg), seed=cfg.seed,
+                                 randomization=TwinRandomization() if cfg.domain_randomization else None)
+    from roboseek_ms.rl.vec_env import make_batched_env
+
+    if cfg.backend == "auto" and not cfg.num_envs:
+        n = DEFAULT_NUM_ENVS["gpu" if torch.cuda.is_available() else "cpu"]
+    kwargs = dict(robot_uids=cfg.robot, obs_mode="state_dict", control_mode="pd_joint_delta_pos",
+                  attention_space=attention_kwargs(cfg), domain_randomization=cfg.domain_randomization)
+    extra = {"num_workers": cfg.num_workers} if cfg.num_workers and cfg.backend != "gpu" else {}
+    return make_batched_env("RoboSeek-Reach-v1", n, sim_backend=cfg.backend, seed=cfg.seed, **extra, **kwargs)
+
+
+def train(cfg: TrainConfig) -> dict:
+    from roboseek_ms.agents.model import robot_model
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    ckpt = out / "checkpoint.pt"
+    if cfg.resume and not ckpt.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt}")
+    n_joints = robot_model(cfg.robot).chain.dof
+    actuator = ActuatorConfig(num_joints=n_joints, arch=cfg.arch, joint_encoding=cfg.joint_encoding,
+                              embed_dim=cfg.embed_dim, num_layers=cfg.num_layers, num_heads=cfg.num_heads,
+                              ff_dim=cfg.ff_dim, obs_noise_std=cfg.obs_noise_std, init_log_std=cfg.init_log_std)
+    ppo = PPOConfig(num_steps=cfg.num_steps, num_epochs=cfg.num_epochs, num_minibatches=cfg.num_minibatches,
+                    lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma)
+    curriculum = RewardCurriculum() if cfg.curriculum else RewardCurriculum.constant()
+    env = make_train_env(cfg)
+
+    def writer(log_dir):
+        from torch.utils.tensorboard import SummaryWriter
+
+        return SummaryWriter(log_dir)
+
+    resolved = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
+    runner = OnPolicyRunner(env, actuator, ppo, curriculum,
+                            RunnerConfig(total_steps=cfg.total_steps, log_dir=str(out), seed=cfg.seed,
+                                         save_every=cfg.save_every, progress=cfg.progress,
+                                         extra_config={"train": resolved, "robot": cfg.robot}),
+                            writer_factory=writer)
+    if cfg.resume:
+        runner.load(ckpt, resume=True)
+    elif cfg.finetune_from is not None:
+        runner.load(cfg.finetune_from, resume=False)
+    t0 = time.time()
+    try:
+        last = runner.learn(ckpt)
+    finally:
+        env.close()
+    report = {
+        "command": "train", "config": resolved, "robot": cfg.robot, "backend": cfg.backend,
+        "num_envs": env.num_envs, "iterations": runner.iteration, "global_step": runner.global_step,
+        "wall_time_s": runner.wall_time, "session_wall_s": time.time() - t0, "checkpoint": str(ckpt),
+        "last": last,
+    }
+    save_atomic(report, out / "train_report.json")
+    return report
+
+
+def summary(report: dict) -> str:
+    last = report["last"]
+    sr = last.get("episode/success_rate", float("nan"))
+    return (f"trained {report['robot']} on {report['backend']} ({report['num_envs']} envs): {report['global_step']} steps "
+            f"in {report['wall_time_s']:.0f} s; last iteration: success {sr:.2f}, mean distance "
+            f"{last.get('reward_terms/dist', float('nan')):.4f} m -> {report['checkpoint']}")
+
+
+if __name__ == "__main__":
+    import tyro
+
+    r = train(tyro.cli(TrainConfig))
+    print(json.dumps(r["last"], indent=1))

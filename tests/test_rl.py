@@ -1,0 +1,186 @@
+"""The actuator and its trainer: GAE by hand, PPO learning, the transformer's wiring, resume."""
+
+import shutil
+
+import pytest
+import torch
+
+from roboseek_ms.policy import ActorCritic, ActuatorConfig
+from roboseek_ms.rl.curriculum import EARLY, LATE, RewardCurriculum
+from roboseek_ms.rl.gae import compute_gae
+from roboseek_ms.rl.ppo import PPO, PPOConfig
+from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig
+from roboseek_ms.rl.twin import KinematicReachEnv
+
+
+def col(*v):
+    return torch.tensor(v, dtype=torch.float32)[:, None]
+
+
+def test_gae_by_hand_without_episode_ends():
+    r, v, nv = col(1, 2, 3), col(0.5, 1.0, 1.5), col(1.0, 1.5, 2.0)
+    z = torch.zeros(3, 1, dtype=torch.bool)
+    adv, ret = compute_gae(r, v, nv, z, z, gamma=0.9, lam=0.8)
+    # delta = (1.4, 2.35, 3.3); A2 = 3.3, A1 = 2.35 + 0.72 * 3.3, A0 = 1.4 + 0.72 * A1
+    assert adv[:, 0].tolist() == pytest.approx([4.80272, 4.726, 3.3], abs=1e-5)
+    assert ret[:, 0].tolist() == pytest.approx([5.30272, 5.726, 4.8], abs=1e-5)
+
+
+def test_gae_termination_cuts_the_bootstrap_and_the_trace():
+    r, v, nv = col(1, 2, 3), col(0.5, 1.0, 1.5), col(1.0, 1.5, 2.0)
+    term = torch.tensor([[False], [True], [False]])
+    adv, _ = compute_gae(r, v, nv, term, torch.zeros_like(term), gamma=0.9, lam=0.8)
+    # delta1 = 2 - 1.0 (no bootstrap), A1 = 1.0; A0 = 1.4 + 0.72 * 1.0; A2 = 3.3 (next episode)
+    assert adv[:, 0].tolist() == pytest.approx([2.12, 1.0, 3.3], abs=1e-5)
+
+
+def test_gae_truncation_bootstraps_from_the_final_observation():
+    r, v = col(1, 2, 3), col(0.5, 1.0, 1.5)
+    nv = col(1.0, 5.0, 2.0)  # V(final observation) = 5.0 after the truncated step 1
+    trunc = torch.tensor([[False], [True], [False]])
+    adv, _ = compute_gae(r, v, nv, torch.zeros_like(trunc), trunc, gamma=0.9, lam=0.8)
+    # delta1 = 2 + 0.9 * 5 - 1 = 5.5, trace cut after it; A0 = 1.4 + 0.72 * 5.5
+    assert adv[:, 0].tolist() == pytest.approx([5.36, 5.5, 3.3], abs=1e-5)
+
+
+def test_ppo_uses_final_values_only_after_truncation():
+    policy = ActorCritic(ActuatorConfig(2, arch="mlp", mlp_hidden=(8, 8), head_hidden=(8,)))
+    shapes = {"joint_sin": (2,), "joint_cos": (2,), "joint_pos": (2,), "prev_action": (2,), "keypoint_pose": (7,)}
+    ppo = PPO(policy, PPOConfig(num_steps=3, gamma=0.9, lam=0.8, num_minibatches=1), 1, shapes, 2)
+    inputs = {k: torch.zeros(1, *s) for k, s in shapes.items()}
+    values = [0.5, 1.0, 1.5]
+    for t, (rew, trunc) in enumerate([(1.0, False), (2.0, True), (3.0, False)]):
+        ppo._pending = (inputs, torch.zeros(1, 2), torch.zeros(1), torch.tensor([values[t]]))
+        ppo.process_env_step(torch.tensor([rew]), torch.tensor([False]), torch.tensor([trunc]),
+                             torch.tensor([5.0]) if trunc else None)
+    ppo.compute_returns(last_values=torch.tensor([2.0]))
+    assert ppo.storage.advantages[:, 0].tolist() == pytest.approx([5.36, 5.5, 3.3], abs=1e-5)
+
+
+def _inputs(b, n, g=None):
+    g = g or torch.Generator().manual_seed(0)
+    q = torch.randn(b, n, generator=g)
+    quat = torch.nn.functional.normalize(torch.randn(b, 4, generator=g), dim=-1)
+    return {"joint_sin": q.sin(), "joint_cos": q.cos(), "joint_pos": q,
+            "prev_action": torch.randn(b, n, generator=g) * 0.1,
+            "keypoint_pose": torch.cat([torch.randn(b, 3, generator=g) * 0.2, quat], -1)}
+
+
+def test_transformer_shapes_token_order_and_heads_on_the_keypoint_token():
+    cfg = ActuatorConfig(num_joints=7)
+    assert (cfg.num_layers, cfg.num_heads) == (6, 3)
+    torch.manual_seed(0)
+    m = ActorCritic(cfg).eval()
+    x = _inputs(5, 7)
+    enc = m.encode(x)
+    assert enc.shape == (5, 8, cfg.embed_dim)
+    mean, value = m.heads(enc)
+    assert mean.shape == (5, 7) and value.shape == (5,)
+    # the heads read token 0 only
+    noisy = enc.clone()
+    noisy[:, 1:] += torch.randn_like(noisy[:, 1:])
+    m2, v2 = m.heads(noisy)
+    assert torch.allclose(m2, mean) and torch.allclose(v2, value)
+    noisy = enc.clone()
+    noisy[:, 0] += 1.0
+    m3, v3 = m.heads(noisy)
+    assert not torch.allclose(m3, mean) and not torch.allclose(v3, value)
+    # token 0 is the keypoint's, then one token per joint in joint order
+    seen = {}
+    m.trunk.register_forward_hook(lambda mod, inp, out: seen.setdefault("tokens", inp[0]))
+    m.encode(x)
+    from roboseek_ms.policy.actor_critic import keypoint_features
+
+    key_tok = m.keypoint_encoder(keypoint_features(x["keypoint_pose"])) + m.token_embedding[0]
+    joint_tok = m.joint_encoder(m.joint_features(x)) + m.token_embedding[1:]
+    assert torch.allclose(seen["tokens"][:, 0], key_tok, atol=1e-6)
+    assert torch.allclose(seen["tokens"][:, 1:], joint_tok, atol=1e-6)
+    assert m.joint_features(x).shape == (5, 7, 3)
+    # joints are told apart: swapping two joints' features changes the action
+    sw = {k: v.clone() for k, v in x.items()}
+    for k in ("joint_sin", "joint_cos", "prev_action"):
+        sw[k][:, [0, 1]] = sw[k][:, [1, 0]]
+    assert not torch.allclose(m(sw)[0], mean)
+
+
+def test_ablations_raw_angles_and_mlp():
+    raw = ActorCritic(ActuatorConfig(6, joint_encoding="raw")).eval()
+    x = _inputs(4, 6)
+    a = raw(x)[0]
+    y = dict(x, joint_sin=torch.zeros(4, 6), joint_cos=torch.zeros(4, 6))
+    assert torch.allclose(raw(y)[0], a), "raw encoding must not read sin/cos"
+    y = dict(x, joint_pos=x["joint_pos"] + 0.5)
+    assert not torch.allclose(raw(y)[0], a)
+    mlp = ActorCritic(ActuatorConfig(6, arch="mlp"))
+    tf = ActorCritic(ActuatorConfig(6))
+    assert mlp(x)[0].shape == (4, 6)
+    n_mlp = sum(p.numel() for p in mlp.parameters())
+    n_tf = sum(p.numel() for p in tf.parameters())
+    assert 0.3 < n_mlp / n_tf < 6, (n_mlp, n_tf)
+    with pytest.raises(ValueError, match="arch"):
+        ActuatorConfig(6, arch="rnn")
+
+
+def test_curriculum_moves_the_weights():
+    c = RewardCurriculum()
+    assert c.weights_at(0.0) == EARLY and c.weights_at(1.0) == LATE
+    mid = c.weights_at(0.25)
+    assert EARLY.w_ori < mid.w_ori < LATE.w_ori
+    with pytest.raises(ValueError):
+        RewardCurriculum(((0.5, EARLY),))
+
+
+def _runner(log_dir, total_iters, num_envs=64, seed=0, arch="mlp", half=(0.03, 0.03, 0.02)):
+    env = KinematicReachEnv("piper", num_envs, attention_space={"half_extents": half, "cone_half_angle": 0.1}, seed=seed)
+    cfg = ActuatorConfig(6, arch=arch, mlp_hidden=(128, 128), head_hidden=(64,), embed_dim=24, ff_dim=48,
+                         obs_noise_std=0.001)
+    ppo = PPOConfig(num_steps=16, num_minibatches=2, num_epochs=4, lr=1e-3)
+    return OnPolicyRunner(env, cfg, ppo, RewardCurriculum(),
+                          RunnerConfig(total_steps=total_iters * 16 * num_envs, log_dir=str(log_dir), seed=seed,
+                                       save_every=1, progress=False))
+
+
+def _success(runner, episodes=64):
+    """Deterministic success rate of the runner's policy on a fresh twin."""
+    from roboseek_ms.policy.actor_critic import actuator_inputs
+
+    space = runner.env.attention_space
+    env = KinematicReachEnv("piper", episodes, attention_space=space, randomization=None, seed=123)
+    obs, _ = env.reset(seed=123)
+    ok = torch.zeros(episodes, dtype=torch.bool)
+    for _ in range(100):
+        a = runner.policy.act(actuator_inputs(obs, 6), deterministic=True)[0]
+        obs, _, term, trunc, info = env.step(torch.cat([a, torch.ones(episodes, 1)], -1))
+        if "final_info" in info:
+            ok |= info["_final_info"] & info["final_info"]["success"]
+    return float(ok.float().mean())
+
+
+def test_ppo_learns_to_reach_on_the_twin(tmp_path):
+    torch.manual_seed(0)
+    runner = _runner(tmp_path, total_iters=60, num_envs=128)
+    before = _success(runner)
+    runner.learn()
+    after = _success(runner)
+    assert before < 0.2, before
+    assert after >= 0.6, (before, after)
+
+
+def test_resume_reproduces_the_same_next_update(tmp_path):
+    a = _runner(tmp_path / "a", total_iters=3, num_envs=16)
+    snapshot = tmp_path / "after2.pt"
+
+    def keep(runner, metrics):
+        if runner.iteration == 2:
+            runner.save(snapshot)
+
+    a.learn(on_iteration=keep)
+    b = _runner(tmp_path / "b", total_iters=3, num_envs=16, seed=99)  # seed is restored from the checkpoint
+    shutil.copy(snapshot, tmp_path / "b_ckpt.pt")
+    b.load(tmp_path / "b_ckpt.pt", resume=True)
+    assert b.iteration == 2
+    b.learn()
+    assert b.iteration == 3
+    for (name, pa), pb in zip(a.policy.state_dict().items(), b.policy.state_dict().values()):
+        assert torch.equal(pa, pb), name
+    assert a.history[-1]["loss/policy"] == b.history[-1]["loss/policy"]
