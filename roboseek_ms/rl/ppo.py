@@ -77,7 +77,9 @@ class PPO:
         s.advantages, s.returns = compute_gae(s.rewards, s.values, next_values, s.terminated, s.truncated,
                                               self.cfg.gamma, self.cfg.lam)
 
-    def update(self) -> dict[str, float]:
+    def update(self, value_only: bool = False) -> dict[str, float]:
+        """One PPO update over the stored rollout. ``value_only`` fits the critic head alone (a
+        warm-up after loading pre-trained weights, before the actor may move)."""
         cfg, s = self.cfg, self.storage
         self.policy.train()
         stats = {"loss/policy": 0.0, "loss/value": 0.0, "loss/entropy": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0}
@@ -95,9 +97,13 @@ class PPO:
                 v_clipped = mb["values"] + (values - mb["values"]).clamp(-cfg.value_clip, cfg.value_clip)
                 v_loss = 0.5 * torch.max((values - mb["returns"]) ** 2, (v_clipped - mb["returns"]) ** 2).mean()
                 ent = entropy.mean()
-                loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+                loss = cfg.vf_coef * v_loss if value_only else pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
                 self.optimizer.zero_grad()
                 loss.backward()
+                if value_only:
+                    for name, p in self.policy.named_parameters():
+                        if not name.startswith("critic"):
+                            p.grad = None
                 nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
                 with torch.no_grad():
@@ -108,7 +114,7 @@ class PPO:
                 stats["loss/entropy"] += ent.item()
                 stats["approx_kl"] += kl
                 n += 1
-                if cfg.target_kl is not None and kl > cfg.target_kl:
+                if not value_only and cfg.target_kl is not None and kl > cfg.target_kl:
                     stop = True
                     break
             if stop:

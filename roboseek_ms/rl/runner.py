@@ -79,6 +79,8 @@ class RunnerConfig:
     gripper_action: float = 1.0
     """What the actuator sends to the gripper while reaching (+1: open)."""
     progress: bool = True
+    value_warmup_iters: int = 0
+    """First iterations that fit the critic only (after loading pre-trained actor weights)."""
     extra_config: dict = field(default_factory=dict)
 
 
@@ -199,12 +201,14 @@ class OnPolicyRunner:
                      "curriculum": [(f, w.as_dict()) for f, w in self.curriculum.stages],
                      "runner": {k: v for k, v in self.cfg.__dict__.items()}, "git_revision": git_revision()},
                     Path(self.cfg.log_dir) / "config.json")
+        if self.cfg.total_steps <= 0:
+            return {}
         bar = tqdm(total=total_iters, initial=self.iteration, disable=not self.cfg.progress, desc="PPO", unit="it")
         last = {}
         while self.iteration < total_iters:
             t0 = time.perf_counter()
             metrics = self.collect()
-            metrics.update(self.ppo.update())
+            metrics.update(self.ppo.update(value_only=self.iteration < self.cfg.value_warmup_iters))
             dt = time.perf_counter() - t0
             self.iteration += 1
             self.global_step += steps_per_iter

@@ -57,6 +57,17 @@ class TrainConfig:
     attention_center: tuple[float, float, float] | None = None
     """Centre of the keypoint box (default: the robot's whole tabletop workspace)."""
     attention_half_extents: tuple[float, float, float] | None = None
+    pretrain_steps: int = 0
+    """Twin steps of DAgger from the IK expert before PPO (the faster path on CPUs; 0: none)."""
+    pretrain_envs: int = 256
+    pretrain_updates: int = 32
+    """Gradient steps per DAgger rollout."""
+    pretrain_batch: int = 1024
+    pretrain_lr: float = 5e-4
+    finetune_log_std: float | None = None
+    """Set the action log-std to this after pre-training or loading weights (None: keep)."""
+    value_warmup_iters: int = 3
+    """PPO iterations that fit only the critic when starting from pre-trained weights."""
     save_every: int = 10
     progress: bool = True
     threads: int = 0
@@ -69,8 +80,8 @@ class TrainConfig:
             raise ValueError(f"--robot: unknown robot uid {self.robot!r}; valid: {list(ROBOT_UIDS)}")
         if self.backend not in BACKENDS:
             raise ValueError(f"--backend: unknown {self.backend!r}; valid: {list(BACKENDS)}")
-        if self.total_steps < 1:
-            raise ValueError(f"--total-steps must be >= 1, got {self.total_steps}")
+        if self.total_steps < 0 or (self.total_steps == 0 and self.pretrain_steps == 0):
+            raise ValueError(f"--total-steps must be >= 1 (or 0 with --pretrain-steps), got {self.total_steps}")
         if self.resume and self.finetune_from is not None:
             raise ValueError("--resume and --finetune-from exclude each other")
 
@@ -128,6 +139,8 @@ def train(cfg: TrainConfig) -> dict:
     runner = OnPolicyRunner(env, actuator, ppo, curriculum,
                             RunnerConfig(total_steps=cfg.total_steps, log_dir=str(out), seed=cfg.seed,
                                          save_every=cfg.save_every, progress=cfg.progress,
+                                         value_warmup_iters=(cfg.value_warmup_iters
+                                                             if (cfg.pretrain_steps or cfg.finetune_from) else 0),
                                          extra_config={"train": resolved, "robot": cfg.robot}),
                             writer_factory=writer)
     if cfg.resume:
@@ -135,8 +148,17 @@ def train(cfg: TrainConfig) -> dict:
     elif cfg.finetune_from is not None:
         runner.load(cfg.finetune_from, resume=False)
     t0 = time.time()
+    pretrain = None
     try:
+        if cfg.pretrain_steps and not cfg.resume:
+            pretrain = run_pretraining(cfg, runner)
+            runner.save(out / "pretrained.pt")
+        if cfg.finetune_log_std is not None and not cfg.resume:
+            with torch.no_grad():
+                runner.policy.log_std.fill_(cfg.finetune_log_std)
         last = runner.learn(ckpt)
+        if cfg.total_steps == 0:
+            runner.save(ckpt)
     finally:
         env.close()
     report = {
@@ -144,13 +166,30 @@ def train(cfg: TrainConfig) -> dict:
         "num_envs": env.num_envs, "iterations": runner.iteration, "global_step": runner.global_step,
         "wall_time_s": runner.wall_time, "session_wall_s": time.time() - t0, "checkpoint": str(ckpt),
         "last": last,
+        "pretrain": pretrain,
     }
     save_atomic(report, out / "train_report.json")
     return report
 
 
+def run_pretraining(cfg: TrainConfig, runner: OnPolicyRunner) -> dict:
+    from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
+    from roboseek_ms.rl.twin import KinematicReachEnv, TwinRandomization
+
+    twin = KinematicReachEnv(cfg.robot, cfg.pretrain_envs, attention_space=attention_kwargs(cfg), seed=cfg.seed + 1,
+                             randomization=TwinRandomization() if cfg.domain_randomization else None)
+    icfg = ImitationConfig(steps=cfg.pretrain_steps, updates_per_rollout=cfg.pretrain_updates,
+                           batch_size=cfg.pretrain_batch, lr=cfg.pretrain_lr)
+    t = time.time()
+    history = pretrain_from_ik(runner.policy, twin, icfg, progress=cfg.progress,
+                               generator=torch.Generator().manual_seed(cfg.seed))
+    last = history[-1]
+    runner.history.append({"pretrain/" + k: v for k, v in last.items()})
+    return {"config": icfg.as_dict(), "wall_time_s": time.time() - t, "last": last, "iterations": len(history)}
+
+
 def summary(report: dict) -> str:
-    last = report["last"]
+    last = report["last"] or {}
     sr = last.get("episode/success_rate", float("nan"))
     return (f"trained {report['robot']} on {report['backend']} ({report['num_envs']} envs): {report['global_step']} steps "
             f"in {report['wall_time_s']:.0f} s; last iteration: success {sr:.2f}, mean distance "

@@ -1,0 +1,120 @@
+"""A faster path to a working actuator on 2 CPU cores: DAgger from an IK expert on the twin.
+
+The paper trains the actuator with PPO alone, on a GPU. Here a transformer PPO update runs at
+about a thousand samples a second, too slow for the tens of millions of steps precise reaching
+takes, so ``roboseek train --pretrain-steps N`` first imitates a scripted expert (damped
+least-squares IK to the keypoint, then joint steps towards the solution) on the kinematic twin,
+with DAgger (the learner drives, the expert labels every visited state), and PPO then fine-tunes
+the result in ManiSkill physics. Supervised labels carry far more signal per sample than returns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from roboseek_ms.agents.kinematics import homogeneous, solve_ik
+from roboseek_ms.policy.actor_critic import ActorCritic, actuator_inputs
+from roboseek_ms.rl.twin import KinematicReachEnv
+from roboseek_ms.utils.geometry import quat_to_matrix
+
+
+@dataclass(frozen=True)
+class ImitationConfig:
+    steps: int
+    """Environment steps of DAgger on the twin."""
+    rollout_steps: int = 16
+    lr: float = 1e-3
+    batch_size: int = 2048
+    updates_per_rollout: int = 4
+    buffer_size: int = 262_144
+    expert_mix_until: float = 0.3
+    """Fraction of training over which the chance of executing the expert's action falls 1 -> 0."""
+    exploration_std: float = 0.05
+    ik_tol_m: float = 2e-3
+    ik_tol_rad: float = 2e-2
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class TwinIKExpert:
+    """Per-env IK goals, solved when an episode starts; actions towards them."""
+
+    def __init__(self, env: KinematicReachEnv):
+        self.env = env
+        self.q_goal = torch.zeros(env.num_envs, env.n)
+        self.valid = torch.zeros(env.num_envs, dtype=torch.bool)
+
+    def replan(self, idx: torch.Tensor) -> None:
+        if len(idx) == 0:
+            return
+        e = self.env
+        goal = homogeneous(quat_to_matrix(e.key_quat[idx].double()), e.key_pos[idx].double())
+        q, pe, re = solve_ik(e.model.chain, goal, e.q[idx].double(), e.model.lower, e.model.upper, iters=80)
+        self.q_goal[idx] = q.float()
+        self.valid[idx] = (pe < 2e-3) & (re < 2e-2)
+
+    def action(self) -> torch.Tensor:
+        e = self.env
+        return ((self.q_goal - e.q) / e.delta).clamp(-1, 1)
+
+
+def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: ImitationConfig, progress: bool = True,
+                     generator: torch.Generator | None = None) -> list[dict]:
+    from tqdm.auto import tqdm
+
+    g = generator or torch.Generator().manual_seed(0)
+    n = env.n
+    expert = TwinIKExpert(env)
+    obs, _ = env.reset()
+    expert.replan(torch.arange(env.num_envs))
+    # the actor and its encoder learn; the critic is left to PPO
+    params = [p for name, p in policy.named_parameters() if not name.startswith("critic") and name != "log_std"]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    buf_inputs: dict[str, torch.Tensor] = {}
+    buf_actions = torch.zeros(0, n)
+    history: list[dict] = []
+    iters = max(1, cfg.steps // (cfg.rollout_steps * env.num_envs))
+    bar = tqdm(range(iters), disable=not progress, desc="imitation", unit="it")
+    ep_success: list[bool] = []
+    for it in bar:
+        mix = max(0.0, 1.0 - it / max(1.0, cfg.expert_mix_until * iters))
+        new_inputs, new_actions = [], []
+        for _ in range(cfg.rollout_steps):
+            inputs = actuator_inputs(obs, n)
+            a_exp = expert.action()
+            keep = expert.valid.clone()
+            with torch.no_grad():
+                a_pol = policy(inputs)[0]
+            use_exp = torch.rand(env.num_envs, generator=g) < mix
+            a = torch.where(use_exp[:, None], a_exp, a_pol)
+            a = a + torch.randn(a.shape, generator=g) * cfg.exploration_std
+            new_inputs.append({k: v[keep] for k, v in inputs.items()})
+            new_actions.append(a_exp[keep])
+            obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(env.num_envs, 1)], -1))
+            if "final_info" in info:
+                done = info["_final_info"]
+                ep_success += info["final_info"]["success"][done & ~use_exp].tolist()
+                expert.replan(torch.nonzero(done)[:, 0])
+        step_inputs = {k: torch.cat([d[k] for d in new_inputs]) for k in new_inputs[0]}
+        buf_inputs = {k: torch.cat([buf_inputs.get(k, v[:0]), v])[-cfg.buffer_size:] for k, v in step_inputs.items()}
+        buf_actions = torch.cat([buf_actions, torch.cat(new_actions)])[-cfg.buffer_size:]
+        policy.train()
+        losses = []
+        for _ in range(cfg.updates_per_rollout):
+            idx = torch.randint(len(buf_actions), (min(cfg.batch_size, len(buf_actions)),), generator=g)
+            mean = policy({k: v[idx] for k, v in buf_inputs.items()}, noise=True)[0]
+            loss = ((mean - buf_actions[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            losses.append(loss.item())
+        policy.eval()
+        sr = float(torch.tensor(ep_success[-512:], dtype=torch.float).mean()) if ep_success else float("nan")
+        history.append({"iteration": it, "loss/imitation": sum(losses) / len(losses), "expert_mix": mix,
+                        "episode/success_rate": sr, "buffer": len(buf_actions)})
+        bar.set_postfix(loss=f"{history[-1]['loss/imitation']:.4f}", success=f"{sr:.2f}", mix=f"{mix:.2f}")
+    return history
