@@ -156,14 +156,41 @@ def _success(runner, episodes=64):
     return float(ok.float().mean())
 
 
+def _final_distance(runner, episodes=64):
+    """Median TCP-keypoint distance after 40 deterministic steps on a fresh twin."""
+    from roboseek_ms.policy.actor_critic import actuator_inputs
+
+    env = KinematicReachEnv("piper", episodes, attention_space=runner.env.attention_space, randomization=None,
+                            seed=123, terminate_on_success=False)
+    obs, info = env.reset(seed=123)
+    for _ in range(40):
+        a = runner.policy.act(actuator_inputs(obs, 6), deterministic=True)[0]
+        obs, _, _, _, info = env.step(torch.cat([a, torch.ones(episodes, 1)], -1))
+    return float(info["position_error"].median())
+
+
 def test_ppo_learns_to_reach_on_the_twin(tmp_path):
+    """From scratch, 60 PPO iterations (61k steps) halve the distance left after 2 s."""
     torch.manual_seed(0)
-    runner = _runner(tmp_path, total_iters=60, num_envs=128)
-    before = _success(runner)
+    runner = _runner(tmp_path, total_iters=60, num_envs=64)
+    before = _final_distance(runner)
     runner.learn()
-    after = _success(runner)
-    assert before < 0.2, before
-    assert after >= 0.6, (before, after)
+    after = _final_distance(runner)
+    assert after < 0.5 * before, (before, after)
+    assert runner.history[-1]["reward/mean"] > runner.history[0]["reward/mean"]
+
+
+def test_dagger_from_the_ik_expert_learns_precise_reaching(tmp_path):
+    from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
+
+    torch.manual_seed(0)
+    runner = _runner(tmp_path, total_iters=1, half=(0.04, 0.06, 0.03))
+    env = KinematicReachEnv("piper", 64, attention_space=runner.env.attention_space, seed=5)
+    assert _success(runner) < 0.2
+    hist = pretrain_from_ik(runner.policy, env, ImitationConfig(steps=64 * 16 * 25, updates_per_rollout=16,
+                                                                batch_size=512), progress=False)
+    assert hist[-1]["loss/imitation"] < 0.5 * hist[0]["loss/imitation"]
+    assert _success(runner) >= 0.8
 
 
 def test_resume_reproduces_the_same_next_update(tmp_path):

@@ -1,0 +1,76 @@
+"""``roboseek train`` and ``roboseek eval-actuator`` end to end, in subprocesses, tiny budgets."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+ROBOSEEK = [sys.executable, "-m", "roboseek_ms.cli"]
+
+
+def run(args, timeout=900):
+    return subprocess.run(ROBOSEEK + args, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+
+
+def test_train_on_the_twin_then_resume_then_eval(tmp_path):
+    out = tmp_path / "run"
+    common = ["train", "--robot", "piper", "--backend", "twin", "--num-envs", "16", "--num-steps", "8",
+              "--arch", "mlp", "--out", str(out), "--save-every", "1", "--no-progress"]
+    r = run(common + ["--total-steps", "256"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "trained piper on twin" in r.stdout
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["git_revision"] and cfg["runner"]["total_steps"] == 256
+    assert list(out.glob("events.out.tfevents.*")), "no TensorBoard log"
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["iteration"] == 2 and state["global_step"] == 256
+    assert "reward_terms/dist" in state["history"][-1] and "curriculum/w_ori" in state["history"][-1]
+    r = run(common + ["--total-steps", "512", "--resume"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["iteration"] == 4 and state["global_step"] == 512
+    report = tmp_path / "eval.json"
+    r = run(["eval-actuator", "--robot", "piper", "--checkpoint", str(out / "checkpoint.pt"), "--backend", "twin",
+             "--episodes", "8", "--num-envs", "4", "--seed", "10001", "--report", str(report), "--no-progress"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(report.read_text())
+    for key in ("success_rate", "position_error_median_m", "orientation_error_median_rad", "episodes", "seed",
+                "checkpoint"):
+        assert key in rep, key
+    assert rep["episodes"] == 8 and rep["seed"] == 10001 and len(rep["trials"]) == 8
+    assert 0.0 <= rep["success_rate"] <= 1.0
+
+
+def test_train_and_eval_in_maniskill_physics(tmp_path):
+    """The CPU vector env path: a few PPO iterations on physx_cpu, then a judged episode."""
+    out = tmp_path / "run"
+    r = run(["train", "--robot", "piper", "--backend", "cpu", "--num-envs", "2", "--num-workers", "1",
+             "--num-steps", "8", "--num-minibatches", "2", "--total-steps", "32", "--arch", "mlp",
+             "--out", str(out), "--no-progress"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "trained piper on cpu (2 envs): 32 steps" in r.stdout
+    report = tmp_path / "eval.json"
+    r = run(["eval-actuator", "--robot", "piper", "--checkpoint", str(out / "checkpoint.pt"), "--episodes", "2",
+             "--num-envs", "2", "--num-workers", "1", "--max-episode-steps", "10", "--report", str(report),
+             "--no-progress"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(report.read_text())
+    assert rep["world"] == "maniskill" and rep["episodes"] == 2
+    assert all(t["steps"] == 10 or t["success"] for t in rep["trials"])
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["train", "--robot", "ur5"], "unknown robot uid 'ur5'"),
+        (["train", "--backend", "tpu"], "unknown 'tpu'"),
+        (["train", "--resume", "--out", "/nonexistent/run"], "no checkpoint at"),
+        (["eval-actuator", "--checkpoint", "/nonexistent/x.pt"], "does not exist"),
+    ],
+)
+def test_bad_training_input_gets_a_clear_error(args, message):
+    r = run(args)
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert message in r.stderr
