@@ -24,7 +24,9 @@ class Render:
     out: Path = Path("videos/reach.mp4")
     """Where the mp4 goes."""
     policy: str = "ik"
-    """ik (scripted IK reacher), random or zero actions."""
+    """actuator (a trained actuator: --checkpoint, else the packaged one), ik (scripted IK
+    reacher), random or zero actions."""
+    checkpoint: Path | None = None
     seed: int = 0
     episodes: int = 1
     max_steps: int = 60
@@ -61,7 +63,7 @@ def run_render(cfg: Render) -> int:
 
     t = time.time()
     s = record_episode(cfg.env, cfg.robot, cfg.out, policy=cfg.policy, seed=cfg.seed,
-                       max_steps=cfg.max_steps, episodes=cfg.episodes)
+                       max_steps=cfg.max_steps, episodes=cfg.episodes, checkpoint=cfg.checkpoint)
     print(f"wrote {s.out}: {s.frames} frames, {s.steps} steps, success={s.success}, "
           f"position error {s.position_error_m:.4f} m, orientation error {s.orientation_error_rad:.3f} rad "
           f"({time.time() - t:.1f} s)")
@@ -72,14 +74,18 @@ def run_demo(cfg: Demo) -> int:
     from roboseek_ms.agents import ROBOT_UIDS
     from roboseek_ms.eval.video import record_episode
 
+    from roboseek_ms.policy.checkpoint import PACKAGED_DIR
+
     results = []
     for uid in ROBOT_UIDS:
         out = cfg.out_dir / f"reach_{uid}.mp4"
         t = time.time()
-        s = record_episode("RoboSeek-Reach-v1", uid, out, policy="ik", seed=cfg.seed,
+        # the packaged actuator where there is one, else the scripted IK reacher
+        policy = "actuator" if (PACKAGED_DIR / f"actuator_{uid}.pt").exists() else "ik"
+        s = record_episode("RoboSeek-Reach-v1", uid, out, policy=policy, seed=cfg.seed,
                            max_steps=cfg.max_steps, episodes=cfg.episodes)
-        results.append({**asdict(s), "robot": uid, "seconds": round(time.time() - t, 2)})
-        print(f"{uid:12s} {s.out}: {cfg.episodes} episodes, "
+        results.append({**asdict(s), "robot": uid, "policy": policy, "seconds": round(time.time() - t, 2)})
+        print(f"{uid:12s} {s.out}: {cfg.episodes} episodes ({policy}), "
               f"{s.frames} frames, last episode success={s.success} ({time.time() - t:.1f} s)")
     if cfg.report is not None:
         _write_json_atomic(cfg.report, {"command": "demo", "config": {k: str(v) for k, v in asdict(cfg).items()},
@@ -104,6 +110,13 @@ def run_eval_actuator(cfg) -> int:
     return 0
 
 
+def run_package(cfg) -> int:
+    from roboseek_ms.policy.package import package_actuator
+
+    print(f"packaged {package_actuator(cfg)}")
+    return 0
+
+
 def run_check(_: Check) -> int:
     from roboseek_ms.utils.render_device import render_device_problem
 
@@ -119,6 +132,7 @@ def run_check(_: Check) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.eval.actuator import EvalActuatorConfig
+    from roboseek_ms.policy.package import PackageActuator
     from roboseek_ms.rl.train import TrainConfig
 
     cmd = tyro.extras.subcommand_cli_from_dict(
@@ -128,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             "check": Check,
             "train": TrainConfig,
             "eval-actuator": EvalActuatorConfig,
+            "package-actuator": PackageActuator,
         },
         args=argv,
         prog="roboseek",
@@ -137,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.rl.train import TrainConfig
 
     handlers = {Render: run_render, Demo: run_demo, Check: run_check, TrainConfig: run_train,
-                EvalActuatorConfig: run_eval_actuator}
+                EvalActuatorConfig: run_eval_actuator, PackageActuator: run_package}
     try:
         return handlers[type(cmd)](cmd)
     except (ValueError, KeyError, FileNotFoundError) as e:

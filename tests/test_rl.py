@@ -131,7 +131,9 @@ def test_curriculum_moves_the_weights():
 
 
 def _runner(log_dir, total_iters, num_envs=64, seed=0, arch="mlp", half=(0.03, 0.03, 0.02)):
-    env = KinematicReachEnv("piper", num_envs, attention_space={"half_extents": half, "cone_half_angle": 0.1}, seed=seed)
+    # reach and hold: episodes run to the time limit (see TrainConfig.terminate_on_success)
+    env = KinematicReachEnv("piper", num_envs, attention_space={"half_extents": half, "cone_half_angle": 0.1},
+                            seed=seed, terminate_on_success=False)
     cfg = ActuatorConfig(6, arch=arch, mlp_hidden=(128, 128), head_hidden=(64,), embed_dim=24, ff_dim=48,
                          obs_noise_std=0.001)
     ppo = PPOConfig(num_steps=16, num_minibatches=2, num_epochs=4, lr=1e-3)
@@ -169,15 +171,82 @@ def _final_distance(runner, episodes=64):
     return float(info["position_error"].median())
 
 
-def test_ppo_learns_to_reach_on_the_twin(tmp_path):
-    """From scratch, 60 PPO iterations (61k steps) halve the distance left after 2 s."""
+class ToyJointReach:
+    """A tiny batched env with the Reach contract: 3 joints must move to target angles given as
+    the keypoint's position; q += 0.1 a per step; 20-step episodes (truncation only)."""
+
+    def __init__(self, num_envs, seed=0):
+        self.num_envs, self.n, self.g = num_envs, 3, torch.Generator().manual_seed(seed)
+        self.q = torch.zeros(num_envs, 3)
+        self.target = torch.zeros(num_envs, 3)
+        self.t = torch.zeros(num_envs, dtype=torch.long)
+        self.a = torch.zeros(num_envs, 4)
+
+    def _reset(self, idx):
+        self.q[idx] = (torch.rand(len(idx), 3, generator=self.g) - 0.5) * 1.0
+        self.target[idx] = (torch.rand(len(idx), 3, generator=self.g) - 0.5) * 1.0
+        self.t[idx] = 0
+        self.a[idx] = 0
+
+    def _obs(self):
+        quat = torch.tensor([[1.0, 0, 0, 0]]).expand(self.num_envs, 4)
+        return {"agent": {"qpos": self.q.clone()},
+                "extra": {"joint_sin": self.q.sin(), "joint_cos": self.q.cos(), "prev_action": self.a.clone(),
+                          "keypoint_pose": torch.cat([self.target, quat], -1)}}
+
+    def _info(self):
+        d = (self.q - self.target).norm(dim=-1)
+        z = torch.zeros(self.num_envs)
+        return {"success": d < 0.05, "reward/dist": d, "reward/dist_coarse": 1 - torch.tanh(d / 0.3),
+                "reward/dist_fine": 1 - torch.tanh(d / 0.05), "reward/ori_err": z, "reward/action_l2": z,
+                "reward/action_rate": z, "reward/joint_vel": z}
+
+    def reset(self, seed=None, options=None):
+        self._reset(torch.arange(self.num_envs))
+        return self._obs(), self._info()
+
+    def step(self, actions):
+        self.a = actions.clone()
+        self.q = self.q + 0.1 * actions[:, :3].clamp(-1, 1)
+        self.t += 1
+        obs, info = self._obs(), self._info()
+        trunc = self.t >= 20
+        term = torch.zeros_like(trunc)
+        if trunc.any():
+            fo, fi = obs, info
+            self._reset(torch.nonzero(trunc)[:, 0])
+            obs, info = self._obs(), self._info()
+            info.update(final_observation=fo, final_info=fi, _final_info=trunc, _final_observation=trunc)
+        return obs, torch.zeros(self.num_envs), term, trunc, info
+
+
+def test_ppo_learns_a_tiny_batched_env(tmp_path):
+    """From scratch, PPO brings three joints to commanded angles: the mean error left at the end
+    of an episode falls below a third of where it started."""
     torch.manual_seed(0)
-    runner = _runner(tmp_path, total_iters=60, num_envs=64)
-    before = _final_distance(runner)
+    env = ToyJointReach(64)
+    cfg = ActuatorConfig(3, arch="mlp", mlp_hidden=(64, 64), head_hidden=(64,), init_log_std=-0.5)
+    runner = OnPolicyRunner(env, cfg, PPOConfig(num_steps=20, num_minibatches=4, num_epochs=5, lr=1e-3, gamma=0.9),
+                            RewardCurriculum.constant(),
+                            RunnerConfig(total_steps=20 * 64 * 80, log_dir=str(tmp_path), progress=False,
+                                         save_every=1000))
+    from roboseek_ms.policy.actor_critic import actuator_inputs
+
+    def final_error():
+        probe = ToyJointReach(256, seed=7)
+        obs, _ = probe.reset()
+        for _ in range(19):
+            a = runner.policy.act(actuator_inputs(obs, 3), deterministic=True)[0]
+            obs, _, _, _, info = probe.step(torch.cat([a, torch.ones(256, 1)], -1))
+        return float(info["reward/dist"].mean())
+
+    before = final_error()
     runner.learn()
-    after = _final_distance(runner)
-    assert after < 0.5 * before, (before, after)
-    assert runner.history[-1]["reward/mean"] > runner.history[0]["reward/mean"]
+    after = final_error()
+    assert after < before / 3, (before, after)
+    first = sum(h["reward/mean"] for h in runner.history[:5])
+    last = sum(h["reward/mean"] for h in runner.history[-5:])
+    assert last > first
 
 
 def test_dagger_from_the_ik_expert_learns_precise_reaching(tmp_path):

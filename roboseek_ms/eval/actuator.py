@@ -15,6 +15,8 @@ from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 
 @dataclass(frozen=True)
 class EvalActuatorConfig:
+    """Judge an actuator on held-out keypoints in ManiSkill physics; write a JSON report."""
+
     robot: str = "kinova_gen3"
     checkpoint: Path | None = None
     """Checkpoint to judge (default: the packaged actuator of --robot)."""

@@ -15,7 +15,7 @@ import torch
 from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.utils.render_device import require_render_device
 
-POLICIES = ("ik", "random", "zero")
+POLICIES = ("actuator", "ik", "random", "zero")
 
 
 @dataclass
@@ -75,6 +75,7 @@ def record_episode(
     max_steps: int = 60,
     episodes: int = 1,
     env_kwargs: dict | None = None,
+    checkpoint: str | os.PathLike | None = None,
 ) -> EpisodeSummary:
     """Render ``episodes`` episodes into one mp4 at ``out`` (written to a temporary folder, then
     moved into place)."""
@@ -99,13 +100,22 @@ def record_episode(
         u = env.unwrapped
         for ep in range(episodes):
             obs, _ = env.reset(seed=seed + ep)
-            ik = None
+            ik = actuator = None
+            if policy == "actuator":
+                from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
+
+                actuator, _ = load_actuator(checkpoint or packaged_checkpoint(robot))
             if policy == "ik":
                 from roboseek_ms.execute.scripted import IKReachPolicy
 
                 ik = IKReachPolicy(robot, u.agent.arm_delta_limit)
             for _ in range(max_steps):
-                if ik is not None:
+                if actuator is not None:
+                    from roboseek_ms.policy.actor_critic import actuator_inputs
+
+                    a = actuator.act(actuator_inputs(obs, actuator.cfg.num_joints), deterministic=True)[0]
+                    action = torch.cat([a.clamp(-1, 1), torch.ones(a.shape[0], 1)], -1)
+                elif ik is not None:
                     kp = obs["extra"]["keypoint_pose"]
                     action = ik(u.agent.arm_qpos, kp[:, :3], kp[:, 3:])
                 elif policy == "random":

@@ -79,6 +79,9 @@ def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: Imitation
     iters = max(1, cfg.steps // (cfg.rollout_steps * env.num_envs))
     bar = tqdm(range(iters), disable=not progress, desc="imitation", unit="it")
     ep_success: list[bool] = []
+    import time
+
+    t0 = time.perf_counter()
     for it in bar:
         mix = max(0.0, 1.0 - it / max(1.0, cfg.expert_mix_until * iters))
         new_inputs, new_actions = [], []
@@ -115,6 +118,8 @@ def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: Imitation
         policy.eval()
         sr = float(torch.tensor(ep_success[-512:], dtype=torch.float).mean()) if ep_success else float("nan")
         history.append({"iteration": it, "loss/imitation": sum(losses) / len(losses), "expert_mix": mix,
-                        "episode/success_rate": sr, "buffer": len(buf_actions)})
+                        "episode/success_rate": sr, "buffer": len(buf_actions),
+                        "env_steps": (it + 1) * cfg.rollout_steps * env.num_envs,
+                        "wall_time_s": time.perf_counter() - t0})
         bar.set_postfix(loss=f"{history[-1]['loss/imitation']:.4f}", success=f"{sr:.2f}", mix=f"{mix:.2f}")
     return history

@@ -20,6 +20,8 @@ DEFAULT_NUM_ENVS = {"twin": 1024, "cpu": 4, "gpu": 2048}
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """Train the actuator on RoboSeek-Reach-v1 with batched PPO (optionally after DAgger)."""
+
     robot: str = "kinova_gen3"
     """kinova_gen3 or piper."""
     backend: str = "twin"
@@ -54,6 +56,9 @@ class TrainConfig:
     init_log_std: float = -1.0
     curriculum: bool = True
     domain_randomization: bool = True
+    terminate_on_success: bool = False
+    """End training episodes at success? Off: the actuator learns to reach *and hold* (with
+    positive per-step rewards, ending on success would teach it to avoid success)."""
     attention_center: tuple[float, float, float] | None = None
     """Centre of the keypoint box (default: the robot's whole tabletop workspace)."""
     attention_half_extents: tuple[float, float, float] | None = None
@@ -101,13 +106,15 @@ def make_train_env(cfg: TrainConfig):
         from roboseek_ms.rl.twin import KinematicReachEnv, TwinRandomization
 
         return KinematicReachEnv(cfg.robot, n, attention_space=attention_kwargs(cfg), seed=cfg.seed,
-                                 randomization=TwinRandomization() if cfg.domain_randomization else None)
+                                 randomization=TwinRandomization() if cfg.domain_randomization else None,
+                                 terminate_on_success=cfg.terminate_on_success)
     from roboseek_ms.rl.vec_env import make_batched_env
 
     if cfg.backend == "auto" and not cfg.num_envs:
         n = DEFAULT_NUM_ENVS["gpu" if torch.cuda.is_available() else "cpu"]
     kwargs = dict(robot_uids=cfg.robot, obs_mode="state_dict", control_mode="pd_joint_delta_pos",
-                  attention_space=attention_kwargs(cfg), domain_randomization=cfg.domain_randomization)
+                  attention_space=attention_kwargs(cfg), domain_randomization=cfg.domain_randomization,
+                  terminate_on_success=cfg.terminate_on_success)
     extra = {"num_workers": cfg.num_workers} if cfg.num_workers and cfg.backend != "gpu" else {}
     return make_batched_env("RoboSeek-Reach-v1", n, sim_backend=cfg.backend, seed=cfg.seed, **extra, **kwargs)
 

@@ -1,0 +1,78 @@
+"""Packaging a trained actuator into the package, with its model card."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from roboseek_ms.policy.checkpoint import PACKAGED_DIR, load_actuator
+
+
+@dataclass(frozen=True)
+class PackageActuator:
+    """Copy a checkpoint's weights into roboseek_ms/checkpoints with a model card."""
+
+    robot: str
+    checkpoint: Path
+    eval_report: Path
+    """An eval-actuator report of this checkpoint in ManiSkill physics."""
+    train_report: Path | None = None
+    command: str = ""
+    """The training command, as run."""
+    notes: str = ""
+
+
+def package_actuator(cfg: PackageActuator, dest_dir: Path = PACKAGED_DIR) -> Path:
+    policy, meta = load_actuator(cfg.checkpoint)  # validates the file
+    ev = json.loads(Path(cfg.eval_report).read_text())
+    if ev.get("world") != "maniskill":
+        raise ValueError(f"{cfg.eval_report}: field 'world' is {ev.get('world')!r}; packaged actuators are judged in ManiSkill physics")
+    if Path(ev["checkpoint"]).resolve() != Path(cfg.checkpoint).resolve():
+        raise ValueError(f"{cfg.eval_report}: field 'checkpoint' is {ev['checkpoint']}, not {cfg.checkpoint}")
+    tr = json.loads(Path(cfg.train_report).read_text()) if cfg.train_report else {}
+    dest_dir.mkdir(parents=True, exist_ok=True)
+    slim = {
+        "format": "roboseek-actuator/1",
+        "actuator_config": meta["actuator_config"],
+        "policy": policy.state_dict(),
+        "git_revision": meta.get("git_revision"),
+        "global_step": meta.get("global_step"),
+        "robot": cfg.robot,
+        "evaluation": {k: ev[k] for k in ("success_rate", "position_error_median_m", "position_error_p90_m",
+                                          "orientation_error_median_rad", "episodes", "seed")},
+    }
+    path = dest_dir / f"actuator_{cfg.robot}.pt"
+    tmp = path.with_suffix(".pt.tmp")
+    torch.save(slim, tmp)
+    os.replace(tmp, path)
+    pre = (tr.get("pretrain") or {})
+    card = f"""# Packaged actuator: {cfg.robot}
+
+Transformer actor-critic (`roboseek_ms.policy.ActorCritic`), config:
+`{json.dumps(meta['actuator_config'])}`
+
+## Training
+- command: `{cfg.command or '(not recorded)'}`
+- seed: {tr.get('config', {}).get('seed', 'n/a')}
+- DAgger pre-training on the kinematic twin: {pre.get('iterations', 0)} iterations,
+  {tr.get('config', {}).get('pretrain_steps', 0)} twin steps, {pre.get('wall_time_s', 0):.0f} s
+- PPO fine-tuning in ManiSkill physics ({tr.get('backend', 'n/a')}, {tr.get('num_envs', 'n/a')} envs):
+  {tr.get('global_step', 'n/a')} steps, {tr.get('wall_time_s', 0):.0f} s
+- git revision: {meta.get('git_revision')}
+- machine: {os.cpu_count()} CPU cores, {platform.machine()}, no GPU, torch {torch.__version__}
+
+## Evaluation (ManiSkill physics, `roboseek eval-actuator`)
+- {ev['episodes']} held-out keypoints (seed {ev['seed']}), deterministic actions, 100 steps at 20 Hz
+- success (TCP within 1 cm and 0.1 rad): {100 * ev['success_rate']:.1f} %
+- position error: median {1000 * ev['position_error_median_m']:.1f} mm, 90th percentile {1000 * ev['position_error_p90_m']:.1f} mm
+- orientation error: median {ev['orientation_error_median_rad']:.3f} rad
+
+{cfg.notes}
+"""
+    (dest_dir / f"actuator_{cfg.robot}.md").write_text(card)
+    return path
