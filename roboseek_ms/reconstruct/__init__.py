@@ -1,0 +1,1 @@
+"""Real2sim: the proxy-real object library, asset packages, convex decomposition."""

@@ -1,0 +1,158 @@
+"""Asset packages: one folder per object, written atomically.
+
+    asset.json              schema, name, category, units (metres), mass / inertia, friction,
+                            semantic keypoints, links and joints, provenance
+    visual.glb              visual mesh of the root link (``visual_<link>.glb`` for other links)
+    collision/part_XXX.obj  convex parts, each one convex shape; every link lists its parts
+
+Keypoints: ``{name: {link, position, orientation?}}`` in the link's frame (orientation wxyz).
+Joints (articulated objects): ``{name, type: prismatic|revolute, parent, child, axis,
+origin: {xyz, rpy}, limits: [lo, hi], damping, friction}``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+
+class AssetPackageError(ValueError):
+    """A package that cannot be read: names the file, the field and the value."""
+
+
+@dataclass
+class LinkSpec:
+    name: str
+    visual_meshes: list  # trimesh.Trimesh with vertex/face colours
+    parts: list  # convex trimesh.Trimesh, in the link frame
+    mass: float
+    com: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    inertia: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)  # principal, about the com, axes of the link
+
+
+@dataclass
+class AssetSpec:
+    name: str
+    category: str
+    links: list[LinkSpec]
+    keypoints: dict = field(default_factory=dict)
+    joints: list = field(default_factory=list)
+    friction: tuple[float, float] = (0.8, 0.6)  # static, dynamic
+    density: float | None = None
+    provenance: dict = field(default_factory=lambda: {"kind": "procedural"})
+    extra: dict = field(default_factory=dict)
+
+
+def _check_finite(path: Path, field_name: str, value, n: int | None = None):
+    arr = np.asarray(value, dtype=float)
+    if (n is not None and arr.shape != (n,)) or not np.all(np.isfinite(arr)):
+        raise AssetPackageError(f"{path}: field {field_name!r} must be {n or ''} finite numbers, got {value!r}")
+    return arr
+
+
+def write_package(spec: AssetSpec, out_dir: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Write ``spec`` as a package folder at ``out_dir`` (temporary folder, then rename)."""
+    import trimesh
+
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"asset package {out} exists (pass overwrite=True)")
+    if not spec.links:
+        raise AssetPackageError(f"{out}: an asset needs at least one link")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    try:
+        (tmp / "collision").mkdir()
+        links_json, k = [], 0
+        for i, link in enumerate(spec.links):
+            visual = "visual.glb" if i == 0 else f"visual_{link.name}.glb"
+            scene = trimesh.Scene()
+            for j, m in enumerate(link.visual_meshes):
+                scene.add_geometry(m, node_name=f"{link.name}_{j}")
+            scene.export(tmp / visual)
+            parts = []
+            for part in link.parts:
+                if len(part.faces) < 4:
+                    raise AssetPackageError(f"{out}: link {link.name!r}: a convex part with {len(part.faces)} faces")
+                rel = f"collision/part_{k:03d}.obj"
+                part.export(tmp / rel)
+                parts.append(rel)
+                k += 1
+            links_json.append({"name": link.name, "visual": visual, "collision_parts": parts,
+                               "mass": float(link.mass), "com": [float(x) for x in link.com],
+                               "inertia": [float(x) for x in link.inertia]})
+        data = {
+            "schema_version": SCHEMA_VERSION, "name": spec.name, "category": spec.category, "units": "m",
+            "mass": float(sum(lk.mass for lk in spec.links)), "density": spec.density,
+            "friction": {"static": spec.friction[0], "dynamic": spec.friction[1]},
+            "keypoints": spec.keypoints, "links": links_json, "joints": spec.joints,
+            "provenance": spec.provenance, **spec.extra,
+        }
+        (tmp / "asset.json").write_text(json.dumps(data, indent=2))
+        read_package(tmp)  # validate what was written before it becomes visible
+        if out.exists():
+            shutil.rmtree(out)
+        os.rename(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def read_package(path: str | os.PathLike) -> dict:
+    """Load and validate ``asset.json``; paths in it become absolute."""
+    root = Path(path)
+    meta = root / "asset.json"
+    if not meta.exists():
+        raise AssetPackageError(f"{meta}: missing")
+    try:
+        data = json.loads(meta.read_text())
+    except json.JSONDecodeError as e:
+        raise AssetPackageError(f"{meta}: not valid JSON ({e})") from e
+    for key in ("schema_version", "name", "category", "units", "links", "keypoints", "provenance"):
+        if key not in data:
+            raise AssetPackageError(f"{meta}: field {key!r} missing")
+    if data["schema_version"] != SCHEMA_VERSION:
+        raise AssetPackageError(f"{meta}: field 'schema_version' is {data['schema_version']!r}, expected {SCHEMA_VERSION}")
+    if data["units"] != "m":
+        raise AssetPackageError(f"{meta}: field 'units' is {data['units']!r}, expected 'm'")
+    names = set()
+    for i, link in enumerate(data["links"]):
+        where = f"links[{i}]"
+        for key in ("name", "visual", "collision_parts", "mass"):
+            if key not in link:
+                raise AssetPackageError(f"{meta}: field {where}.{key} missing")
+        if not (isinstance(link["mass"], (int, float)) and math.isfinite(link["mass"]) and link["mass"] > 0):
+            raise AssetPackageError(f"{meta}: field {where}.mass must be > 0, got {link['mass']!r}")
+        for rel in [link["visual"], *link["collision_parts"]]:
+            if not (root / rel).exists():
+                raise AssetPackageError(f"{meta}: field {where} names {rel!r}, which is not in the package")
+        _check_finite(meta, f"{where}.com", link.get("com", [0, 0, 0]), 3)
+        names.add(link["name"])
+    for name, kp in data["keypoints"].items():
+        if kp.get("link") not in names:
+            raise AssetPackageError(f"{meta}: field keypoints.{name}.link is {kp.get('link')!r}; links: {sorted(names)}")
+        _check_finite(meta, f"keypoints.{name}.position", kp.get("position"), 3)
+        if kp.get("orientation") is not None:
+            _check_finite(meta, f"keypoints.{name}.orientation", kp["orientation"], 4)
+    for i, j in enumerate(data.get("joints", [])):
+        if j.get("type") not in ("prismatic", "revolute"):
+            raise AssetPackageError(f"{meta}: field joints[{i}].type is {j.get('type')!r}; valid: prismatic, revolute")
+        for end in ("parent", "child"):
+            if j.get(end) not in names:
+                raise AssetPackageError(f"{meta}: field joints[{i}].{end} is {j.get(end)!r}; links: {sorted(names)}")
+        lo, hi = _check_finite(meta, f"joints[{i}].limits", j.get("limits"), 2)
+        if lo > hi:
+            raise AssetPackageError(f"{meta}: field joints[{i}].limits is {j['limits']!r} (lower > upper)")
+        _check_finite(meta, f"joints[{i}].axis", j.get("axis"), 3)
+    data["root"] = str(root.resolve())
+    return data
