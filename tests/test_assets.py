@@ -24,7 +24,7 @@ class AssetDropEnv(ReachEnv):
         super()._load_scene(options)
         self.assets = []
         for i, p in enumerate(self.package_dirs):
-            pose = sapien.Pose([0.45 + 0.0 * i, -0.3 + 0.3 * i, 0.002])
+            pose = sapien.Pose([0.35 + 0.25 * (i // 3), -0.3 + 0.3 * (i % 3), 0.002])
             self.assets.append(build_asset(self.scene, p, name=f"asset_{i}", initial_pose=pose))
 
     def _initialize_episode(self, env_idx, options):

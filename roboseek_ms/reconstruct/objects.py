@@ -166,8 +166,70 @@ def drawer_cabinet(seed: int = 0) -> AssetSpec:
                      extra={"size": [float(D), float(W), float(H)]})
 
 
+def bowl(seed: int = 0) -> AssetSpec:
+    rng = np.random.default_rng(seed)
+    r, h = rng.uniform(0.07, 0.08), rng.uniform(0.05, 0.06)
+    base = trimesh.creation.cylinder(radius=r * 0.5, height=0.008, sections=24)
+    base.apply_translation([0, 0, 0.004])
+    parts = [base]
+    # a flared wall: rings of slanted segments from the base radius out to r
+    for k in range(2):
+        z0, z1 = 0.008 + k * (h - 0.008) / 2, 0.008 + (k + 1) * (h - 0.008) / 2
+        r0, r1 = r * (0.5 + 0.25 * k), r * (0.75 + 0.25 * k)
+        for i in range(12):
+            a0, a1 = 2 * math.pi * i / 12, 2 * math.pi * (i + 1) / 12
+            pts = [[rr * math.cos(a), rr * math.sin(a), z] for a in (a0, a1)
+                   for rr, z in ((r0 - 0.004, z0), (r0, z0), (r1 - 0.004, z1), (r1, z1))]
+            parts.append(trimesh.convex.convex_hull(np.array(pts)))
+    kp = {"inside": {"link": "bowl", "position": [0.0, 0.0, float(h * 0.6)], "orientation": DOWN_QUAT},
+          "rim": {"link": "bowl", "position": [float(r), 0.0, float(h)]}}
+    return AssetSpec(f"bowl_{seed}", "bowl", [_link("bowl", parts, 0.3, (0.85, 0.88, 0.9, 1))], keypoints=kp,
+                     provenance={"kind": "procedural", "seed": seed})
+
+
+def plate(seed: int = 0) -> AssetSpec:
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.11, 0.13)
+    disk = trimesh.creation.cylinder(radius=r * 0.8, height=0.008, sections=32)
+    disk.apply_translation([0, 0, 0.004])
+    parts = [disk]
+    for i in range(12):
+        a0, a1 = 2 * math.pi * i / 12, 2 * math.pi * (i + 1) / 12
+        pts = [[rr * math.cos(a), rr * math.sin(a), z] for a in (a0, a1)
+               for rr, z in ((r * 0.8, 0.0), (r * 0.8, 0.008), (r, 0.015), (r, 0.02))]
+        parts.append(trimesh.convex.convex_hull(np.array(pts)))
+    kp = {"center": {"link": "plate", "position": [0.0, 0.0, 0.02], "orientation": DOWN_QUAT}}
+    return AssetSpec(f"plate_{seed}", "plate", [_link("plate", parts, 0.4, (0.95, 0.95, 0.95, 1))], keypoints=kp,
+                     provenance={"kind": "procedural", "seed": seed})
+
+
+def milk_carton(seed: int = 0) -> AssetSpec:
+    rng = np.random.default_rng(seed)
+    a, h = rng.uniform(0.065, 0.075), rng.uniform(0.19, 0.21)
+    body = _box([0, 0, h * 0.4], [a, a, h * 0.8])
+    roof = trimesh.convex.convex_hull(np.array([[x, y, h * 0.8] for x in (-a / 2, a / 2) for y in (-a / 2, a / 2)]
+                                               + [[x, 0.0, h] for x in (-a / 2, a / 2)]))
+    parts = [body, roof]
+    kp = {"grasp": {"link": "milk_carton", "position": [0.0, 0.0, float(h * 0.5)], "orientation": [0.5, 0.5, 0.5, 0.5]},
+          "spout": {"link": "milk_carton", "position": [float(a / 2), 0.0, float(h * 0.9)]}}
+    return AssetSpec(f"milk_carton_{seed}", "milk_carton", [_link("milk_carton", parts, 1.0, (0.95, 0.95, 0.98, 1))],
+                     keypoints=kp, provenance={"kind": "procedural", "seed": seed})
+
+
+def onigiri(seed: int = 0) -> AssetSpec:
+    rng = np.random.default_rng(seed)
+    s, t = rng.uniform(0.075, 0.085), rng.uniform(0.03, 0.035)
+    pts = [[y * 0.0 + x, y, z] for x in (-t / 2, t / 2)
+           for y, z in ((-s / 2, 0.0), (s / 2, 0.0), (0.0, s * 0.87))]
+    tri = trimesh.convex.convex_hull(np.array(pts))
+    kp = {"grasp": {"link": "onigiri", "position": [0.0, 0.0, float(s * 0.45)], "orientation": [0.5, 0.5, 0.5, 0.5]}}
+    return AssetSpec(f"onigiri_{seed}", "onigiri", [_link("onigiri", [tri], 0.11, (0.97, 0.97, 0.95, 1))],
+                     keypoints=kp, provenance={"kind": "procedural", "seed": seed})
+
+
 LIBRARY: dict[str, Callable[[int], AssetSpec]] = {
-    "banana": banana, "bread": bread, "cup": cup, "drawer_cabinet": drawer_cabinet,
+    "banana": banana, "bread": bread, "cup": cup, "bowl": bowl, "plate": plate, "milk_carton": milk_carton,
+    "onigiri": onigiri, "drawer_cabinet": drawer_cabinet,
 }
 
 
