@@ -260,6 +260,7 @@ def test_dagger_from_the_ik_expert_learns_precise_reaching(tmp_path):
                                                                 batch_size=512), progress=False)
     assert hist[-1]["loss/imitation"] < 0.5 * hist[0]["loss/imitation"]
     assert _success(runner) >= 0.8
+    assert hist[-1]["eval/success_rate"] >= 0.5
 
 
 def test_resume_reproduces_the_same_next_update(tmp_path):

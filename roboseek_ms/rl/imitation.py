@@ -34,6 +34,9 @@ class ImitationConfig:
     exploration_std: float = 0.05
     ik_tol_m: float = 2e-3
     ik_tol_rad: float = 2e-2
+    eval_every: int = 5
+    """Iterations between held-out evaluations (deterministic, 128 twin keypoints, 100 steps).
+    Success counted over episodes as they end is biased towards quick episodes: not used."""
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -78,7 +81,6 @@ def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: Imitation
     history: list[dict] = []
     iters = max(1, cfg.steps // (cfg.rollout_steps * env.num_envs))
     bar = tqdm(range(iters), disable=not progress, desc="imitation", unit="it")
-    ep_success: list[bool] = []
     import time
 
     t0 = time.perf_counter()
@@ -98,9 +100,7 @@ def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: Imitation
             new_actions.append(a_exp[keep])
             obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(env.num_envs, 1)], -1))
             if "final_info" in info:
-                done = info["_final_info"]
-                ep_success += info["final_info"]["success"][done & ~use_exp].tolist()
-                expert.replan(torch.nonzero(done)[:, 0])
+                expert.replan(torch.nonzero(info["_final_info"])[:, 0])
         step_inputs = {k: torch.cat([d[k] for d in new_inputs]) for k in new_inputs[0]}
         buf_inputs = {k: torch.cat([buf_inputs.get(k, v[:0]), v])[-cfg.buffer_size:] for k, v in step_inputs.items()}
         buf_actions = torch.cat([buf_actions, torch.cat(new_actions)])[-cfg.buffer_size:]
@@ -116,10 +116,31 @@ def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: Imitation
             opt.step()
             losses.append(loss.item())
         policy.eval()
-        sr = float(torch.tensor(ep_success[-512:], dtype=torch.float).mean()) if ep_success else float("nan")
+        sr = float("nan")
+        if (it + 1) % cfg.eval_every == 0 or it == iters - 1:
+            sr = held_out_success(policy, env.uid, env.attention_space)
         history.append({"iteration": it, "loss/imitation": sum(losses) / len(losses), "expert_mix": mix,
-                        "episode/success_rate": sr, "buffer": len(buf_actions),
+                        "eval/success_rate": sr, "buffer": len(buf_actions),
                         "env_steps": (it + 1) * cfg.rollout_steps * env.num_envs,
                         "wall_time_s": time.perf_counter() - t0})
         bar.set_postfix(loss=f"{history[-1]['loss/imitation']:.4f}", success=f"{sr:.2f}", mix=f"{mix:.2f}")
     return history
+
+
+@torch.no_grad()
+def held_out_success(policy: ActorCritic, uid: str, attention_space, n: int = 128, steps: int = 100,
+                     seed: int = 10_007) -> float:
+    """Deterministic success (ends at success) on ``n`` held-out twin keypoints."""
+    env = KinematicReachEnv(uid, n, attention_space=attention_space, randomization=None, seed=seed,
+                            max_episode_steps=steps + 1)
+    obs, _ = env.reset(seed=seed)
+    ok = torch.zeros(n, dtype=torch.bool)
+    alive = torch.ones(n, dtype=torch.bool)
+    for _ in range(steps):
+        a = policy(actuator_inputs(obs, env.n))[0]
+        obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(n, 1)], -1))
+        if "final_info" in info:
+            ended = info["_final_info"] & alive
+            ok |= ended & info["final_info"]["success"]
+            alive &= ~info["_final_info"]
+    return float(ok.float().mean())

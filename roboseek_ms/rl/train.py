@@ -69,6 +69,8 @@ class TrainConfig:
     """Gradient steps per DAgger rollout."""
     pretrain_batch: int = 1024
     pretrain_lr: float = 5e-4
+    pretrain_expert_mix: float = 0.3
+    """Fraction of pre-training over which the expert's share of executed actions falls to 0."""
     finetune_log_std: float | None = None
     """Set the action log-std to this after pre-training or loading weights (None: keep)."""
     value_warmup_iters: int = 3
@@ -186,7 +188,8 @@ def run_pretraining(cfg: TrainConfig, runner: OnPolicyRunner) -> dict:
     twin = KinematicReachEnv(cfg.robot, cfg.pretrain_envs, attention_space=attention_kwargs(cfg), seed=cfg.seed + 1,
                              randomization=TwinRandomization() if cfg.domain_randomization else None)
     icfg = ImitationConfig(steps=cfg.pretrain_steps, updates_per_rollout=cfg.pretrain_updates,
-                           batch_size=cfg.pretrain_batch, lr=cfg.pretrain_lr)
+                           batch_size=cfg.pretrain_batch, lr=cfg.pretrain_lr,
+                           expert_mix_until=cfg.pretrain_expert_mix)
     t = time.time()
     history = pretrain_from_ik(runner.policy, twin, icfg, progress=cfg.progress,
                                generator=torch.Generator().manual_seed(cfg.seed))
