@@ -154,7 +154,6 @@ class OnPolicyRunner:
         return actuator_inputs(obs, self.actuator_cfg.num_joints)
 
     def collect(self) -> dict[str, float]:
-        n = self.actuator_cfg.num_joints
         if self._obs is None:
             self._obs, _ = self.env.reset(seed=self.cfg.seed)
         weights = self.curriculum.weights_at(self.global_step / max(self.cfg.total_steps, 1))
