@@ -73,20 +73,20 @@ def run_render(cfg: Render) -> int:
 def run_demo(cfg: Demo) -> int:
     from roboseek_ms.agents import ROBOT_UIDS
     from roboseek_ms.eval.video import record_episode
-
     from roboseek_ms.policy.checkpoint import PACKAGED_DIR
 
     results = []
     for uid in ROBOT_UIDS:
-        out = cfg.out_dir / f"reach_{uid}.mp4"
-        t = time.time()
-        # the packaged actuator where there is one, else the scripted IK reacher
-        policy = "actuator" if (PACKAGED_DIR / f"actuator_{uid}.pt").exists() else "ik"
-        s = record_episode("RoboSeek-Reach-v1", uid, out, policy=policy, seed=cfg.seed,
-                           max_steps=cfg.max_steps, episodes=cfg.episodes)
-        results.append({**asdict(s), "robot": uid, "policy": policy, "seconds": round(time.time() - t, 2)})
-        print(f"{uid:12s} {s.out}: {cfg.episodes} episodes ({policy}), "
-              f"{s.frames} frames, last episode success={s.success} ({time.time() - t:.1f} s)")
+        # the scripted IK reacher, and the packaged learned actuator where there is one
+        policies = ["ik"] + (["actuator"] if (PACKAGED_DIR / f"actuator_{uid}.pt").exists() else [])
+        for policy in policies:
+            out = cfg.out_dir / f"reach_{uid}_{policy}.mp4"
+            t = time.time()
+            s = record_episode("RoboSeek-Reach-v1", uid, out, policy=policy, seed=cfg.seed,
+                               max_steps=cfg.max_steps, episodes=cfg.episodes)
+            results.append({**asdict(s), "robot": uid, "policy": policy, "seconds": round(time.time() - t, 2)})
+            print(f"{uid:12s} {policy:9s} {s.out}: {cfg.episodes} episodes, {s.frames} frames, "
+                  f"last episode success={s.success} ({time.time() - t:.1f} s)")
     if cfg.report is not None:
         _write_json_atomic(cfg.report, {"command": "demo", "config": {k: str(v) for k, v in asdict(cfg).items()},
                                         "videos": results})

@@ -36,6 +36,20 @@ def test_render_writes_a_video_with_frames_that_are_not_blank(tmp_path, uid):
 
 
 @pytest.mark.render
+def test_demo_renders_both_robots_and_writes_its_report(tmp_path):
+    import json
+
+    r = run(ROBOSEEK + ["demo", "--out-dir", str(tmp_path), "--episodes", "1", "--max-steps", "8",
+                        "--report", str(tmp_path / "demo.json")])
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((tmp_path / "demo.json").read_text())
+    robots = {v["robot"] for v in rep["videos"]}
+    assert robots == {"kinova_gen3", "piper"}
+    for v in rep["videos"]:
+        assert v["frames"] >= 8 and (tmp_path / f"reach_{v['robot']}_{v['policy']}.mp4").exists()
+
+
+@pytest.mark.render
 def test_maniskill_demo_tool_runs_our_id(tmp_path):
     r = run([sys.executable, "-m", "mani_skill.examples.demo_random_action", "-e", "roboseek_ms:RoboSeek-Reach-v1",
              "-r", "piper", "--quiet", "--record-dir", str(tmp_path)])
