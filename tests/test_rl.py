@@ -293,3 +293,20 @@ def test_resume_reproduces_the_same_next_update(tmp_path):
     for (name, pa), pb in zip(a.policy.state_dict().items(), b.policy.state_dict().values()):
         assert torch.equal(pa, pb), name
     assert a.history[-1]["loss/policy"] == b.history[-1]["loss/policy"]
+
+
+def test_ppo_update_sees_the_inputs_the_rollout_acted_on():
+    """With input noise on, the first minibatch's ratio is exactly 1 (no policy change yet)."""
+    policy = ActorCritic(ActuatorConfig(2, arch="mlp", mlp_hidden=(8, 8), head_hidden=(8,), obs_noise_std=0.05,
+                                        init_log_std=-2.5))
+    shapes = {"joint_sin": (2,), "joint_cos": (2,), "joint_pos": (2,), "prev_action": (2,), "keypoint_pose": (7,)}
+    ppo = PPO(policy, PPOConfig(num_steps=4, num_minibatches=1, num_epochs=1, lr=0.0), 8, shapes, 2)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        inputs = {k: torch.randn(8, *s, generator=g) for k, s in shapes.items()}
+        ppo.act(inputs)
+        ppo.process_env_step(torch.randn(8, generator=g), torch.zeros(8, dtype=torch.bool),
+                             torch.zeros(8, dtype=torch.bool))
+    ppo.compute_returns(torch.zeros(8))
+    stats = ppo.update()
+    assert abs(stats["approx_kl"]) < 1e-6 and stats["clip_fraction"] == 0.0

@@ -119,6 +119,17 @@ class ActorCritic(nn.Module):
             parts = (inputs["joint_pos"], inputs["prev_action"])
         return torch.stack(parts, -1)
 
+    def noisy_inputs(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The inputs with the training noise added (the keypoint quaternion stays unit). PPO
+        stores these, so that a rollout's log-probabilities and the update see the same inputs."""
+        s = self.cfg.obs_noise_std
+        if s <= 0:
+            return inputs
+        out = {k: v + torch.randn_like(v) * s for k, v in inputs.items()}
+        kp = out["keypoint_pose"]
+        out["keypoint_pose"] = torch.cat([kp[:, :3], torch.nn.functional.normalize(kp[:, 3:7], dim=-1)], -1)
+        return out
+
     def _noisy(self, x: torch.Tensor, noise: bool) -> torch.Tensor:
         if noise and self.cfg.obs_noise_std > 0:
             return x + torch.randn_like(x) * self.cfg.obs_noise_std

@@ -55,7 +55,10 @@ class PPO:
 
     def act(self, inputs: dict[str, torch.Tensor]):
         self.policy.eval()
-        actions, log_probs, values = self.policy.act(inputs, noise=True)
+        # input noise is drawn once, stored with the step and seen again by the update: fresh
+        # noise in the update would make the probability ratios noise, not policy change
+        inputs = self.policy.noisy_inputs(inputs)
+        actions, log_probs, values = self.policy.act(inputs)
         self._pending = (inputs, actions, log_probs, values)
         return actions
 
@@ -87,7 +90,7 @@ class PPO:
         stop = False
         for _ in range(cfg.num_epochs):
             for mb in s.minibatches(cfg.num_minibatches, self.generator):
-                log_probs, entropy, values = self.policy.evaluate(mb["inputs"], mb["actions"], noise=True)
+                log_probs, entropy, values = self.policy.evaluate(mb["inputs"], mb["actions"])
                 adv = mb["advantages"]
                 if cfg.normalize_advantages:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
