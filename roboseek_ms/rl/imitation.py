@@ -42,37 +42,67 @@ class ImitationConfig:
         return asdict(self)
 
 
-class TwinIKExpert:
-    """Per-env IK goals, solved when an episode starts; actions towards them."""
+class ObsIKExpert:
+    """Per-env IK goals, solved from the observation when an episode starts; actions towards them.
+    Works on any env with the Reach observations (the twin, CPU or GPU vector envs)."""
 
-    def __init__(self, env: KinematicReachEnv):
-        self.env = env
-        self.q_goal = torch.zeros(env.num_envs, env.n)
-        self.valid = torch.zeros(env.num_envs, dtype=torch.bool)
+    def __init__(self, uid: str, num_envs: int):
+        from roboseek_ms.agents import KinovaGen3, Piper
+        from roboseek_ms.agents.model import robot_model
 
-    def replan(self, idx: torch.Tensor) -> None:
+        self.model = robot_model(uid)
+        self.n = self.model.chain.dof
+        agent = {"kinova_gen3": KinovaGen3, "piper": Piper}[uid]
+        self.delta = torch.as_tensor(agent.arm_delta_limit, dtype=torch.float32)
+        self.q_goal = torch.zeros(num_envs, self.n)
+        self.valid = torch.zeros(num_envs, dtype=torch.bool)
+
+    def replan(self, obs: dict, idx: torch.Tensor) -> None:
         if len(idx) == 0:
             return
-        e = self.env
-        goal = homogeneous(quat_to_matrix(e.key_quat[idx].double()), e.key_pos[idx].double())
-        q, pe, re = solve_ik(e.model.chain, goal, e.q[idx].double(), e.model.lower, e.model.upper, iters=80)
+        kp = obs["extra"]["keypoint_pose"][idx].double()
+        q0 = obs["agent"]["qpos"][idx, : self.n].double()
+        goal = homogeneous(quat_to_matrix(kp[:, 3:7]), kp[:, :3])
+        q, pe, re = solve_ik(self.model.chain, goal, q0, self.model.lower, self.model.upper, iters=80)
         self.q_goal[idx] = q.float()
         self.valid[idx] = (pe < 2e-3) & (re < 2e-2)
 
-    def action(self) -> torch.Tensor:
+    def action(self, obs: dict) -> torch.Tensor:
+        q = obs["agent"]["qpos"][:, : self.n].float()
+        return ((self.q_goal - q) / self.delta).clamp(-1, 1)
+
+
+class TwinIKExpert(ObsIKExpert):
+    """:class:`ObsIKExpert` reading the twin's state directly."""
+
+    def __init__(self, env: KinematicReachEnv):
+        super().__init__(env.uid, env.num_envs)
+        self.env = env
+
+    def _obs(self):
         e = self.env
-        return ((self.q_goal - e.q) / e.delta).clamp(-1, 1)
+        return {"agent": {"qpos": e.q}, "extra": {"keypoint_pose": torch.cat([e.key_pos, e.key_quat], -1)}}
+
+    def replan(self, idx: torch.Tensor, obs: dict | None = None) -> None:  # noqa: D102
+        super().replan(obs if obs is not None else self._obs(), idx)
+
+    def action(self, obs: dict | None = None) -> torch.Tensor:
+        return super().action(obs if obs is not None else self._obs())
 
 
-def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: ImitationConfig, progress: bool = True,
-                     generator: torch.Generator | None = None) -> list[dict]:
+def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: bool = True,
+                     generator: torch.Generator | None = None, uid: str | None = None, seed: int | None = None,
+                     evaluate: bool = True) -> list[dict]:
+    """DAgger on ``env``: the twin, or any batched Reach env (then give ``uid``)."""
     from tqdm.auto import tqdm
 
     g = generator or torch.Generator().manual_seed(0)
-    n = env.n
-    expert = TwinIKExpert(env)
-    obs, _ = env.reset()
-    expert.replan(torch.arange(env.num_envs))
+    uid = uid or env.uid
+    n = policy.cfg.num_joints
+    expert = ObsIKExpert(uid, env.num_envs)
+    obs, _ = env.reset(seed=seed) if seed is not None else env.reset()
+    expert.replan(obs, torch.arange(env.num_envs))
+    space = getattr(env, "attention_space", None)
     # the actor and its encoder learn; the critic is left to PPO
     params = [p for name, p in policy.named_parameters() if not name.startswith("critic") and name != "log_std"]
     opt = torch.optim.Adam(params, lr=cfg.lr)
@@ -89,7 +119,7 @@ def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: Imitation
         new_inputs, new_actions = [], []
         for _ in range(cfg.rollout_steps):
             inputs = actuator_inputs(obs, n)
-            a_exp = expert.action()
+            a_exp = expert.action(obs)
             keep = expert.valid.clone()
             with torch.no_grad():
                 a_pol = policy(inputs)[0]
@@ -100,7 +130,7 @@ def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: Imitation
             new_actions.append(a_exp[keep])
             obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(env.num_envs, 1)], -1))
             if "final_info" in info:
-                expert.replan(torch.nonzero(info["_final_info"])[:, 0])
+                expert.replan(obs, torch.nonzero(info["_final_info"].bool())[:, 0])
         step_inputs = {k: torch.cat([d[k] for d in new_inputs]) for k in new_inputs[0]}
         buf_inputs = {k: torch.cat([buf_inputs.get(k, v[:0]), v])[-cfg.buffer_size:] for k, v in step_inputs.items()}
         buf_actions = torch.cat([buf_actions, torch.cat(new_actions)])[-cfg.buffer_size:]
@@ -117,8 +147,8 @@ def pretrain_from_ik(policy: ActorCritic, env: KinematicReachEnv, cfg: Imitation
             losses.append(loss.item())
         policy.eval()
         sr = float("nan")
-        if (it + 1) % cfg.eval_every == 0 or it == iters - 1:
-            sr = held_out_success(policy, env.uid, env.attention_space)
+        if evaluate and ((it + 1) % cfg.eval_every == 0 or it == iters - 1):
+            sr = held_out_success(policy, uid, space)
         history.append({"iteration": it, "loss/imitation": sum(losses) / len(losses), "expert_mix": mix,
                         "eval/success_rate": sr, "buffer": len(buf_actions),
                         "env_steps": (it + 1) * cfg.rollout_steps * env.num_envs,

@@ -73,6 +73,10 @@ class TrainConfig:
     """Fraction of pre-training over which the expert's share of executed actions falls to 0."""
     finetune_log_std: float | None = None
     """Set the action log-std to this after pre-training or loading weights (None: keep)."""
+    finetune_method: str = "ppo"
+    """How the --total-steps on --backend are spent: "ppo", or "dagger" (DAgger from the IK
+    expert in the chosen env: on CPUs, the way the packaged actuators were fine-tuned in
+    ManiSkill physics)."""
     value_warmup_iters: int = 3
     """PPO iterations that fit only the critic when starting from pre-trained weights."""
     save_every: int = 10
@@ -89,6 +93,8 @@ class TrainConfig:
             raise ValueError(f"--backend: unknown {self.backend!r}; valid: {list(BACKENDS)}")
         if self.total_steps < 0 or (self.total_steps == 0 and self.pretrain_steps == 0):
             raise ValueError(f"--total-steps must be >= 1 (or 0 with --pretrain-steps), got {self.total_steps}")
+        if self.finetune_method not in ("ppo", "dagger"):
+            raise ValueError(f"--finetune-method: unknown {self.finetune_method!r}; valid: ['ppo', 'dagger']")
         if self.resume and self.finetune_from is not None:
             raise ValueError("--resume and --finetune-from exclude each other")
 
@@ -165,7 +171,11 @@ def train(cfg: TrainConfig) -> dict:
         if cfg.finetune_log_std is not None and not cfg.resume:
             with torch.no_grad():
                 runner.policy.log_std.fill_(cfg.finetune_log_std)
-        last = runner.learn(ckpt)
+        if cfg.finetune_method == "dagger" and cfg.total_steps > 0:
+            last = run_dagger_finetune(cfg, runner, env)
+            runner.save(ckpt)
+        else:
+            last = runner.learn(ckpt)
         if cfg.total_steps == 0:
             runner.save(ckpt)
     finally:
@@ -196,6 +206,22 @@ def run_pretraining(cfg: TrainConfig, runner: OnPolicyRunner) -> dict:
     last = history[-1]
     runner.history.append({"pretrain/" + k: v for k, v in last.items()})
     return {"config": icfg.as_dict(), "wall_time_s": time.time() - t, "last": last, "iterations": len(history)}
+
+
+def run_dagger_finetune(cfg: TrainConfig, runner: OnPolicyRunner, env) -> dict:
+    from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
+
+    icfg = ImitationConfig(steps=cfg.total_steps, rollout_steps=cfg.num_steps, updates_per_rollout=cfg.pretrain_updates,
+                           batch_size=cfg.pretrain_batch, lr=cfg.lr, expert_mix_until=0.0,
+                           buffer_size=max(4096, cfg.total_steps), eval_every=10**9)
+    t = time.time()
+    history = pretrain_from_ik(runner.policy, env, icfg, progress=cfg.progress, uid=cfg.robot, seed=cfg.seed,
+                               generator=torch.Generator().manual_seed(cfg.seed), evaluate=False)
+    runner.global_step += history[-1]["env_steps"] if history else 0
+    runner.wall_time += time.time() - t
+    last = {"finetune/" + k: v for k, v in history[-1].items()} if history else {}
+    runner.history.append(last)
+    return last
 
 
 def summary(report: dict) -> str:
