@@ -59,15 +59,16 @@ Transformer actor-critic (`roboseek_ms.policy.ActorCritic`), config:
 ## Training
 - command: `{cfg.command or '(not recorded)'}`
 - seed: {tr.get('config', {}).get('seed', 'n/a')}
-- DAgger pre-training on the kinematic twin: {pre.get('iterations', 0)} iterations,
+- DAgger pre-training on the kinematic twin in this command: {pre.get('iterations', 0)} iterations,
   {tr.get('config', {}).get('pretrain_steps', 0)} twin steps, {pre.get('wall_time_s', 0):.0f} s
-- PPO fine-tuning in ManiSkill physics ({tr.get('backend', 'n/a')}, {tr.get('num_envs', 'n/a')} envs):
-  {tr.get('global_step', 'n/a')} steps, {tr.get('wall_time_s', 0):.0f} s
+- training in ManiSkill physics ({tr.get('config', {}).get('finetune_method', 'ppo')}, {tr.get('backend', 'n/a')},
+  {tr.get('num_envs', 'n/a')} envs): {tr.get('global_step', 'n/a')} steps, {tr.get('wall_time_s', 0):.0f} s
 - git revision: {meta.get('git_revision')}
 - machine: {os.cpu_count()} CPU cores, {platform.machine()}, no GPU, torch {torch.__version__}
 
 ## Evaluation (ManiSkill physics, `roboseek eval-actuator`)
-- {ev['episodes']} held-out keypoints (seed {ev['seed']}), deterministic actions, 100 steps at 20 Hz
+- {ev['episodes']} held-out keypoints (seed {ev['seed']}), deterministic actions, at most 100 steps at
+  20 Hz; an episode ends at success, so errors are measured where it stopped
 - success (TCP within 1 cm and 0.1 rad): {100 * ev['success_rate']:.1f} %
 - position error: median {1000 * ev['position_error_median_m']:.1f} mm, 90th percentile {1000 * ev['position_error_p90_m']:.1f} mm
 - orientation error: median {ev['orientation_error_median_rad']:.3f} rad
