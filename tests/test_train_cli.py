@@ -74,3 +74,22 @@ def test_bad_training_input_gets_a_clear_error(args, message):
     r = run(args)
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     assert message in r.stderr
+
+
+def test_packaged_actuators_load_and_are_judged_by_default(tmp_path):
+    from roboseek_ms.policy.checkpoint import PACKAGED_DIR, load_actuator
+
+    packaged = sorted(PACKAGED_DIR.glob("actuator_*.pt"))
+    assert packaged, "no packaged actuator"
+    for path in packaged:
+        uid = path.stem.removeprefix("actuator_")
+        policy, meta = load_actuator(path)
+        assert policy.cfg.arch == "transformer" and meta["robot"] == uid
+        assert (PACKAGED_DIR / f"actuator_{uid}.md").exists(), "model card missing"
+        assert meta["evaluation"]["episodes"] >= 100
+    uid = packaged[0].stem.removeprefix("actuator_")
+    report = tmp_path / "eval.json"
+    r = run(["eval-actuator", "--robot", uid, "--episodes", "2", "--num-envs", "2", "--num-workers", "1",
+             "--max-episode-steps", "20", "--report", str(report), "--no-progress"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(report.read_text())["checkpoint"].endswith(f"actuator_{uid}.pt")
