@@ -10,10 +10,9 @@ Also prints, from each checkpoint's training history, the wall-clock to 90 % and
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 
+from roboseek_ms.utils.io import save_atomic
 from roboseek_ms.eval.actuator import EvalActuatorConfig, evaluate_actuator
 
 
@@ -38,10 +37,7 @@ def main(argv=None) -> int:
               f"{1000 * r['position_error_p90_m']:10.1f} {r['orientation_error_median_rad']:11.3f}")
     print("goal: success >= 98 %, median position error <= 3 mm")
     if args.report:
-        tmp = args.report + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(rows, f, indent=2)
-        os.replace(tmp, args.report)
+        save_atomic(rows, args.report)
     return 0
 
 

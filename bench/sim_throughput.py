@@ -11,7 +11,6 @@ Medians over repeats; these machines are shared and noisy.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -23,6 +22,7 @@ import numpy as np
 
 import mani_skill.envs  # noqa: F401
 import roboseek_ms  # noqa: F401
+from roboseek_ms.utils.io import save_atomic
 
 
 def steps_per_second(env_id: str, robot: str, steps: int, repeats: int) -> list[float]:
@@ -98,10 +98,7 @@ def main(argv=None) -> int:
     goal = min(v["ratio_vs_pushcube"] for v in results["reach"].values())
     print(f"\nworst Reach/PushCube ratio {goal:.2f} (goal >= 0.8)")
     if args.report:
-        tmp = args.report + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(results, f, indent=2)
-        os.replace(tmp, args.report)
+        save_atomic(results, args.report)
     return 0
 
 

@@ -13,7 +13,6 @@ ablation) on the same ``CpuVectorEnv``. Steps per second count rollouts and upda
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -23,6 +22,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from roboseek_ms.utils.io import save_atomic
 from roboseek_ms.rl.vec_env import CpuVectorEnv
 
 
@@ -134,10 +134,7 @@ def main(argv=None) -> int:
     for k in ("recipe", "ours_transformer", "ours_mlp"):
         print(f"{k:28s} {med[k]:17.0f} {med[k] / med['recipe']:7.2f}")
     if args.report:
-        tmp = args.report + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"config": vars(args), "runs": res, "median": med, "cpus": os.cpu_count()}, f, indent=2)
-        os.replace(tmp, args.report)
+        save_atomic({"config": vars(args), "runs": res, "median": med, "cpus": os.cpu_count()}, args.report)
     return 0
 
 

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import json
-import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import tyro
+
+from roboseek_ms.utils.io import save_atomic
 
 
 @dataclass(frozen=True)
@@ -50,14 +49,6 @@ class Check:
     """Check that SAPIEN finds a render device (and say what to install if not)."""
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
-
-
 def run_render(cfg: Render) -> int:
     from roboseek_ms.eval.video import record_episode
 
@@ -88,8 +79,8 @@ def run_demo(cfg: Demo) -> int:
             print(f"{uid:12s} {policy:9s} {s.out}: {cfg.episodes} episodes, {s.frames} frames, "
                   f"last episode success={s.success} ({time.time() - t:.1f} s)")
     if cfg.report is not None:
-        _write_json_atomic(cfg.report, {"command": "demo", "config": {k: str(v) for k, v in asdict(cfg).items()},
-                                        "videos": results})
+        save_atomic({"command": "demo", "config": {k: str(v) for k, v in asdict(cfg).items()}, "videos": results},
+                    cfg.report)
     return 0
 
 
@@ -105,7 +96,7 @@ def run_eval_actuator(cfg) -> int:
 
     report = evaluate_actuator(cfg)
     if cfg.report is not None:
-        _write_json_atomic(Path(cfg.report), report)
+        save_atomic(report, Path(cfg.report))
     print(summary(report))
     return 0
 

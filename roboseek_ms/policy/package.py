@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 
 from roboseek_ms.policy.checkpoint import PACKAGED_DIR, load_actuator
+from roboseek_ms.utils.io import save_atomic
 
 
 @dataclass(frozen=True)
@@ -47,9 +48,7 @@ def package_actuator(cfg: PackageActuator, dest_dir: Path = PACKAGED_DIR) -> Pat
                                           "orientation_error_median_rad", "episodes", "seed")},
     }
     path = dest_dir / f"actuator_{cfg.robot}.pt"
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(slim, tmp)
-    os.replace(tmp, path)
+    save_atomic(slim, path)
     pre = (tr.get("pretrain") or {})
     card = f"""# Packaged actuator: {cfg.robot}
 

@@ -47,13 +47,12 @@ class ObsIKExpert:
     Works on any env with the Reach observations (the twin, CPU or GPU vector envs)."""
 
     def __init__(self, uid: str, num_envs: int):
-        from roboseek_ms.agents import KinovaGen3, Piper
+        from roboseek_ms.agents import agent_class
         from roboseek_ms.agents.model import robot_model
 
         self.model = robot_model(uid)
         self.n = self.model.chain.dof
-        agent = {"kinova_gen3": KinovaGen3, "piper": Piper}[uid]
-        self.delta = torch.as_tensor(agent.arm_delta_limit, dtype=torch.float32)
+        self.delta = torch.as_tensor(agent_class(uid).arm_delta_limit, dtype=torch.float32)
         self.q_goal = torch.zeros(num_envs, self.n)
         self.valid = torch.zeros(num_envs, dtype=torch.bool)
 

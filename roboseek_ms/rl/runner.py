@@ -7,10 +7,8 @@ kinematic twin, a multi-process CPU vector env or ManiSkill's GPU vector env.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,6 +21,7 @@ from roboseek_ms.policy.actor_critic import ActorCritic, ActuatorConfig, actuato
 from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.ppo import PPO, PPOConfig
 from roboseek_ms.tasks.rewards import reach_reward
+from roboseek_ms.utils.io import save_atomic
 
 REWARD_TERMS = ("dist", "dist_coarse", "dist_fine", "ori_err", "action_l2", "action_rate", "joint_vel")
 
@@ -37,22 +36,6 @@ def git_revision(path: str | os.PathLike | None = None) -> str:
         return (rev + ("-dirty" if dirty else "")) if rev else "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-
-
-def save_atomic(obj, path: str | os.PathLike) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", dir=path.parent)
-    os.close(fd)
-    try:
-        if path.suffix == ".json":
-            Path(tmp).write_text(json.dumps(obj, indent=2, default=str))
-        else:
-            torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def step_terms(info: dict) -> tuple[dict[str, torch.Tensor], torch.Tensor]:

@@ -12,7 +12,8 @@ import torch
 from roboseek_ms.policy.actor_critic import ActuatorConfig
 from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.ppo import PPOConfig
-from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig, save_atomic
+from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig
+from roboseek_ms.utils.io import save_atomic
 
 BACKENDS = ("twin", "auto", "cpu", "gpu")
 DEFAULT_NUM_ENVS = {"twin": 1024, "cpu": 4, "gpu": 2048}

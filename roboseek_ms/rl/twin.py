@@ -18,7 +18,7 @@ import torch
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.agents.model import robot_model
 from roboseek_ms.tasks.attention import AttentionSpace
-from roboseek_ms.tasks.rewards import reach_reward_terms
+from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
 from roboseek_ms.utils.geometry import matrix_to_quat
 
 # Fitted by least squares on 400 ManiSkill steps of random held actions per robot (relative
@@ -43,12 +43,12 @@ class KinematicReachEnv:
                  max_episode_steps: int = 100, success_pos_tol: float = 0.01, success_rot_tol: float = 0.1,
                  robot_init_qpos_noise: float = 0.02, randomization: TwinRandomization | None = TwinRandomization(),
                  terminate_on_success: bool = True, seed: int = 0):
-        from roboseek_ms.agents import KinovaGen3, Piper
+        from roboseek_ms.agents import agent_class
         from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
 
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        agent_cls = {"kinova_gen3": KinovaGen3, "piper": Piper}[uid]
+        agent_cls = agent_class(uid)
         self.uid, self.num_envs = uid, num_envs
         self.model = robot_model(uid)
         self.n = self.model.chain.dof
@@ -58,6 +58,7 @@ class KinematicReachEnv:
         self.noise = robot_init_qpos_noise
         self.randomization = randomization
         self.terminate_on_success = terminate_on_success
+        self.reward_weights = ReachRewardWeights()  # the env's own reward, as Reach-v1's default
         self.device = torch.device("cpu")
         self.delta = torch.as_tensor(agent_cls.arm_delta_limit, dtype=torch.float32)
         self.rest = torch.as_tensor(agent_cls.keyframes["rest"].qpos[: self.n], dtype=torch.float32)
@@ -149,10 +150,8 @@ class KinematicReachEnv:
         self.elapsed += 1
         p, q = self.tcp_pose()
         obs, info = self._obs(p, q), self._info(p, q)
-        from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward
-
         terms = {k.split("/", 1)[1]: v for k, v in info.items() if k.startswith("reward/")}
-        reward = reach_reward(terms, ReachRewardWeights())
+        reward = reach_reward(terms, self.reward_weights)
         terminated = info["success"].clone() if self.terminate_on_success else torch.zeros(self.num_envs, dtype=torch.bool)
         truncated = self.elapsed >= self.max_episode_steps
         done = terminated | truncated
