@@ -1,0 +1,385 @@
+"""From a capture folder to one closed, coloured mesh per object.
+
+1. Table plane: RANSAC over the back-projected points that are not on an object.
+2. Segmentation: the capture's instance masks when it has them; otherwise the points above the
+   plane are clustered (DBSCAN) and every pixel takes the label of the cluster its point lies on.
+3. Surface: TSDF fusion of each object's masked depth in open3d's tensor ``VoxelBlockGrid`` (the
+   legacy ``ScalableTSDFVolume`` of open3d 0.20 returns empty meshes), marching cubes over it.
+4. Solid: a TSDF surface is open where no camera looked (the underside on the table, the inside of a
+   closed drawer). The watertight solid comes from space carving: a voxel of the object's box
+   above the table is free when at least ``carve_min_views`` depth readings see past it; what is
+   left is the object. Enclosed cavities are filled, stray islands dropped, the occupancy smoothed
+   and meshed (marching cubes), and every vertex near the TSDF surface is moved onto it along the
+   surface normal, so the closed mesh keeps the fused surface's accuracy where there was one.
+5. Cleanup: largest components, simplification to a face budget, watertightness checked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from roboseek_ms.reconstruct.capture import Capture, CaptureError
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    voxel_size: float = 0.0025
+    trunc_voxels: float = 4.0
+    depth_max: float = 1.5
+    carve_margin_voxels: float = 1.0
+    """A voxel is seen as free when it lies this far in front of a depth reading."""
+    carve_min_views: int = 2
+    """...by at least this many views (one flying pixel carves nothing)."""
+    pad_voxels: int = 4
+    snap_voxels: float = 1.5
+    """Vertices of the carved solid within this distance of the TSDF surface move onto it."""
+    face_budget: int = 4000
+    plane_threshold: float = 0.004
+    cluster_eps: float = 0.012
+    min_object_points: int = 200
+    above_table: float = 0.006
+    """Points this far above the table plane are object candidates (unmasked captures)."""
+
+
+@dataclass
+class Segment:
+    id: int
+    masks: list  # per frame [H, W] bool
+    points: np.ndarray  # [N, 3] world, back-projected masked depth (subsampled)
+
+
+@dataclass
+class Plane:
+    normal: np.ndarray  # unit, pointing at the cameras
+    offset: float  # n . x + offset = 0
+
+    def frame(self) -> np.ndarray:
+        """Table frame -> world: z along the normal, origin nearest the world origin, x the world
+        x projected onto the plane."""
+        n = self.normal
+        x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+        if np.linalg.norm(x) < 1e-6:
+            x = np.array([0.0, 1.0, 0.0]) - n[1] * n
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(n, x), n, -self.offset * n
+        return T
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray, sel: np.ndarray | None = None,
+                stride: int = 1) -> np.ndarray:
+    """World points of the pixels with a reading (and in ``sel``), every ``stride``-th pixel."""
+    valid = depth > 0
+    if sel is not None:
+        valid &= sel
+    if stride > 1:
+        sub = np.zeros_like(valid)
+        sub[::stride, ::stride] = True
+        valid &= sub
+    v, u = np.nonzero(valid)
+    z = depth[v, u]
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    return pts @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
+
+
+def _o3d_points(pts: np.ndarray):
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud()
+    pc.points = o3d.utility.Vector3dVector(np.asarray(pts, dtype=np.float64))
+    return pc
+
+
+def estimate_table_plane(cap: Capture, cfg: FusionConfig, exclude: list | None = None) -> Plane | None:
+    pts = []
+    for i, f in enumerate(cap.frames):
+        sel = None if exclude is None else ~exclude[i]
+        pts.append(backproject(f.depth, cap.K, f.cam_to_world, sel, stride=4))
+    pts = np.concatenate(pts)
+    if len(pts) < 100:
+        return None
+    pc = _o3d_points(pts).voxel_down_sample(cfg.voxel_size * 2)
+    model, inliers = pc.segment_plane(cfg.plane_threshold, 3, 1000, probability=0.99999)
+    if len(inliers) < 0.2 * len(pc.points):
+        return None
+    n, d = np.asarray(model[:3], float), float(model[3])
+    s = np.linalg.norm(n)
+    n, d = n / s, d / s
+    eye = np.mean([f.cam_to_world[:3, 3] for f in cap.frames], 0)
+    if n @ eye + d < 0:
+        n, d = -n, -d
+    return Plane(n, d)
+
+
+def segment(cap: Capture, cfg: FusionConfig) -> tuple[list[Segment], Plane | None]:
+    """Objects of a capture with their per-frame masks, and the table plane."""
+    if cap.has_masks:
+        ids = sorted(set(np.unique(np.concatenate([np.unique(f.mask) for f in cap.frames]))) - {0})
+        plane = estimate_table_plane(cap, cfg, exclude=[f.mask > 0 for f in cap.frames])
+        segs = []
+        for i in ids:
+            masks = [f.mask == i for f in cap.frames]
+            pts = np.concatenate([backproject(f.depth, cap.K, f.cam_to_world, m, stride=2)
+                                  for f, m in zip(cap.frames, masks)])
+            if len(pts) >= cfg.min_object_points:
+                segs.append(Segment(int(i), masks, pts))
+        if not segs:
+            raise CaptureError(f"{cap.root / 'frames'}: the instance masks hold no object with depth readings "
+                               f"(ids seen: {[int(i) for i in ids]})")
+        return segs, plane
+    return _segment_by_clustering(cap, cfg)
+
+
+def _segment_by_clustering(cap: Capture, cfg: FusionConfig) -> tuple[list[Segment], Plane | None]:
+    from scipy.spatial import cKDTree
+
+    plane = estimate_table_plane(cap, cfg)
+    if plane is None:
+        raise CaptureError(f"{cap.root}: no table plane found and no instance masks given; add "
+                           f"frames/<id>.mask.png to say where the objects are")
+    pts = np.concatenate([backproject(f.depth, cap.K, f.cam_to_world, stride=2) for f in cap.frames])
+    h = pts @ plane.normal + plane.offset
+    cand = _o3d_points(pts[h > cfg.above_table]).voxel_down_sample(cfg.voxel_size)
+    if len(cand.points) < cfg.min_object_points:
+        raise CaptureError(f"{cap.root}: no object above the table plane ({len(cand.points)} points above it)")
+    labels = np.asarray(cand.cluster_dbscan(cfg.cluster_eps, 8))
+    cpts = np.asarray(cand.points)
+    keep = [lab for lab in range(labels.max() + 1) if (labels == lab).sum() >= cfg.min_object_points // 2]
+    if not keep:
+        raise CaptureError(f"{cap.root}: no object above the table plane (no cluster of "
+                           f"{cfg.min_object_points // 2}+ points)")
+    # number the objects from -y to +y, like a person would read the table
+    keep.sort(key=lambda lab: cpts[labels == lab, 1].mean())
+    relabel = np.zeros(labels.max() + 2, dtype=int)
+    for new, lab in enumerate(keep, start=1):
+        relabel[lab + 1] = new
+    lab_pts = relabel[labels + 1]
+    tree = cKDTree(cpts[lab_pts > 0])
+    lab_of = lab_pts[lab_pts > 0]
+    masks = {i: [] for i in range(1, len(keep) + 1)}
+    for f in cap.frames:
+        v, u = np.nonzero(f.depth > 0)
+        z = f.depth[v, u]
+        p = np.stack([(u - cap.K[0, 2]) / cap.K[0, 0] * z, (v - cap.K[1, 2]) / cap.K[1, 1] * z, z], -1)
+        p = p @ f.cam_to_world[:3, :3].T + f.cam_to_world[:3, 3]
+        dist, j = tree.query(p, distance_upper_bound=2 * cfg.voxel_size)
+        hit = np.isfinite(dist) & (p @ plane.normal + plane.offset > cfg.above_table / 2)
+        lab_img = np.zeros(f.depth.shape, dtype=np.int32)
+        lab_img[v[hit], u[hit]] = lab_of[j[hit]]
+        for i in masks:
+            masks[i].append(lab_img == i)
+    segs = []
+    for i, ms in masks.items():
+        p = np.concatenate([backproject(f.depth, cap.K, f.cam_to_world, m, stride=2) for f, m in zip(cap.frames, ms)])
+        segs.append(Segment(i, ms, p))
+    return segs, plane
+
+
+def tsdf_fuse(cap: Capture, cfg: FusionConfig, masks: list | None = None, progress: bool = False):
+    """Fuse the (masked) depth of every frame into a tensor ``VoxelBlockGrid``; returns the grid."""
+    import open3d as o3d
+    import open3d.core as o3c
+    from tqdm import tqdm
+
+    dev = o3c.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32),
+                                        ((1), (1), (3)), cfg.voxel_size, 8, 50000, dev)
+    K = o3c.Tensor(cap.K, o3c.float64)
+    for i, f in enumerate(tqdm(cap.frames, desc="fuse", unit="frame", disable=not progress, leave=False)):
+        d = f.depth if masks is None else np.where(masks[i], f.depth, 0.0)
+        d = np.ascontiguousarray(d, dtype=np.float32)
+        if not np.any(d > 0):
+            continue
+        depth = o3d.t.geometry.Image(o3c.Tensor(d))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.color, dtype=np.float32) / 255.0))
+        ext = o3c.Tensor(np.linalg.inv(f.cam_to_world), o3c.float64)
+        blocks = vbg.compute_unique_block_coordinates(depth, K, ext, 1.0, cfg.depth_max, cfg.trunc_voxels)
+        vbg.integrate(blocks, depth, color, K, K, ext, 1.0, cfg.depth_max, cfg.trunc_voxels)
+    return vbg
+
+
+def tsdf_mesh(vbg, weight_threshold: float = 1.0):
+    """The fused surface as a trimesh (vertex colours 0..255), or None when empty."""
+    import trimesh
+
+    m = vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
+    if len(m.triangles) == 0:
+        return None
+    m.compute_vertex_normals()
+    colors = np.asarray(m.vertex_colors)
+    tm = trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.triangles), process=False,
+                         vertex_colors=(np.clip(colors, 0, 1) * 255).astype(np.uint8) if len(colors) else None)
+    tm.vertex_normals_o3d = np.asarray(m.vertex_normals)
+    return tm
+
+
+def carve_solid(cap: Capture, seg: Segment, plane: Plane | None, cfg: FusionConfig):
+    """Occupancy of the object's box in the table frame. Returns (solid [X, Y, Z] bool, lo (3,),
+    T_table_to_world)."""
+    T = plane.frame() if plane is not None else np.eye(4)
+    Tinv = np.linalg.inv(T)
+    vs = cfg.voxel_size
+    p_t = seg.points @ Tinv[:3, :3].T + Tinv[:3, 3]
+    lo = np.floor(p_t.min(0) / vs) * vs - cfg.pad_voxels * vs
+    hi = np.ceil(p_t.max(0) / vs) * vs + cfg.pad_voxels * vs
+    if plane is not None:
+        lo[2] = 0.0
+    dims = np.maximum(np.round((hi - lo) / vs).astype(int), 1)
+    if np.prod(dims) > 40_000_000:
+        raise CaptureError(f"{cap.root}: object {seg.id} spans {np.round(hi - lo, 3).tolist()} m, too large to carve "
+                           f"at voxel_size {vs} (is the segmentation right?)")
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in dims], indexing="ij"), -1).reshape(-1, 3)
+    c_t = lo + (idx + 0.5) * vs
+    c_w = c_t @ T[:3, :3].T + T[:3, 3]
+    votes = np.zeros(len(c_w), dtype=np.int16)
+    margin = cfg.carve_margin_voxels * vs
+    h, w = cap.height, cap.width
+    for f in cap.frames:
+        W2C = np.linalg.inv(f.cam_to_world)
+        pc = c_w @ W2C[:3, :3].T + W2C[:3, 3]
+        z = pc[:, 2]
+        ok = z > 1e-3
+        u = np.full(len(z), -1, dtype=np.int64)
+        v = np.full(len(z), -1, dtype=np.int64)
+        u[ok] = np.floor(pc[ok, 0] / z[ok] * cap.K[0, 0] + cap.K[0, 2]).astype(np.int64)
+        v[ok] = np.floor(pc[ok, 1] / z[ok] * cap.K[1, 1] + cap.K[1, 2]).astype(np.int64)
+        ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = np.zeros(len(z), dtype=np.float32)
+        d[ok] = f.depth[v[ok], u[ok]]
+        votes += (ok & (d > 0) & (z < d - margin)).astype(np.int16)
+    solid = (votes < cfg.carve_min_views).reshape(dims)
+    return solid, lo, T
+
+
+def clean_occupancy(solid: np.ndarray, keep_fraction: float = 0.05) -> np.ndarray:
+    """Fill enclosed cavities; drop components smaller than ``keep_fraction`` of the largest."""
+    from scipy import ndimage
+
+    lab, n = ndimage.label(solid, structure=np.ones((3, 3, 3)))
+    if n == 0:
+        return solid
+    sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+    keep = np.zeros(n + 1, dtype=bool)
+    keep[1:] = sizes >= keep_fraction * sizes.max()
+    return ndimage.binary_fill_holes(keep[lab])
+
+
+def occupancy_mesh(solid: np.ndarray, lo: np.ndarray, voxel: float, smooth: float = 0.8):
+    """Closed mesh (table frame) of an occupancy grid: Gaussian-smoothed, marching cubes at 0.5."""
+    import trimesh
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    field = np.pad(solid.astype(np.float32), 2)
+    if smooth > 0:
+        field = ndimage.gaussian_filter(field, smooth)
+    verts, faces, _, _ = marching_cubes(field, 0.5, spacing=(voxel,) * 3)
+    verts = verts + lo + 0.5 * voxel - 2 * voxel
+    m = trimesh.Trimesh(verts, faces[:, ::-1], process=True)
+    if m.volume < 0:
+        m.invert()
+    return m
+
+
+def snap_to_surface(mesh, surface, max_dist: float, floor: float | None = 0.0):
+    """Move vertices of ``mesh`` onto ``surface`` (a mesh with ``vertex_normals_o3d``) along the
+    surface normal where it lies within ``max_dist``. Both in the same frame."""
+    from scipy.spatial import cKDTree
+
+    if surface is None:
+        return mesh
+    tree = cKDTree(surface.vertices)
+    v = mesh.vertices.copy()
+    dist, j = tree.query(v, distance_upper_bound=max_dist)
+    hit = np.isfinite(dist)
+    n = surface.vertex_normals_o3d[j[hit]]
+    step = ((surface.vertices[j[hit]] - v[hit]) * n).sum(-1, keepdims=True)
+    v[hit] += step * n
+    if floor is not None:
+        v[:, 2] = np.maximum(v[:, 2], floor)
+    out = mesh.copy()
+    out.vertices = v
+    return out
+
+
+def simplify(mesh, face_budget: int):
+    """Quadric decimation to ``face_budget`` faces, kept only when it stays watertight."""
+    import open3d as o3d
+    import trimesh
+
+    if len(mesh.faces) <= face_budget:
+        return mesh
+    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    om = om.simplify_quadric_decimation(face_budget)
+    om.remove_degenerate_triangles()
+    om.remove_unreferenced_vertices()
+    out = trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=True)
+    if not out.is_watertight:
+        trimesh.repair.fill_holes(out)
+    return out if out.is_watertight and out.volume > 0.9 * mesh.volume else mesh
+
+
+def colorize(mesh, surface, default=(170, 170, 170, 255)):
+    """Vertex colours of ``mesh`` from the nearest vertex of the fused surface."""
+    from scipy.spatial import cKDTree
+
+    m = mesh.copy()
+    if surface is None or surface.visual.vertex_colors is None:
+        m.visual.vertex_colors = np.tile(default, (len(m.vertices), 1)).astype(np.uint8)
+        return m
+    _, j = cKDTree(surface.vertices).query(m.vertices)
+    m.visual.vertex_colors = surface.visual.vertex_colors[j]
+    return m
+
+
+@dataclass
+class ObjectReconstruction:
+    id: int
+    mesh: object  # closed, coloured trimesh in the object frame (table frame shifted to the footprint centre)
+    surface: object | None  # the TSDF surface, same frame
+    object_to_world: np.ndarray  # 4x4: the package frame in the capture's world frame
+    points: np.ndarray  # the segment's world points
+    plane: Plane | None
+
+
+def reconstruct_object(cap: Capture, seg: Segment, plane: Plane | None, cfg: FusionConfig,
+                       progress: bool = False) -> ObjectReconstruction:
+    import trimesh
+
+    vbg = tsdf_fuse(cap, cfg, seg.masks, progress=progress)
+    surface_w = tsdf_mesh(vbg)
+    solid, lo, T = carve_solid(cap, seg, plane, cfg)
+    solid = clean_occupancy(solid)
+    if solid.sum() < 8:
+        raise CaptureError(f"{cap.root}: object {seg.id} carves away to nothing (is the depth registered to the "
+                           f"camera poses in cameras.json?)")
+    mesh_t = occupancy_mesh(solid, lo, cfg.voxel_size)
+    Tinv = np.linalg.inv(T)
+    surface_t = None
+    if surface_w is not None:
+        surface_t = surface_w.copy()
+        surface_t.apply_transform(Tinv)
+        surface_t.vertex_normals_o3d = surface_w.vertex_normals_o3d @ Tinv[:3, :3].T
+    floor = 0.0 if plane is not None else None
+    mesh_t = snap_to_surface(mesh_t, surface_t, cfg.snap_voxels * cfg.voxel_size, floor)
+    parts = mesh_t.split(only_watertight=False)
+    if len(parts) > 1:
+        vols = [abs(p.volume) for p in parts]
+        mesh_t = trimesh.util.concatenate([p for p, v in zip(parts, vols) if v >= 0.05 * max(vols)])
+    mesh_t = simplify(mesh_t, cfg.face_budget)
+    # the package frame: table axes, origin at the footprint centre on the table
+    b = mesh_t.bounds
+    origin = np.array([(b[0, 0] + b[1, 0]) / 2, (b[0, 1] + b[1, 1]) / 2, 0.0 if plane is not None else b[0, 2]])
+    shift = np.eye(4)
+    shift[:3, 3] = -origin
+    mesh_o = mesh_t.copy()
+    mesh_o.apply_transform(shift)
+    surf_o = None
+    if surface_t is not None:
+        surf_o = surface_t.copy()
+        surf_o.apply_transform(shift)
+    mesh_o = colorize(mesh_o, surf_o)
+    o2w = T @ np.linalg.inv(shift)
+    return ObjectReconstruction(seg.id, mesh_o, surf_o, o2w, seg.points, plane)
