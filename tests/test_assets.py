@@ -3,36 +3,86 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 import sapien
 import torch
+import trimesh
 
 import roboseek_ms  # noqa: F401
-from roboseek_ms.reconstruct.objects import LIBRARY, make_object, write_library
+from roboseek_ms.reconstruct.objects import LIBRARY, granular_positions, make_object, write_library
 from roboseek_ms.reconstruct.package import AssetPackageError, read_package, write_package
 from roboseek_ms.tasks.assets import build_asset, collision_shape_count
 from roboseek_ms.tasks.reach import ReachEnv
+
+# the tabletop clear of the robot (the table spans x -0.35..0.95, y -0.8..0.8; the Piper's
+# fingers hang at about x 0.25, z 0.12..0.16 in its rest pose)
+FREE_X, FREE_Y, GAP = (0.34, 0.93), (-0.78, 0.78), 0.04
+PER_ENV = 8
 
 
 class AssetDropEnv(ReachEnv):
     """Reach's tabletop with asset packages placed in front of the robot."""
 
     package_dirs: list = []
+    poses: list = []
 
     def _load_scene(self, options):
         super()._load_scene(options)
-        self.assets = []
-        for i, p in enumerate(self.package_dirs):
-            pose = sapien.Pose([0.35 + 0.25 * (i // 3), -0.3 + 0.3 * (i % 3), 0.002])
-            self.assets.append(build_asset(self.scene, p, name=f"asset_{i}", initial_pose=pose))
+        self.assets = [build_asset(self.scene, p, name=f"asset_{i}", initial_pose=pose)
+                       for i, (p, pose) in enumerate(zip(self.package_dirs, self.poses))]
 
     def _initialize_episode(self, env_idx, options):
         super()._initialize_episode(env_idx, options)
 
 
-def make_drop_env(dirs):
-    AssetDropEnv.package_dirs = list(dirs)
+def footprint(path):
+    """(lo, hi) in x, y of a package's collision parts, its joints at zero (child links one level deep)."""
+    data = read_package(path)
+    offset = {j["child"]: np.asarray(j["origin"]["xyz"][:2], dtype=float) for j in data.get("joints", [])}
+    bounds = np.concatenate([trimesh.load(path / rel, force="mesh").bounds[:, :2] + offset.get(lk["name"], 0.0)
+                             for lk in data["links"] for rel in lk["collision_parts"]])
+    return bounds.min(0), bounds.max(0)
+
+
+def layout(dirs, per_env=PER_ENV):
+    """Shelf-pack packages on the free tabletop, each footprint GAP from the next: rows along y,
+    rows after each other along x; a new batch (one env) when the table is full or holds
+    ``per_env``. Returns [[(package_dir, pose), ...], ...]."""
+    batches, batch = [], []
+    x, y, depth = FREE_X[0], FREE_Y[0], 0.0
+    for p in dirs:
+        lo, hi = footprint(p)
+        size = hi - lo
+        assert size[0] <= FREE_X[1] - FREE_X[0] and size[1] <= FREE_Y[1] - FREE_Y[0], (p.name, size)
+        if y + size[1] > FREE_Y[1]:  # the row is full
+            x, y, depth = x + depth + GAP, FREE_Y[0], 0.0
+        if x + size[0] > FREE_X[1] or len(batch) == per_env:  # the table is full
+            batches.append(batch)
+            batch, x, y, depth = [], FREE_X[0], FREE_Y[0], 0.0
+        batch.append((p, sapien.Pose([float(x - lo[0]), float(y - lo[1]), 0.002])))
+        y, depth = y + size[1] + GAP, max(depth, size[0])
+    return batches + [batch] if batch else batches
+
+
+def make_drop_env(dirs, poses=None):
+    dirs = list(dirs)
+    if poses is None:
+        (placed,) = layout(dirs)
+        poses = [pose for _, pose in placed]
+    AssetDropEnv.package_dirs, AssetDropEnv.poses = dirs, list(poses)
     return AssetDropEnv(robot_uids="piper", obs_mode="state_dict", num_envs=1, sim_backend="physx_cpu")
+
+
+def batch_envs(dirs):
+    for batch in layout(dirs):
+        yield [p for p, _ in batch], make_drop_env(*zip(*batch))
+
+
+def settle(env, steps=40):  # 40 control steps: 2 s
+    zero = torch.zeros(1, env.action_space.shape[0])
+    for _ in range(steps):
+        env.step(zero)
 
 
 @pytest.fixture(scope="module")
@@ -51,38 +101,59 @@ def test_every_package_validates_and_lists_its_parts(library):
             assert (path / link["visual"]).exists()
 
 
+def test_library_parts_are_solid_convex_hulls():
+    for category in LIBRARY:
+        spec = make_object(category, 3)
+        parts = [p for lk in spec.links for p in lk.parts]
+        assert len(parts) <= 40, (category, len(parts))
+        for p in parts:
+            assert len(p.faces) >= 4 and p.volume > 0 and p.is_convex, category
+        assert abs(min(p.bounds[0, 2] for p in spec.links[0].parts)) < 1e-9, f"{category} does not stand on z = 0"
+
+
+def test_layout_keeps_objects_apart_on_the_table(library):
+    batches = layout(library.values())
+    assert sum(map(len, batches)) == len(library) and all(len(b) <= PER_ENV for b in batches)
+    for batch in batches:
+        boxes = [(lo + pose.p[:2], hi + pose.p[:2]) for p, pose in batch for lo, hi in [footprint(p)]]
+        for i, (lo, hi) in enumerate(boxes):
+            eps = 1e-6  # poses are float32
+            assert FREE_X[0] - eps <= lo[0] and hi[0] <= FREE_X[1] + eps
+            assert FREE_Y[0] - eps <= lo[1] and hi[1] <= FREE_Y[1] + eps
+            for lo2, hi2 in boxes[:i]:
+                assert np.any(lo > hi2 + GAP / 2) or np.any(lo2 > hi + GAP / 2), "footprints too close"
+
+
 def test_collision_shapes_equal_convex_parts_after_loading(library):
-    env = make_drop_env(library.values())
-    try:
-        env.reset(seed=0)
-        for path, entity in zip(library.values(), env.assets):
-            data = read_package(path)
-            parts = sum(len(lk["collision_parts"]) for lk in data["links"])
-            assert collision_shape_count(entity) == parts, path.name
-    finally:
-        env.close()
+    for dirs, env in batch_envs(library.values()):
+        try:
+            env.reset(seed=0)
+            for path, entity in zip(dirs, env.assets):
+                data = read_package(path)
+                parts = sum(len(lk["collision_parts"]) for lk in data["links"])
+                assert collision_shape_count(entity) == parts, path.name
+        finally:
+            env.close()
 
 
 def test_single_objects_rest_stably_on_the_table(library):
     singles = [p for c, p in library.items() if len(read_package(p)["links"]) == 1]
-    env = make_drop_env(singles)
-    try:
-        env.reset(seed=0)
-        start = [a.pose.p[0].clone() for a in env.assets]
-        zero = torch.zeros(1, env.action_space.shape[0])
-        for _ in range(40):  # 2 s
-            env.step(zero)
-        for path, a, p0 in zip(singles, env.assets, start):
-            p1 = a.pose.p[0]
-            assert float((p1 - p0)[:2].norm()) < 0.01, (path.name, p0, p1)
-            assert abs(float(p1[2] - p0[2])) < 0.01, (path.name, p0, p1)
-            assert float(a.linear_velocity[0].norm()) < 0.01, path.name
-    finally:
-        env.close()
+    for dirs, env in batch_envs(singles):
+        try:
+            env.reset(seed=0)
+            start = [a.pose.p[0].clone() for a in env.assets]
+            settle(env)
+            for path, a, p0 in zip(dirs, env.assets, start):
+                p1 = a.pose.p[0]
+                assert float((p1 - p0)[:2].norm()) < 0.01, (path.name, p0, p1)
+                assert abs(float(p1[2] - p0[2])) < 0.01, (path.name, p0, p1)
+                assert float(a.linear_velocity[0].norm()) < 0.01, path.name
+        finally:
+            env.close()
 
 
 def test_drawer_opens_under_a_pull_within_its_limits(library):
-    env = make_drop_env([library["drawer_cabinet"]])
+    env = make_drop_env([library["drawer_cabinet"]], [sapien.Pose([0.35, -0.3, 0.002])])
     try:
         env.reset(seed=0)
         art = env.assets[0]
@@ -99,6 +170,102 @@ def test_drawer_opens_under_a_pull_within_its_limits(library):
         for _ in range(40):
             env.step(zero)
         assert abs(float(art.get_qpos()[0, 0]) - q) < 0.02, "the drawer keeps sliding without a pull"
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("category, hinge_axis", [("oven", [0, 1, 0]), ("microwave", [0, 0, 1])])
+def test_doors_open_under_a_pull_within_their_limits(library, category, hinge_axis):
+    pkg = read_package(library[category])
+    (joint,) = pkg["joints"]
+    lo, hi = joint["limits"]
+    D, W, H = pkg["size"]
+    assert joint["type"] == "revolute" and lo == 0.0 and 1.5 < hi < 2.0
+    # oven: hinged at the bottom, along y; microwave: at a side, along z
+    assert abs(abs(np.dot(joint["axis"], hinge_axis)) - 1.0) < 1e-9, joint["axis"]
+    origin = np.asarray(joint["origin"]["xyz"])
+    assert abs(origin[0] + D / 2) < 1e-9, "the hinge is not on the front (-x) edge"
+    if category == "oven":
+        assert origin[2] < 0.25 * H
+    else:
+        assert abs(origin[1]) > 0.4 * W
+    kp = pkg["keypoints"]["handle"]
+    assert kp["link"] == joint["child"]
+    env = make_drop_env([library[category]], [sapien.Pose([0.72, 0.0, 0.002])])
+    try:
+        env.reset(seed=0)
+        art = env.assets[0]
+        door = art.links_map[joint["child"]]
+
+        def handle():
+            return door.pose.sp * sapien.Pose(kp["position"])
+
+        closed = handle().p
+        settle(env, 10)
+        assert abs(float(art.get_qpos()[0, 0])) < 1e-2, "the door does not stay shut"
+        for _ in range(30):
+            for _ in range(5):  # sim substeps per control step: the force is cleared every step
+                h = handle()
+                push = h.to_transformation_matrix()[:3, :3] @ np.array([-5.0, 0, 0])  # along the door's outward normal
+                door._objs[0].add_force_at_point(push.tolist(), h.p.tolist())
+                env.scene.step()
+        q = float(art.get_qpos()[0, 0])
+        assert 0.5 < q <= hi + 0.02, q
+        assert handle().p[0] < closed[0] - 0.1, "the door does not swing toward -x"
+        settle(env)
+        q = float(art.get_qpos()[0, 0])
+        assert lo - 0.02 <= q <= hi + 0.02, q
+    finally:
+        env.close()
+
+
+def test_pan_lid_rests_on_the_pan(library):
+    h = read_package(library["pan"])["keypoints"]["rim"]["position"][2]
+    poses = [sapien.Pose([0.6, 0.0, 0.002]), sapien.Pose([0.6, 0.0, 0.002 + h + 0.005])]
+    env = make_drop_env([library["pan"], library["pan_lid"]], poses)
+    try:
+        env.reset(seed=0)
+        settle(env)
+        pan, lid = env.assets
+        off = lid.pose.p[0] - pan.pose.p[0]
+        assert float(off[:2].norm()) < 0.01, off
+        lip_h = read_package(library["pan_lid"])["lip_height"]
+        assert abs(float(off[2]) - (h - lip_h)) < 0.01, off  # its disc on the rim, its lip inside
+        assert float(lid.linear_velocity[0].norm()) < 0.01
+    finally:
+        env.close()
+
+
+def test_granular_positions_do_not_overlap_and_stay_in_the_region():
+    center, radius_xy, z0, r = (0.5, -0.1), 0.04, 0.01, 0.005
+    pos = granular_positions(60, center, radius_xy, z0, r, seed=3)
+    assert pos.shape == (60, 3)
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(60)
+    assert dist.min() >= 2 * r
+    assert np.all(np.linalg.norm(pos[:, :2] - center, axis=1) + r <= radius_xy + 1e-12)
+    assert np.all(pos[:, 2] - r >= z0)
+    assert np.array_equal(pos, granular_positions(60, center, radius_xy, z0, r, seed=3))
+    with pytest.raises(ValueError, match="does not fit"):
+        granular_positions(5, center, 0.004, z0, r)
+
+
+def test_granular_fill_poured_into_the_bowl_stays_inside(library):
+    bowl = read_package(library["bowl"])
+    r_bowl, h_bowl = bowl["keypoints"]["rim"]["position"][0], bowl["keypoints"]["rim"]["position"][2]
+    piece = read_package(library["cereal"])
+    r = piece["granular"]["radius"]
+    c = np.array([0.6, 0.0])
+    # the bowl's flat floor (radius r_bowl / 2, at z 0.008) before its wall flares out
+    pos = granular_positions(20, c, r_bowl / 2 - 0.004, 0.002 + 0.008, r, seed=0)
+    poses = [sapien.Pose([*c, 0.002])] + [sapien.Pose((p - [0, 0, r]).tolist()) for p in pos]
+    env = make_drop_env([library["bowl"]] + [library["cereal"]] * len(pos), poses)
+    try:
+        env.reset(seed=0)
+        settle(env)
+        b = env.assets[0].pose.p[0]
+        for a in env.assets[1:]:
+            p = a.pose.p[0] - b
+            assert float(p[:2].norm()) < r_bowl and 0.0 < float(p[2]) < h_bowl, p
     finally:
         env.close()
 
@@ -134,4 +301,5 @@ def test_writing_is_atomic_and_refuses_degenerate_parts(tmp_path):
     assert not list(tmp_path.glob(".bread-*")), "temporary folder left behind"
     with pytest.raises(KeyError, match="unknown object category 'teapot'"):
         make_object("teapot")
-    assert set(LIBRARY) >= {"banana", "bread", "cup", "drawer_cabinet"}
+    assert set(LIBRARY) >= {"banana", "bread", "cup", "drawer_cabinet", "oven", "microwave", "spoon", "basting_brush",
+                            "grill", "skewers", "pan", "pan_lid", "cereal_container", "cereal", "food"}

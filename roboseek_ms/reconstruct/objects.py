@@ -3,6 +3,9 @@
 Each object is built from convex pieces, so its exact convex decomposition comes with it; sizes
 follow the real things. ``make_object(category, seed)`` returns an :class:`AssetSpec`;
 ``write_library(out_dir)`` writes every category as an asset package (provenance: procedural).
+Articulated objects (drawer cabinet, oven, microwave) face the robot at -x. Granular fills
+(``cereal``, ``food``) are one small piece each, with ``extra["granular"]`` giving how many to
+pour and their bounding radius; :func:`granular_positions` lays such a fill out in a container.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import trimesh
 from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, write_package
 
 DOWN_QUAT = [0.0, 1.0, 0.0, 0.0]  # a top-down grasp: TCP z pointing down, fingers closing along y
+FRONT_QUAT = [0.5, 0.5, 0.5, 0.5]  # approach along +x (from the robot), fingers closing along z
+FRONT_QUAT_Y = [math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0]  # approach along +x, fingers closing along y
 
 
 def _colored(mesh: trimesh.Trimesh, rgba) -> trimesh.Trimesh:
@@ -42,7 +47,7 @@ def _mass_props(parts: list[trimesh.Trimesh], mass: float):
         m = density * v
         d = p.center_mass - com
         inertia += p.moment_inertia * density + m * (np.dot(d, d) * np.eye(3) - np.outer(d, d))
-    return tuple(com), tuple(np.maximum(np.diag(inertia), 1e-7))
+    return tuple(com), tuple(np.maximum(np.diag(inertia), 1e-10))  # granular pieces: ~1e-9
 
 
 def _link(name, parts, mass, rgba=None, visual_parts=None) -> LinkSpec:
@@ -227,9 +232,376 @@ def onigiri(seed: int = 0) -> AssetSpec:
                      keypoints=kp, provenance={"kind": "procedural", "seed": seed})
 
 
+# ---------------------------------------------------------------------------------- kitchen set
+
+
+def _hull(points) -> trimesh.Trimesh:
+    return trimesh.convex.convex_hull(np.asarray(points, dtype=float))
+
+
+def _slab_x(stations) -> trimesh.Trimesh:
+    """The convex hull of rectangles across x: ``stations`` = [(x, width along y, z_bottom, thickness)]."""
+    return _hull([[x, sy * w / 2, z] for x, w, zb, th in stations for sy in (-1, 1) for z in (zb, zb + th)])
+
+
+def _feet(D, W, h, inset=0.03, size=0.03) -> list[trimesh.Trimesh]:
+    return [_box([sx * (D / 2 - inset), sy * (W / 2 - inset), h / 2], [size, size, h]) for sx in (-1, 1) for sy in (-1, 1)]
+
+
+def _handle_bar(along: str, length: float, off: float, at) -> list[trimesh.Trimesh]:
+    """A bar handle ``off`` in front (-x) of a door face at x = 0: the bar along y or z, centred at
+    ``at`` (y, z), and two posts back to the face."""
+    y, z = at
+    s, b = 0.012, np.array([-off, y, z])
+    ext, step = ([s, length, s], [0, 1, 0]) if along == "y" else ([s, s, length], [0, 0, 1])
+    posts = [_box(b + [off / 2, 0, 0] + np.multiply(step, k * (length / 2 - s / 2)), [off, s, s]) for k in (-1, 1)]
+    return [_box(b, ext)] + posts
+
+
+def oven(seed: int = 0) -> AssetSpec:
+    """A countertop toaster oven: a box carcass on feet, open at the front (-x, facing the robot),
+    its door hinged at the bottom front edge (axis along y) swinging down toward -x, with a
+    handle bar near the door's top edge. The door is inset in the opening, its outer face flush
+    with the front; its centre of mass behind the hinge keeps it shut until pulled."""
+    rng = np.random.default_rng(seed)
+    D, W, H = rng.uniform(0.33, 0.37), rng.uniform(0.43, 0.47), rng.uniform(0.26, 0.30)
+    t, gap, foot, td = 0.01, 0.003, 0.03, 0.02  # board, door gap, feet height, door thickness
+    zc = (foot + H) / 2
+    carcass = [
+        _box([0, 0, foot + t / 2], [D, W, t]),  # floor
+        _box([0, 0, H - t / 2], [D, W, t]),  # top
+        _box([0, -W / 2 + t / 2, zc], [D, t, H - foot]),  # sides
+        _box([0, W / 2 - t / 2, zc], [D, t, H - foot]),
+        _box([D / 2 - t / 2, 0, zc], [t, W, H - foot]),  # back
+    ] + _feet(D, W, foot)
+    hinge_z = foot + t + gap
+    Wd, Hd = W - 2 * t - 2 * gap, H - foot - 2 * t - 2 * gap
+    off, bar_z = 0.03, Hd - 0.035
+    door = [_box([td / 2, 0, Hd / 2], [td, Wd, Hd])]  # door frame: origin on the hinge line
+    handle = _handle_bar("y", 0.6 * Wd, off, (0.0, bar_z))
+    steel, glass, dark = (0.75, 0.75, 0.77, 1), (0.1, 0.1, 0.12, 1), (0.15, 0.15, 0.16, 1)
+    window = _box([-0.0005, 0, Hd * 0.45], [0.001, Wd * 0.8, Hd * 0.55])
+    door_vis = [_colored(door[0], steel), _colored(window, glass)] + [_colored(p, dark) for p in handle]
+    links = [_link("carcass", carcass, 6.0, steel), _link("door", door + handle, 0.9, visual_parts=door_vis)]
+    joints = [{"name": "door_joint", "type": "revolute", "parent": "carcass", "child": "door",
+               # about -y, a positive angle turns the door's top toward -x (down and out)
+               "axis": [0.0, -1.0, 0.0], "origin": {"xyz": [-D / 2, 0.0, hinge_z], "rpy": [0.0, 0.0, 0.0]},
+               "limits": [0.0, math.pi / 2], "damping": 0.3, "friction": 0.05}]
+    kp = {
+        "handle": {"link": "door", "position": [-off, 0.0, float(bar_z)], "orientation": FRONT_QUAT},
+        "inside": {"link": "carcass", "position": [float((td - t) / 2), 0.0, float(foot + t + 0.03)],
+                   "orientation": DOWN_QUAT},
+    }
+    return AssetSpec(f"oven_{seed}", "oven", links, keypoints=kp, joints=joints, friction=(0.6, 0.5),
+                     provenance={"kind": "procedural", "seed": seed}, extra={"size": [float(D), float(W), float(H)]})
+
+
+def microwave(seed: int = 0) -> AssetSpec:
+    """A countertop microwave: a box carcass open at the front (-x), a control panel on the right
+    (-y, seen from the robot) and the door over the cavity hinged at the left edge (+y, axis along
+    z) swinging open toward -x, a vertical handle bar near its free edge."""
+    rng = np.random.default_rng(seed)
+    D, W, H = rng.uniform(0.33, 0.37), rng.uniform(0.43, 0.47), rng.uniform(0.25, 0.29)
+    Wp = rng.uniform(0.09, 0.11)  # control panel width
+    t, gap, foot, td = 0.01, 0.003, 0.01, 0.02
+    zc = (foot + H) / 2
+    y_div = -W / 2 + t + Wp  # the cavity runs from the divider to the left side
+    carcass = [
+        _box([0, 0, foot + t / 2], [D, W, t]),  # floor
+        _box([0, 0, H - t / 2], [D, W, t]),  # top
+        _box([0, -W / 2 + t / 2, zc], [D, t, H - foot]),  # sides
+        _box([0, W / 2 - t / 2, zc], [D, t, H - foot]),
+        _box([D / 2 - t / 2, 0, zc], [t, W, H - foot]),  # back
+        _box([t / 2, y_div - t / 2, zc], [D - t, t, H - foot - 2 * t]),  # divider (cavity | electronics)
+        _box([-D / 2 + t / 2, (y_div - W / 2 + t) / 2, zc], [t, Wp, H - foot - 2 * t]),  # control panel
+    ] + _feet(D, W, foot)
+    hinge_y, hinge_z = W / 2 - t - gap, foot + t + gap
+    Wd, Hd = hinge_y - (y_div + gap), H - foot - 2 * t - 2 * gap
+    off, bar_y = 0.03, -Wd + 0.035
+    door = [_box([td / 2, -Wd / 2, Hd / 2], [td, Wd, Hd])]  # door frame: origin on the hinge line
+    handle = _handle_bar("z", 0.6 * Hd, off, (bar_y, Hd / 2))
+    white, glass, dark = (0.92, 0.92, 0.9, 1), (0.1, 0.1, 0.12, 1), (0.2, 0.2, 0.22, 1)
+    window = _box([-0.0005, -Wd * 0.45, Hd / 2], [0.001, Wd * 0.65, Hd * 0.7])
+    door_vis = [_colored(door[0], white), _colored(window, glass)] + [_colored(p, dark) for p in handle]
+    links = [_link("carcass", carcass, 11.0, white), _link("door", door + handle, 1.5, visual_parts=door_vis)]
+    joints = [{"name": "door_joint", "type": "revolute", "parent": "carcass", "child": "door",
+               # about -z, a positive angle swings the free edge (-y) toward -x
+               "axis": [0.0, 0.0, -1.0], "origin": {"xyz": [-D / 2, hinge_y, hinge_z], "rpy": [0.0, 0.0, 0.0]},
+               "limits": [0.0, 1.75], "damping": 0.3, "friction": 0.05}]
+    kp = {
+        # the bar is vertical: approach along +x with the fingers closing across it (along y)
+        "handle": {"link": "door", "position": [-off, float(bar_y), float(Hd / 2)], "orientation": FRONT_QUAT_Y},
+        "inside": {"link": "carcass", "position": [float((td - t) / 2), float((y_div + W / 2 - t) / 2),
+                                                   float(foot + t + 0.03)], "orientation": DOWN_QUAT},
+    }
+    return AssetSpec(f"microwave_{seed}", "microwave", links, keypoints=kp, joints=joints, friction=(0.6, 0.5),
+                     provenance={"kind": "procedural", "seed": seed}, extra={"size": [float(D), float(W), float(H)]})
+
+
+def spoon(seed: int = 0) -> AssetSpec:
+    """A tablespoon lying face up along x: a shallow elliptical bowl (+x) on the table and a handle
+    sloping down to its tip (-x), which touches the table too."""
+    rng = np.random.default_rng(seed)
+    L = rng.uniform(0.17, 0.19)
+    a, b = rng.uniform(0.026, 0.03), rng.uniform(0.018, 0.021)  # bowl half-length (x), half-width (y)
+    d, w, n = 0.009, 0.0015, 12  # bowl depth, steel thickness, wall segments
+    xb = L / 2 - a
+
+    def ring(s, z, ang):
+        return [xb + s * a * math.cos(ang), s * b * math.sin(ang), z]
+
+    angs = np.linspace(0, 2 * math.pi, 25)[:-1]
+    parts = [_hull([ring(0.5, z, g) for g in angs for z in (0.0, w)])]  # the flat bottom
+    ds = 0.002 / b  # wall thickness, as a fraction of the radii
+    for i in range(n):
+        a0, a1 = 2 * math.pi * i / n, 2 * math.pi * (i + 1) / n
+        parts.append(_hull([ring(s, z, g) for g in (a0, a1)
+                            for s, z in ((0.5 - ds, w), (0.5, 0.0), (1.0 - ds, d), (1.0, d - w))]))
+    th = 0.0025  # handle thickness; its underside slopes from the bowl's rim down to the tip at z = 0
+    x0, x1, xm = xb - a + 0.004, -L / 2, xb - a - 0.045
+
+    def zb(x):
+        return (d - th) * (x - x1) / (x0 - x1)
+
+    parts.append(_slab_x([(x0, 0.008, zb(x0), th), (xm, 0.012, zb(xm), th)]))  # neck
+    parts.append(_slab_x([(xm, 0.012, zb(xm), th), (x1 + 0.008, 0.023, zb(x1 + 0.008), th), (x1, 0.015, 0.0, th)]))
+    xg = (xm + x1) / 2
+    kp = {"grasp": {"link": "spoon", "position": [float(xg), 0.0, float(zb(xg) + th / 2)], "orientation": DOWN_QUAT},
+          "scoop": {"link": "spoon", "position": [float(xb), 0.0, float(w + 0.003)]}}
+    return AssetSpec(f"spoon_{seed}", "spoon", [_link("spoon", parts, 0.045, (0.8, 0.8, 0.83, 1))], keypoints=kp,
+                     friction=(0.5, 0.4), provenance={"kind": "procedural", "seed": seed})
+
+
+def basting_brush(seed: int = 0) -> AssetSpec:
+    """A silicone basting brush lying flat along x: a flat handle (-x), a ferrule and a bristle head (+x)."""
+    rng = np.random.default_rng(seed)
+    L = rng.uniform(0.2, 0.23)
+    hw, ht = rng.uniform(0.014, 0.017), 0.008  # handle width and thickness
+    head_w, bl, fl = rng.uniform(0.035, 0.042), rng.uniform(0.035, 0.045), 0.02  # head width, bristle, ferrule
+    xb0 = L / 2 - bl  # where the bristles start
+    xf0 = xb0 - fl  # where the ferrule starts
+
+    def chamfered(x, wid, h, c=0.002):
+        return [[x, sy * yz[0], yz[1]] for sy in (-1, 1)
+                for yz in ((wid / 2 - c, 0.0), (wid / 2, c), (wid / 2, h - c), (wid / 2 - c, h))]
+
+    handle = _hull(chamfered(-L / 2, hw, ht) + chamfered(xf0 + 0.004, 0.75 * hw, ht))
+    ferrule = _box([(xf0 + xb0) / 2, 0, 0.0055], [fl, 0.9 * head_w, 0.011])
+    bristles = _hull([[x, sy * wid / 2, z]
+                      for x, wid, zs in ((xb0, 0.88 * head_w, (0.001, 0.01)), (L / 2, head_w, (0.003, 0.008)))
+                      for sy in (-1, 1) for z in zs])
+    wood, steel, red = (0.6, 0.42, 0.26, 1), (0.75, 0.75, 0.77, 1), (0.85, 0.2, 0.15, 1)
+    parts = [handle, ferrule, bristles]
+    vis = [_colored(handle, wood), _colored(ferrule, steel), _colored(bristles, red)]
+    kp = {"grasp": {"link": "basting_brush", "position": [float((-L / 2 + xf0) / 2), 0.0, ht / 2],
+                    "orientation": DOWN_QUAT},
+          "bristles": {"link": "basting_brush", "position": [float((xb0 + L / 2) / 2), 0.0, 0.0055]}}
+    return AssetSpec(f"basting_brush_{seed}", "basting_brush", [_link("basting_brush", parts, 0.05, visual_parts=vis)],
+                     keypoints=kp, friction=(0.8, 0.6), provenance={"kind": "procedural", "seed": seed})
+
+
+def grill(seed: int = 0) -> AssetSpec:
+    """A low tabletop charcoal grill: a steel tray on short legs with a rack of bars along y across
+    its top (the skewers lie across them along x). Heavy: it stays put."""
+    rng = np.random.default_rng(seed)
+    D, W, Hb = rng.uniform(0.24, 0.27), rng.uniform(0.38, 0.42), rng.uniform(0.08, 0.1)
+    leg, t, bar = 0.02, 0.004, 0.005
+    zw, zt = leg + Hb / 2, leg + Hb  # wall centre, wall top
+    tray = [
+        _box([0, 0, leg + t / 2], [D, W, t]),  # bottom
+        _box([-D / 2 + t / 2, 0, zw], [t, W, Hb]),  # front and back walls
+        _box([D / 2 - t / 2, 0, zw], [t, W, Hb]),
+        _box([0, -W / 2 + t / 2, zw], [D - 2 * t, t, Hb]),  # side walls
+        _box([0, W / 2 - t / 2, zw], [D - 2 * t, t, Hb]),
+    ]
+    legs = _feet(D, W, leg, inset=0.02, size=0.02)
+    nb = int((D - 0.03) / 0.022) + 1
+    rack = [_box([0, sy * (W / 2 - 0.012), zt + bar / 2], [D - 0.01, bar, bar]) for sy in (-1, 1)]  # rails
+    rack += [_box([x, 0, zt + bar / 2], [bar, W - 0.024, bar]) for x in np.linspace(-D / 2 + 0.015, D / 2 - 0.015, nb)]
+    black, steel = (0.12, 0.12, 0.13, 1), (0.7, 0.7, 0.72, 1)
+    parts = tray + legs + rack
+    vis = [_colored(p, black) for p in tray + legs] + [_colored(p, steel) for p in rack]
+    kp = {"rack": {"link": "grill", "position": [0.0, 0.0, float(zt + bar)], "orientation": DOWN_QUAT}}
+    return AssetSpec(f"grill_{seed}", "grill", [_link("grill", parts, 3.0, visual_parts=vis)], keypoints=kp,
+                     friction=(0.8, 0.6), provenance={"kind": "procedural", "seed": seed},
+                     extra={"size": [float(D), float(W), float(zt + bar)]})
+
+
+def skewers(seed: int = 0) -> AssetSpec:
+    """Two or three parallel skewers along x with four food pieces each, as one rigid body: the
+    pieces rest on the table (or across a grill's bars), the free stick ends point at the robot (-x)."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 4))
+    L, s = rng.uniform(0.24, 0.27), rng.uniform(0.022, 0.026)  # stick length, food piece height and width
+    lengths = s * rng.uniform(0.7, 1.0, size=4)  # piece lengths along the stick
+    pitch, stick, gap = s + 0.012, 0.004, 0.004
+    ys = (np.arange(n) - (n - 1) / 2) * pitch
+    x_food0 = -L / 2 + 0.09  # the stick's free end (the grasp) is 9 cm long
+    sticks, food = [], []
+    for y in ys:
+        sticks.append(_box([0, y, s / 2], [L, stick, stick]))
+        x = x_food0
+        for li in lengths:
+            food.append(_box([x + li / 2, y, s / 2], [li, s, s]))
+            x += li + gap
+    x_food1 = x - gap
+    colors = [(0.55, 0.27, 0.15, 1), (0.3, 0.6, 0.2, 1), (0.55, 0.27, 0.15, 1), (0.9, 0.85, 0.7, 1)]
+    vis = [_colored(p, (0.85, 0.75, 0.55, 1)) for p in sticks]
+    vis += [_colored(p, colors[i % 4]) for i, p in enumerate(food)]
+    mass = 950.0 * sum(p.volume for p in food) + 0.002 * n  # food ~ water; a bamboo stick ~ 2 g
+    kp = {"grasp": {"link": "skewers", "position": [float(-L / 2 + 0.025), float(ys[0]), float(s / 2)],
+                    "orientation": DOWN_QUAT},
+          "food": {"link": "skewers", "position": [float((x_food0 + x_food1) / 2), 0.0, float(s / 2)]}}
+    return AssetSpec(f"skewers_{seed}", "skewers", [_link("skewers", sticks + food, float(mass), visual_parts=vis)],
+                     keypoints=kp, friction=(0.9, 0.7), provenance={"kind": "procedural", "seed": seed})
+
+
+def _pan_dims(seed: int):
+    """The frying pan's rim radius, wall height and wall thickness: shared by :func:`pan` and
+    :func:`pan_lid`, so that ``pan_lid(seed)`` fits ``pan(seed)``."""
+    rng = np.random.default_rng(seed)
+    return rng, rng.uniform(0.115, 0.13), rng.uniform(0.04, 0.05), 0.004
+
+
+def _lid_lip(r, wall):
+    """The lid's locating lip: outer radius 4 mm inside the pan wall's inner faces (16 flat segments)."""
+    return (r - wall) * math.cos(math.pi / 16) - 0.004, 0.008  # lip outer radius, lip height
+
+
+def pan(seed: int = 0) -> AssetSpec:
+    """A frying pan: a disc bottom, a ring of wall segments and a long handle rising toward -x."""
+    rng, r, h, wall = _pan_dims(seed)
+    hl = rng.uniform(0.17, 0.2)  # handle length from the rim
+    tb = 0.005
+    bottom = trimesh.creation.cylinder(radius=r, height=tb, sections=32)
+    bottom.apply_translation([0, 0, tb / 2])
+    body = [bottom] + _ring(r, wall, h - tb, tb, 16)
+    rise, z0 = math.radians(12), 0.75 * h  # the handle's axis: from the wall at z0, rising 12 degrees
+
+    def station(sd, wid, th):
+        x, z = -r - sd * math.cos(rise), z0 + sd * math.sin(rise)
+        return (x, wid, z - th / 2, th)
+
+    handle = [_slab_x([station(-0.003, 0.02, 0.012), station(0.05, 0.02, 0.012)]),
+              _slab_x([station(0.05, 0.024, 0.014), station(hl, 0.03, 0.014)])]
+    g = station(0.6 * hl, 0.0, 0.0)
+    vis = [_colored(p, (0.2, 0.2, 0.22, 1)) for p in body] + [_colored(p, (0.1, 0.08, 0.07, 1)) for p in handle]
+    kp = {"handle": {"link": "pan", "position": [float(g[0]), 0.0, float(g[2])], "orientation": DOWN_QUAT},
+          "inside": {"link": "pan", "position": [0.0, 0.0, float(tb + 0.02)], "orientation": DOWN_QUAT},
+          "rim": {"link": "pan", "position": [float(r), 0.0, float(h)]}}
+    return AssetSpec(f"pan_{seed}", "pan", [_link("pan", body + handle, 1.0, visual_parts=vis)], keypoints=kp,
+                     friction=(0.7, 0.5), provenance={"kind": "procedural", "seed": seed})
+
+
+def pan_lid(seed: int = 0) -> AssetSpec:
+    """The lid of ``pan(seed)``: a thin disc overhanging the rim, a lip underneath that keeps it
+    centred in the pan, and a knob. On the pan its frame sits ``lip height`` below the rim."""
+    _, r, _, wall = _pan_dims(seed)
+    r_lip, lip_h = _lid_lip(r, wall)
+    t = 0.004
+    disc = trimesh.creation.cylinder(radius=r + 0.004, height=t, sections=32)
+    disc.apply_translation([0, 0, lip_h + t / 2])
+    stem = trimesh.creation.cylinder(radius=0.008, height=0.016, sections=12)
+    stem.apply_translation([0, 0, lip_h + t + 0.008])
+    cap = trimesh.creation.cylinder(radius=0.018, height=0.012, sections=16)
+    cap.apply_translation([0, 0, lip_h + t + 0.016 + 0.006])
+    lip = _ring(r_lip, 0.003, lip_h, 0.0, 16)
+    parts = [disc, stem, cap] + lip
+    vis = ([_colored(disc, (0.6, 0.65, 0.7, 0.6))] + [_colored(p, (0.1, 0.08, 0.07, 1)) for p in (stem, cap)]
+           + [_colored(p, (0.7, 0.7, 0.72, 1)) for p in lip])
+    kp = {"knob": {"link": "pan_lid", "position": [0.0, 0.0, float(lip_h + t + 0.022)], "orientation": DOWN_QUAT}}
+    return AssetSpec(f"pan_lid_{seed}", "pan_lid", [_link("pan_lid", parts, 0.45, visual_parts=vis)], keypoints=kp,
+                     friction=(0.6, 0.5), provenance={"kind": "procedural", "seed": seed},
+                     extra={"lip_height": float(lip_h)})
+
+
+def cereal_container(seed: int = 0) -> AssetSpec:
+    """A tall open-top plastic cereal container: a bottom and four walls, narrow along y so a
+    gripper can close across it."""
+    rng = np.random.default_rng(seed)
+    D, W, H = rng.uniform(0.11, 0.13), rng.uniform(0.065, 0.075), rng.uniform(0.23, 0.27)
+    w, tb = 0.003, 0.004
+    parts = [
+        _box([0, 0, tb / 2], [D, W, tb]),  # bottom
+        _box([-D / 2 + w / 2, 0, H / 2], [w, W, H]),  # front and back
+        _box([D / 2 - w / 2, 0, H / 2], [w, W, H]),
+        _box([0, -W / 2 + w / 2, H / 2], [D - 2 * w, w, H]),  # sides
+        _box([0, W / 2 - w / 2, H / 2], [D - 2 * w, w, H]),
+    ]
+    kp = {"grasp": {"link": "cereal_container", "position": [float(-D / 2 + 0.02), 0.0, float(H * 0.55)],
+                    "orientation": FRONT_QUAT_Y},
+          "opening": {"link": "cereal_container", "position": [0.0, 0.0, float(H)], "orientation": DOWN_QUAT}}
+    return AssetSpec(f"cereal_container_{seed}", "cereal_container",
+                     [_link("cereal_container", parts, 0.25, (0.85, 0.9, 0.95, 0.7))], keypoints=kp,
+                     friction=(0.5, 0.4), provenance={"kind": "procedural", "seed": seed},
+                     extra={"size": [float(D), float(W), float(H)]})
+
+
+def _granule(category: str, seed: int, radius_range, mass: float, count: int, rgba, friction) -> AssetSpec:
+    """One piece of a granular fill: a slightly irregular 80-face sphere resting on a face."""
+    rng = np.random.default_rng(seed)
+    piece = trimesh.creation.icosphere(1, rng.uniform(*radius_range))
+    piece.apply_scale(rng.uniform(0.95, 1.05, size=3))
+    piece = piece.convex_hull
+    down = piece.face_normals[np.argmin(piece.face_normals[:, 2])]
+    piece.apply_transform(trimesh.geometry.align_vectors(down, [0.0, 0.0, -1.0]))
+    piece.apply_translation(-piece.vertices.mean(0))
+    r = float(np.linalg.norm(piece.vertices, axis=1).max())  # bounding radius
+    lift = -piece.bounds[0, 2]
+    piece.apply_translation([0, 0, lift])
+    kp = {"center": {"link": category, "position": [0.0, 0.0, float(lift)]}}
+    return AssetSpec(f"{category}_{seed}", category, [_link(category, [piece], mass, rgba)], keypoints=kp,
+                     friction=friction, provenance={"kind": "procedural", "seed": seed},
+                     extra={"granular": {"count": count, "radius": r}})
+
+
+def cereal(seed: int = 0) -> AssetSpec:
+    """A puffed cereal piece, 8-10 mm across, 0.1 g; pour ``extra["granular"]["count"]`` of them."""
+    return _granule("cereal", seed, (0.0042, 0.0047), 1e-4, 60, (0.9, 0.7, 0.3, 1), (0.6, 0.5))
+
+
+def food(seed: int = 0) -> AssetSpec:
+    """A diced food piece, 12-15 mm across, 1.2 g; pour ``extra["granular"]["count"]`` of them."""
+    return _granule("food", seed, (0.0063, 0.0071), 1.2e-3, 25, (0.85, 0.35, 0.2, 1), (0.8, 0.6))
+
+
+def granular_positions(n: int, center, radius_xy: float, z0: float, r: float, seed: int = 0) -> np.ndarray:
+    """``n`` non-overlapping centres [n, 3] for spheres of radius ``r`` filling a container: a
+    square lattice (cell 2.25 r), layer above layer from the floor at height ``z0`` up, each
+    layer in the disc of radius ``radius_xy`` about ``center`` (x, y) so that every sphere lies
+    wholly inside it, nearest the axis first; alternate layers shifted by half a cell, every
+    centre jittered by up to 0.1 r along each axis (so no two are closer than 2.05 r)."""
+    if n < 0 or r <= 0:
+        raise ValueError(f"granular_positions: n must be >= 0 and r > 0, got n={n}, r={r}")
+    rng = np.random.default_rng(seed)
+    jit, cell = 0.1 * r, 2.25 * r
+    reach = radius_xy - r - jit * math.sqrt(2)  # lattice points this close to the axis keep the sphere inside
+    if reach < 0:
+        raise ValueError(f"granular_positions: a sphere of radius {r} does not fit in radius_xy={radius_xy}")
+    k = int(reach // cell) + 2
+    grid = np.stack(np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij"), -1).reshape(-1, 2) * cell
+    layers = []
+    for shift in (0.0, cell / 2):
+        pts = grid + shift
+        pts = pts[np.linalg.norm(pts, axis=1) <= reach]
+        layers.append(pts[np.lexsort((np.arctan2(pts[:, 1], pts[:, 0]), np.linalg.norm(pts, axis=1)))])
+    out, layer = [], 0
+    while len(out) < n:
+        pts = layers[layer % 2]
+        z = z0 + r + jit + layer * cell
+        out.extend([x, y, z] for x, y in pts[: n - len(out)])
+        layer += 1
+    pos = np.asarray(out, dtype=float).reshape(-1, 3) + rng.uniform(-jit, jit, size=(n, 3))
+    pos[:, :2] += np.asarray(center, dtype=float)[:2]
+    return pos
+
+
 LIBRARY: dict[str, Callable[[int], AssetSpec]] = {
     "banana": banana, "bread": bread, "cup": cup, "bowl": bowl, "plate": plate, "milk_carton": milk_carton,
     "onigiri": onigiri, "drawer_cabinet": drawer_cabinet,
+    "oven": oven, "microwave": microwave, "spoon": spoon, "basting_brush": basting_brush, "grill": grill,
+    "skewers": skewers, "pan": pan, "pan_lid": pan_lid, "cereal_container": cereal_container,
+    "cereal": cereal, "food": food,
 }
 
 
