@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from roboseek_ms.reconstruct.capture import CaptureError, load_capture
-from roboseek_ms.reconstruct.fusion import FusionConfig, ObjectReconstruction, reconstruct_object, segment
+from roboseek_ms.reconstruct.fusion import FusionConfig, ObjectReconstruction, is_closed, reconstruct_object, segment
 from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, write_package
 
 
@@ -28,14 +28,16 @@ class CoacdConfig:
     """CoACD's parameters (Wei et al., SIGGRAPH 2022); the mesh is watertight already, so its
     manifold pre-processing is off."""
 
-    threshold: float = 0.06
+    threshold: float = 0.08
     max_convex_hull: int = 32
-    resolution: int = 1000
-    mcts_nodes: int = 20
-    mcts_iterations: int = 100
+    resolution: int = 500
+    mcts_nodes: int = 10
+    mcts_iterations: int = 60
     mcts_max_depth: int = 2
     preprocess_mode: str = "off"
     seed: int = 0
+    input_faces: int = 4000
+    """The mesh is decimated to this many faces first (CoACD's time grows with them)."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,9 @@ def decompose(mesh, cfg: CoacdConfig = CoacdConfig(), cache: Path | None = None)
     import coacd
     import trimesh
 
+    from roboseek_ms.reconstruct.fusion import simplify
+
+    mesh = simplify(mesh, cfg.input_faces)
     key = hashlib.sha256(np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
                          + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
                          + json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:24]
@@ -162,15 +167,15 @@ def reconstruct_capture(capture_dir: str | os.PathLike, out_dir: str | os.PathLi
         bar.set_postfix_str(f"{name}: fuse")
         rec = reconstruct_object(cap, seg, plane, cfg.fusion)
         t_fuse = time.time() - t
-        if not rec.mesh.is_watertight or rec.mesh.volume <= 0:
-            raise ValueError(f"{capture_dir}: object {seg.id} ({name}) gives a mesh that is not watertight "
+        if not is_closed(rec.mesh) or rec.mesh.volume <= 0:
+            raise ValueError(f"{capture_dir}: object {seg.id} ({name}) gives a mesh that is not closed "
                              f"(volume {rec.mesh.volume:.3g} m^3); nothing written")
         bar.set_postfix_str(f"{name}: decompose")
         hulls, hit = decompose(rec.mesh, cfg.coacd)
         mass = float(rec.mesh.volume * cfg.density)
         com, inertia = inertia_of(rec.mesh, mass)
         metrics = {"volume_m3": float(rec.mesh.volume), "faces": int(len(rec.mesh.faces)),
-                   "watertight": bool(rec.mesh.is_watertight), **M.hull_metrics(hulls, rec.mesh),
+                   "closed": bool(is_closed(rec.mesh)), "watertight": bool(rec.mesh.is_watertight), **M.hull_metrics(hulls, rec.mesh),
                    "segment_points": int(len(seg.points))}
         gt_obj = _match_ground_truth(rec, gt) if gt else None
         if gt_obj is not None:

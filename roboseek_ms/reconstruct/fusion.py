@@ -35,7 +35,8 @@ class FusionConfig:
     pad_voxels: int = 4
     snap_voxels: float = 1.5
     """Vertices of the carved solid within this distance of the TSDF surface move onto it."""
-    face_budget: int = 4000
+    face_budget: int = 30000
+    """Faces of the visual mesh (the convex decomposition gets its own, smaller budget)."""
     plane_threshold: float = 0.004
     cluster_eps: float = 0.012
     min_object_points: int = 200
@@ -226,31 +227,48 @@ def carve_solid(cap: Capture, seg: Segment, plane: Plane | None, cfg: FusionConf
     hi = np.ceil(p_t.max(0) / vs) * vs + cfg.pad_voxels * vs
     if plane is not None:
         lo[2] = 0.0
+    return carve_grid(cap, T, lo, hi, cfg, what=f"object {seg.id}"), lo, T
+
+
+def carve_grid(cap: Capture, T: np.ndarray, lo: np.ndarray, hi: np.ndarray, cfg: FusionConfig,
+               what: str = "the region") -> np.ndarray:
+    """Space carving of the box [lo, hi] (table frame ``T`` -> world) at ``cfg.voxel_size``:
+    True where fewer than ``carve_min_views`` depth readings see past the voxel."""
+    vs = cfg.voxel_size
     dims = np.maximum(np.round((hi - lo) / vs).astype(int), 1)
     if np.prod(dims) > 40_000_000:
-        raise CaptureError(f"{cap.root}: object {seg.id} spans {np.round(hi - lo, 3).tolist()} m, too large to carve "
+        raise CaptureError(f"{cap.root}: {what} spans {np.round(hi - lo, 3).tolist()} m, too large to carve "
                            f"at voxel_size {vs} (is the segmentation right?)")
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in dims], indexing="ij"), -1).reshape(-1, 3)
-    c_t = lo + (idx + 0.5) * vs
-    c_w = c_t @ T[:3, :3].T + T[:3, 3]
-    votes = np.zeros(len(c_w), dtype=np.int16)
-    margin = cfg.carve_margin_voxels * vs
+    c_w = (lo + (idx + 0.5) * vs) @ T[:3, :3].T + T[:3, 3]
+    return (seen_free(cap, c_w, cfg) < cfg.carve_min_views).reshape(dims)
+
+
+def seen_free(cap: Capture, pts: np.ndarray, cfg: FusionConfig, stop_at: int | None = None) -> np.ndarray:
+    """How many depth readings see past each world point (by ``carve_margin_voxels``). Counting
+    stops at ``stop_at`` (default ``carve_min_views``): only points still in doubt are projected."""
+    stop_at = cfg.carve_min_views if stop_at is None else stop_at
+    votes = np.zeros(len(pts), dtype=np.int16)
+    active = np.arange(len(pts))
+    margin = cfg.carve_margin_voxels * cfg.voxel_size
     h, w = cap.height, cap.width
+    pts32 = np.asarray(pts, np.float32)
     for f in cap.frames:
-        W2C = np.linalg.inv(f.cam_to_world)
-        pc = c_w @ W2C[:3, :3].T + W2C[:3, 3]
+        if not len(active):
+            break
+        W2C = np.linalg.inv(f.cam_to_world).astype(np.float32)
+        pc = pts32[active] @ W2C[:3, :3].T + W2C[:3, 3]
         z = pc[:, 2]
         ok = z > 1e-3
-        u = np.full(len(z), -1, dtype=np.int64)
-        v = np.full(len(z), -1, dtype=np.int64)
-        u[ok] = np.floor(pc[ok, 0] / z[ok] * cap.K[0, 0] + cap.K[0, 2]).astype(np.int64)
-        v[ok] = np.floor(pc[ok, 1] / z[ok] * cap.K[1, 1] + cap.K[1, 2]).astype(np.int64)
+        zs = np.where(ok, z, 1.0)
+        u = np.floor(pc[:, 0] / zs * cap.K[0, 0] + cap.K[0, 2]).astype(np.int64)
+        v = np.floor(pc[:, 1] / zs * cap.K[1, 1] + cap.K[1, 2]).astype(np.int64)
         ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
         d = np.zeros(len(z), dtype=np.float32)
         d[ok] = f.depth[v[ok], u[ok]]
-        votes += (ok & (d > 0) & (z < d - margin)).astype(np.int16)
-    solid = (votes < cfg.carve_min_views).reshape(dims)
-    return solid, lo, T
+        votes[active] += (ok & (d > 0) & (z < d - margin)).astype(np.int16)
+        active = active[votes[active] < stop_at]
+    return votes
 
 
 def clean_occupancy(solid: np.ndarray, keep_fraction: float = 0.05) -> np.ndarray:
@@ -304,21 +322,27 @@ def snap_to_surface(mesh, surface, max_dist: float, floor: float | None = 0.0):
     return out
 
 
+def is_closed(mesh) -> bool:
+    """Every edge shared by two or more faces (no border): decimation can leave a few edges shared
+    by four faces, which CoACD and the volume integral take as they are."""
+    import trimesh
+
+    return len(mesh.faces) > 0 and len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)) == 0
+
+
 def simplify(mesh, face_budget: int):
-    """Quadric decimation to ``face_budget`` faces, kept only when it stays watertight."""
-    import open3d as o3d
+    """Quadric decimation to ``face_budget`` faces, kept only when it stays closed and keeps its
+    volume (within 5 %)."""
+    import fast_simplification
     import trimesh
 
     if len(mesh.faces) <= face_budget:
         return mesh
-    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
-    om = om.simplify_quadric_decimation(face_budget)
-    om.remove_degenerate_triangles()
-    om.remove_unreferenced_vertices()
-    out = trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=True)
-    if not out.is_watertight:
-        trimesh.repair.fill_holes(out)
-    return out if out.is_watertight and out.volume > 0.9 * mesh.volume else mesh
+    ratio = 1.0 - face_budget / len(mesh.faces)
+    v, f = fast_simplification.simplify(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64),
+                                        target_reduction=ratio)
+    out = trimesh.Trimesh(v, f, process=True)
+    return out if is_closed(out) and abs(out.volume - mesh.volume) < 0.05 * abs(mesh.volume) else mesh
 
 
 def colorize(mesh, surface, default=(170, 170, 170, 255)):
@@ -344,31 +368,43 @@ class ObjectReconstruction:
     plane: Plane | None
 
 
-def reconstruct_object(cap: Capture, seg: Segment, plane: Plane | None, cfg: FusionConfig,
-                       progress: bool = False) -> ObjectReconstruction:
+def surface_in(surface_w, Tinv: np.ndarray):
+    """A TSDF surface (world) moved into another frame, normals with it."""
+    if surface_w is None:
+        return None
+    out = surface_w.copy()
+    out.apply_transform(Tinv)
+    out.vertex_normals_o3d = surface_w.vertex_normals_o3d @ Tinv[:3, :3].T
+    return out
+
+
+def solid_mesh(solid: np.ndarray, lo: np.ndarray, cfg: FusionConfig, surface_t=None, floor: float | None = 0.0):
+    """Closed mesh of an occupancy grid (table frame): cleaned, meshed, snapped onto the fused
+    surface, small islands dropped, simplified to the face budget. None when nothing is left."""
     import trimesh
 
-    vbg = tsdf_fuse(cap, cfg, seg.masks, progress=progress)
-    surface_w = tsdf_mesh(vbg)
-    solid, lo, T = carve_solid(cap, seg, plane, cfg)
     solid = clean_occupancy(solid)
     if solid.sum() < 8:
-        raise CaptureError(f"{cap.root}: object {seg.id} carves away to nothing (is the depth registered to the "
-                           f"camera poses in cameras.json?)")
+        return None
     mesh_t = occupancy_mesh(solid, lo, cfg.voxel_size)
-    Tinv = np.linalg.inv(T)
-    surface_t = None
-    if surface_w is not None:
-        surface_t = surface_w.copy()
-        surface_t.apply_transform(Tinv)
-        surface_t.vertex_normals_o3d = surface_w.vertex_normals_o3d @ Tinv[:3, :3].T
-    floor = 0.0 if plane is not None else None
     mesh_t = snap_to_surface(mesh_t, surface_t, cfg.snap_voxels * cfg.voxel_size, floor)
     parts = mesh_t.split(only_watertight=False)
     if len(parts) > 1:
         vols = [abs(p.volume) for p in parts]
         mesh_t = trimesh.util.concatenate([p for p, v in zip(parts, vols) if v >= 0.05 * max(vols)])
-    mesh_t = simplify(mesh_t, cfg.face_budget)
+    return simplify(mesh_t, cfg.face_budget)
+
+
+def reconstruct_object(cap: Capture, seg: Segment, plane: Plane | None, cfg: FusionConfig,
+                       progress: bool = False) -> ObjectReconstruction:
+    vbg = tsdf_fuse(cap, cfg, seg.masks, progress=progress)
+    surface_w = tsdf_mesh(vbg)
+    solid, lo, T = carve_solid(cap, seg, plane, cfg)
+    surface_t = surface_in(surface_w, np.linalg.inv(T))
+    mesh_t = solid_mesh(solid, lo, cfg, surface_t, 0.0 if plane is not None else None)
+    if mesh_t is None:
+        raise CaptureError(f"{cap.root}: object {seg.id} carves away to nothing (is the depth registered to the "
+                           f"camera poses in cameras.json?)")
     # the package frame: table axes, origin at the footprint centre on the table
     b = mesh_t.bounds
     origin = np.array([(b[0, 0] + b[1, 0]) / 2, (b[0, 1] + b[1, 1]) / 2, 0.0 if plane is not None else b[0, 2]])
@@ -376,10 +412,7 @@ def reconstruct_object(cap: Capture, seg: Segment, plane: Plane | None, cfg: Fus
     shift[:3, 3] = -origin
     mesh_o = mesh_t.copy()
     mesh_o.apply_transform(shift)
-    surf_o = None
-    if surface_t is not None:
-        surf_o = surface_t.copy()
-        surf_o.apply_transform(shift)
+    surf_o = surface_in(surface_t, shift)
     mesh_o = colorize(mesh_o, surf_o)
     o2w = T @ np.linalg.inv(shift)
     return ObjectReconstruction(seg.id, mesh_o, surf_o, o2w, seg.points, plane)
