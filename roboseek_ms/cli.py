@@ -126,8 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.policy.package import PackageActuator
     from roboseek_ms.rl.train import TrainConfig
 
+    from roboseek_ms.reconstruct.commands import COMMANDS as REAL2SIM
+
     cmd = tyro.extras.subcommand_cli_from_dict(
         {
+            **{name: c for name, (c, _) in REAL2SIM.items()},
             "render": Render,
             "demo": Demo,
             "check": Check,
@@ -143,10 +146,11 @@ def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.rl.train import TrainConfig
 
     handlers = {Render: run_render, Demo: run_demo, Check: run_check, TrainConfig: run_train,
-                EvalActuatorConfig: run_eval_actuator, PackageActuator: run_package}
+                EvalActuatorConfig: run_eval_actuator, PackageActuator: run_package,
+                **{c: run for c, run in REAL2SIM.values()}}
     try:
         return handlers[type(cmd)](cmd)
-    except (ValueError, KeyError, FileNotFoundError) as e:
+    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as e:
         print(f"roboseek: error: {e}", file=sys.stderr)
         return 2
     except RuntimeError as e:

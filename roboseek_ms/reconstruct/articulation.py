@@ -31,12 +31,13 @@ from pathlib import Path
 import numpy as np
 
 from roboseek_ms.reconstruct.capture import CaptureError, load_capture
-from roboseek_ms.reconstruct.fusion import (FusionConfig, carve_grid, colorize, seen_free, segment, solid_mesh,
-                                            surface_in, tsdf_fuse, tsdf_mesh)
+from roboseek_ms.reconstruct.fusion import (FusionConfig, carve_grid, colorize, floor_fix, seen_free, segment,
+                                            solid_mesh, surface_in, tsdf_fuse, tsdf_mesh)
 
 TEMPLATES = {
-    # physical priors per category (damping N s/m or N m s/rad, friction N or N m), ranges
-    "drawer": {"type": "prismatic", "damping": 20.0, "friction": 2.0, "travel_of_depth": 0.8},
+    # physical priors per category: damping (N s/m or N m s/rad), PhysX joint friction coefficient
+    # (a share of the force the joint transmits), ranges
+    "drawer": {"type": "prismatic", "damping": 20.0, "friction": 0.05, "travel_of_depth": 0.8},
     "door_bottom": {"type": "revolute", "damping": 0.3, "friction": 0.05, "range": math.pi / 2},
     "door_left": {"type": "revolute", "damping": 0.3, "friction": 0.05, "range": math.pi / 2},
     "door_right": {"type": "revolute", "damping": 0.3, "friction": 0.05, "range": math.pi / 2},
@@ -288,6 +289,8 @@ def _link_geometry(details: dict, est: JointEstimate, cfg: ArticulationConfig):
         lo[2] = 0.0
     occ_a = carve_grid(cap_a, T, lo, hi, cfg.fusion, "state A")
     occ_b = carve_grid(cap_b, T, lo, hi, cfg.fusion, "state B")
+    if plane is not None:
+        occ_a, occ_b = floor_fix(occ_a, cfg.fusion), floor_fix(occ_b, cfg.fusion)
     dims = np.array(occ_a.shape)
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in dims], indexing="ij"), -1).reshape(-1, 3)
     c_w = (lo + (idx + 0.5) * vs) @ T[:3, :3].T + T[:3, 3]
@@ -440,7 +443,8 @@ def fit_template(capture, template: str, out_dir=None, name: str = "articulated"
     hi = np.ceil(p_t.max(0) / vs) * vs + cfg.fusion.pad_voxels * vs
     if plane is not None:
         lo[2] = 0.0
-    occ = ndimage.binary_fill_holes(carve_grid(cap, T, lo, hi, cfg.fusion))
+    occ = carve_grid(cap, T, lo, hi, cfg.fusion)
+    occ = ndimage.binary_fill_holes(floor_fix(occ, cfg.fusion) if plane is not None else occ)
     dims = np.array(occ.shape)
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in dims], indexing="ij"), -1).reshape(-1, 3)
     c = lo + (idx + 0.5) * vs

@@ -342,6 +342,21 @@ def _table(scene, half=(0.6, 0.6), color=(0.55, 0.42, 0.30, 1.0)):
     return b.build_static(name="table")
 
 
+def make_camera(scene, width: int, height: int, fovy: float, near: float, far: float):
+    """A camera with SAPIEN's ``default`` shader whatever the global one is (ManiSkill switches the
+    global shader to ``minimal``, which renders no ``Position`` picture)."""
+    import sapien
+
+    shader = os.path.join(os.path.dirname(sapien.__file__), "vulkan_shader", "default")
+    cam = sapien.render.RenderCameraComponent(width, height, shader)
+    cam.set_fovy(fovy, compute_x=True)
+    cam.near, cam.far = near, far
+    ent = sapien.Entity()
+    ent.add_component(cam)
+    scene.add_entity(ent)
+    return cam
+
+
 def object_bounds(pkg: dict, poses: dict[str, np.ndarray]) -> np.ndarray:
     import trimesh
 
@@ -390,7 +405,7 @@ def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: 
     fovy = math.radians(cfg.fovy_deg)
     radius = float(np.linalg.norm(hi - lo)) / 2
     distance = cfg.distance or max(0.35, 1.3 * radius / math.tan(fovy / 2) * max(1.0, cfg.height / cfg.width))
-    cam = scene.add_camera("capture", cfg.width, cfg.height, fovy, 0.02, cfg.depth_max + 1.0)
+    cam = make_camera(scene, cfg.width, cfg.height, fovy, 0.02, cfg.depth_max + 1.0)
     K = cam.get_intrinsic_matrix()
     lut = np.zeros(max(ids) + 1, dtype=np.uint16)
     for sid, inst in ids.items():

@@ -227,7 +227,19 @@ def carve_solid(cap: Capture, seg: Segment, plane: Plane | None, cfg: FusionConf
     hi = np.ceil(p_t.max(0) / vs) * vs + cfg.pad_voxels * vs
     if plane is not None:
         lo[2] = 0.0
-    return carve_grid(cap, T, lo, hi, cfg, what=f"object {seg.id}"), lo, T
+    solid = carve_grid(cap, T, lo, hi, cfg, what=f"object {seg.id}")
+    return (floor_fix(solid, cfg) if plane is not None else solid), lo, T
+
+
+def floor_fix(solid: np.ndarray, cfg: FusionConfig) -> np.ndarray:
+    """Voxels within a carving margin of the table cannot be seen free (the table reading lies just
+    behind them), so the bottom layers would stay solid everywhere: a bottom voxel is kept only
+    where the voxel above it is solid too."""
+    out = solid.copy()
+    layers = int(np.ceil(2 * cfg.carve_margin_voxels)) + 1
+    for k in reversed(range(min(layers, out.shape[2] - 1))):
+        out[:, :, k] &= out[:, :, k + 1]
+    return out
 
 
 def carve_grid(cap: Capture, T: np.ndarray, lo: np.ndarray, hi: np.ndarray, cfg: FusionConfig,

@@ -160,7 +160,7 @@ def drawer_cabinet(seed: int = 0) -> AssetSpec:
     links = [_link("carcass", carcass, 6.0, wood), _link("drawer", drawer + handle, 1.2, visual_parts=drawer_vis)]
     joints = [{"name": "drawer_joint", "type": "prismatic", "parent": "carcass", "child": "drawer",
                "axis": [-1.0, 0.0, 0.0], "origin": {"xyz": [x0, 0.0, H / 2], "rpy": [0.0, 0.0, 0.0]},
-               "limits": [0.0, float(travel)], "damping": 20.0, "friction": 2.0}]  # a damped slide
+               "limits": [0.0, float(travel)], "damping": 20.0, "friction": 0.05}]  # a damped slide
     # grasp the bar from the front: approach along +x (TCP z), fingers closing along z
     kp = {
         "handle": {"link": "drawer", "position": [-handle_off, 0.0, 0.0], "orientation": [0.5, 0.5, 0.5, 0.5]},

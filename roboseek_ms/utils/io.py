@@ -10,13 +10,16 @@ from pathlib import Path
 
 
 def save_atomic(obj, path: str | os.PathLike) -> None:
-    """JSON for ``.json`` paths (``default=str`` for paths and the like), ``torch.save`` otherwise."""
+    """JSON for ``.json`` paths (``default=str`` for paths and the like), ``torch.save`` otherwise;
+    a callable ``obj`` is called with the temporary path and writes it itself."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}-", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
-        if path.suffix == ".json":
+        if callable(obj):
+            obj(tmp)
+        elif path.suffix == ".json":
             Path(tmp).write_text(json.dumps(obj, indent=2, default=str))
         else:
             import torch
