@@ -1,0 +1,499 @@
+"""The cross-entropy method over a Gaussian attention space (RoboSeek, Algorithm 1).
+
+Each iteration draws ``m`` keypoint candidates from N(mu, Sigma), runs ``n`` rollouts of each (all
+``m*n`` of them in ONE batched ``evaluate`` call), averages the ``n`` returns per candidate, keeps the
+top ``k`` candidates (the elites), refits mu and Sigma to the elites, and stops when ||Sigma|| < eps
+or after T iterations.
+
+Conventions
+-----------
+* A keypoint pose is a D-vector. The default is positions only, ``[x, y, z]`` (D=3, metres, robot
+  base frame); the orientation then stays at a reference quaternion. Optionally
+  ``[x, y, z, rx, ry, rz]`` (D=6): ``r`` is a rotation vector (axis * angle, radians) *relative to a
+  reference quaternion, in the reference's own frame*: ``q = q_ref * exp(r)``, the same convention as
+  :class:`~roboseek_ms.tasks.attention.AttentionSpace`'s tilt and twist. Quaternions are wxyz.
+  :func:`pose_vector_to_pose` and :func:`pose_to_pose_vector` convert, batched, in torch.
+* ||Sigma|| is the **Frobenius** norm. It bounds the spectral norm from above
+  (||S||_2 <= ||S||_F <= sqrt(D) ||S||_2), so ``eps`` in Frobenius is the stricter stop. Sigma is in
+  squared units (m^2 for positions; rad^2 for rotation-vector entries, which then dominate a 6-D norm).
+* The elites' covariance is the **maximum-likelihood** estimate (divide by ``k``, about the elites'
+  own mean), then ``min_std**2 * I`` is added so Sigma stays positive-definite and never collapses.
+* Candidate ``i``'s rollouts are rows ``i*n .. i*n+n-1`` of the batch (``repeat_interleave``).
+* Every iteration evaluates before it tests the stop rule, so a run has at least one iteration; the
+  rule is tested on the refitted Sigma.
+
+A known limit of the method (not of this code): with the paper's update the mean travels only about
+2-3 prior standard deviations in total before Sigma collapses, so the prior's Sigma must cover the
+prior's error. ``noise_std``/``noise_decay`` (off by default) add the decaying extra noise of "noisy
+CEM" (Szita and Lorincz, 2006) for priors that are far off.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from roboseek_ms.utils.geometry import quat_mul
+from roboseek_ms.utils.io import save_atomic
+
+DEFAULT_REF_QUAT = (0.0, 1.0, 0.0, 0.0)
+"""The reference orientation (wxyz) when none is given: the TCP's approach axis straight down, as
+:class:`~roboseek_ms.tasks.attention.AttentionSpace`'s default centre."""
+
+
+# ----------------------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class CEMConfig:
+    """Parameters of Algorithm 1. Defaults: m=16 candidates x n=4 rollouts, k=4 elites, T=8."""
+
+    m: int = 16
+    """Candidates sampled from N(mu, Sigma) per iteration."""
+    n: int = 4
+    """Rollouts per candidate; the candidate's return is their mean."""
+    k: int = 4
+    """Elites (top-k candidates by mean return) that mu and Sigma are refitted to. With k <= D the
+    elites' covariance is rank-deficient (only min_std keeps it definite): prefer k > D."""
+    max_iters: int = 8
+    """T: the most iterations."""
+    eps: float = 1e-5
+    """Stop when the refitted covariance's Frobenius norm ||Sigma||_F < eps (squared units)."""
+    min_std: float = 1e-4
+    """``min_std**2 * I`` is added to every refitted Sigma so that it never collapses."""
+    seed: int = 0
+    """Seed of the sampling generator (rollout noise is the evaluator's business)."""
+    noise_std: float = 0.0
+    """Extension, off by default (the paper's algorithm): extra std added to every refitted Sigma's
+    diagonal, ``(noise_std * noise_decay**t)**2 * I`` after iteration t (0-based)."""
+    noise_decay: float = 0.8
+    """Per-iteration factor of ``noise_std``; in (0, 1]."""
+
+    def __post_init__(self):
+        for name in ("m", "n", "k", "max_iters", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise TypeError(f"CEM config: {name}={v!r} must be an integer")
+        for name in ("m", "n", "k", "max_iters"):
+            v = getattr(self, name)
+            if v <= 0:
+                raise ValueError(f"CEM config: {name}={v} must be a positive integer")
+        for name in ("eps", "min_std", "noise_decay"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"CEM config: {name}={v!r} must be a positive finite number")
+        if not (isinstance(self.noise_std, (int, float)) and math.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ValueError(f"CEM config: noise_std={self.noise_std!r} must be a finite number >= 0")
+        if self.noise_decay > 1:
+            raise ValueError(f"CEM config: noise_decay={self.noise_decay} must be in (0, 1]")
+        if self.k > self.m:
+            raise ValueError(f"CEM config: k={self.k} elites > m={self.m} candidates")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------- the space
+def _as_float64(x, name: str) -> torch.Tensor:
+    try:
+        t = torch.as_tensor(x, dtype=torch.float64).detach().to("cpu").clone()
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"GaussianSpace: {name} must be numeric, got {x!r}") from e
+    if not torch.isfinite(t).all():
+        raise ValueError(f"GaussianSpace: {name} must be finite, got {t.tolist()}")
+    return t
+
+
+class GaussianSpace:
+    """The attention space N(mean, cov) over D-vector keypoint poses (see the module's conventions).
+
+    Stored as float64 CPU tensors. ``cov`` must be symmetric (to a relative 1e-6, then symmetrised)
+    and positive-definite.
+    """
+
+    def __init__(self, mean, cov):
+        mean = _as_float64(mean, "mean")
+        cov = _as_float64(cov, "cov")
+        if mean.ndim != 1 or mean.numel() == 0:
+            raise ValueError(f"GaussianSpace: mean must be a [D] vector, got shape {list(mean.shape)}")
+        d = mean.numel()
+        if cov.shape != (d, d):
+            raise ValueError(f"GaussianSpace: cov must be [D, D] = [{d}, {d}] for a mean of D={d}, "
+                             f"got shape {list(cov.shape)}")
+        asym = (cov - cov.T).abs().max().item()
+        scale = cov.abs().max().item()
+        if asym > 1e-6 * scale:
+            raise ValueError(f"GaussianSpace: cov must be symmetric, max |cov - cov^T| = {asym:.3g} "
+                             f"(max |cov| = {scale:.3g})")
+        cov = (cov + cov.T) / 2
+        chol, info = torch.linalg.cholesky_ex(cov)
+        if info.item() != 0:
+            eig = torch.linalg.eigvalsh(cov).min().item()
+            raise ValueError(f"GaussianSpace: cov must be positive-definite, its smallest eigenvalue is {eig:.3g}")
+        self.mean, self.cov, self._chol = mean, cov, chol
+
+    @classmethod
+    def diagonal(cls, mean, std) -> GaussianSpace:
+        """N(mean, diag(std**2)); ``std`` a number or one per dimension."""
+        mean = _as_float64(mean, "mean")
+        std = _as_float64(std, "std")
+        if mean.ndim != 1 or std.ndim > 1 or (std.ndim == 1 and std.shape != mean.shape):
+            raise ValueError(f"GaussianSpace.diagonal: std must be a number or [D={mean.numel()}] values, "
+                             f"got shape {list(std.shape)} for a mean of shape {list(mean.shape)}")
+        std = std.expand(mean.shape)
+        if (std <= 0).any():
+            raise ValueError(f"GaussianSpace: std must be > 0, got {std.tolist()}")
+        return cls(mean, torch.diag(std**2))
+
+    @property
+    def dim(self) -> int:
+        return self.mean.numel()
+
+    @property
+    def std(self) -> torch.Tensor:
+        """Per-dimension standard deviations, sqrt(diag(cov))."""
+        return self.cov.diagonal().sqrt()
+
+    def cov_norm(self) -> float:
+        """||cov||, Frobenius (the stop rule's norm)."""
+        return torch.linalg.matrix_norm(self.cov, ord="fro").item()
+
+    def sample(self, m: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """m draws, [m, D] float64 on the CPU: mean + L z with cov = L L^T, z ~ N(0, I)."""
+        z = torch.randn(m, self.dim, generator=generator, dtype=torch.float64)
+        return self.mean + z @ self._chol.T
+
+    def to_dict(self) -> dict:
+        return {"mean": self.mean.tolist(), "cov": self.cov.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> GaussianSpace:
+        missing = {"mean", "cov"} - set(d)
+        if missing:
+            raise ValueError(f"GaussianSpace.from_dict: missing field(s) {sorted(missing)}")
+        return cls(d["mean"], d["cov"])
+
+    def __repr__(self) -> str:
+        return f"GaussianSpace(mean={[round(v, 5) for v in self.mean.tolist()]}, std={[f'{v:.3g}' for v in self.std.tolist()]})"
+
+
+# ---------------------------------------------------------------------------- pose conversion
+def _rotvec_to_quat(r: torch.Tensor) -> torch.Tensor:
+    theta = r.norm(dim=-1, keepdim=True)
+    small = theta < 1e-8
+    safe = torch.where(small, torch.ones_like(theta), theta)
+    # sin(theta/2)/theta, -> 1/2 - theta^2/48 for tiny angles
+    k = torch.where(small, 0.5 - theta**2 / 48, torch.sin(safe / 2) / safe)
+    return torch.cat([torch.cos(theta / 2), r * k], -1)
+
+
+def _quat_to_rotvec(q: torch.Tensor) -> torch.Tensor:
+    q = torch.where(q[..., :1] < 0, -q, q)  # the short way round: angle in [0, pi]
+    w, v = q[..., :1], q[..., 1:]
+    s = v.norm(dim=-1, keepdim=True)
+    theta = 2 * torch.atan2(s, w)
+    small = s < 1e-8
+    safe = torch.where(small, torch.ones_like(s), s)
+    k = torch.where(small, 2 / w.clamp_min(1e-12), theta / safe)
+    return v * k
+
+
+def _conj(q: torch.Tensor) -> torch.Tensor:
+    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
+
+
+def _ref(ref_quat, n: int, like: torch.Tensor) -> torch.Tensor:
+    ref = torch.as_tensor(ref_quat, dtype=like.dtype, device=like.device)
+    if ref.shape[-1] != 4 or ref.ndim > 2 or (ref.ndim == 2 and ref.shape[0] not in (1, n)):
+        raise ValueError(f"ref_quat must be [4] or [N={n}, 4] (wxyz), got shape {list(ref.shape)}")
+    ref = ref / ref.norm(dim=-1, keepdim=True)
+    return ref.expand(n, 4)
+
+
+def pose_vector_to_pose(vec: torch.Tensor, ref_quat=DEFAULT_REF_QUAT) -> tuple[torch.Tensor, torch.Tensor]:
+    """D-vectors -> poses. ``vec`` [N, 3] (positions; quat = ref) or [N, 6] (positions and a rotation
+    vector r: quat = ref * exp(r)); a single [D] vector is taken as N=1. ``ref_quat`` [4] or [N, 4],
+    wxyz. Returns positions [N, 3] and unit quaternions [N, 4] (wxyz), in ``vec``'s dtype and device."""
+    vec = torch.as_tensor(vec)
+    if not vec.is_floating_point():
+        vec = vec.to(torch.get_default_dtype())
+    if vec.ndim == 1:
+        vec = vec[None]
+    if vec.ndim != 2 or vec.shape[-1] not in (3, 6):
+        raise ValueError(f"pose vectors must be [N, 3] or [N, 6], got shape {list(vec.shape)}")
+    n = vec.shape[0]
+    ref = _ref(ref_quat, n, vec)
+    pos = vec[:, :3]
+    if vec.shape[-1] == 3:
+        return pos.clone(), ref.clone()
+    q = quat_mul(ref, _rotvec_to_quat(vec[:, 3:]))
+    return pos.clone(), q / q.norm(dim=-1, keepdim=True)
+
+
+def pose_to_pose_vector(pos: torch.Tensor, quat: torch.Tensor | None = None,
+                        ref_quat=DEFAULT_REF_QUAT) -> torch.Tensor:
+    """Poses -> D-vectors, the inverse of :func:`pose_vector_to_pose`. ``pos`` [N, 3]; without
+    ``quat`` the vectors are positions only ([N, 3]); with ``quat`` [N, 4] (wxyz) they are
+    ``[pos, r]`` ([N, 6]) with r = log(ref^-1 * quat), |r| <= pi."""
+    pos = torch.as_tensor(pos)
+    if not pos.is_floating_point():
+        pos = pos.to(torch.get_default_dtype())
+    if pos.ndim == 1:
+        pos = pos[None]
+    if pos.ndim != 2 or pos.shape[-1] != 3:
+        raise ValueError(f"positions must be [N, 3], got shape {list(pos.shape)}")
+    if quat is None:
+        return pos.clone()
+    quat = torch.as_tensor(quat, dtype=pos.dtype, device=pos.device)
+    if quat.ndim == 1:
+        quat = quat[None]
+    if quat.shape != (pos.shape[0], 4):
+        raise ValueError(f"quaternions must be [N={pos.shape[0]}, 4] (wxyz), got shape {list(quat.shape)}")
+    ref = _ref(ref_quat, pos.shape[0], pos)
+    dq = quat_mul(_conj(ref), quat / quat.norm(dim=-1, keepdim=True))
+    return torch.cat([pos, _quat_to_rotvec(dq)], -1)
+
+
+# ------------------------------------------------------------------------------------ the loop
+@dataclass
+class CEMResult:
+    """What :func:`cross_entropy_method` found."""
+
+    space: GaussianSpace
+    """The final (refitted) attention space; its mean is the keypoint the executor uses."""
+    best: torch.Tensor
+    """The candidate with the highest mean return over all iterations, [D] float64 (optimistic
+    under rollout noise: it won a maximum)."""
+    best_return: float
+    iterations: int
+    rollouts: int
+    """Env rollouts run in all: iterations * m * n."""
+    stopped_by: str
+    """"eps" (||Sigma||_F < eps), "max_iters" (T reached) or "callback" (the callback asked)."""
+    history: list[dict] = field(default_factory=list)
+    """One record per iteration; see :func:`cross_entropy_method`."""
+    config: CEMConfig = field(default_factory=CEMConfig)
+    initial: GaussianSpace | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "space": self.space.to_dict(),
+            "initial": self.initial.to_dict() if self.initial is not None else None,
+            "best": self.best.tolist(),
+            "best_return": self.best_return,
+            "iterations": self.iterations,
+            "rollouts": self.rollouts,
+            "stopped_by": self.stopped_by,
+            "cov_norm": "frobenius",
+            "config": self.config.as_dict(),
+            "history": self.history,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> CEMResult:
+        return cls(
+            space=GaussianSpace.from_dict(d["space"]),
+            best=torch.tensor(d["best"], dtype=torch.float64),
+            best_return=float(d["best_return"]),
+            iterations=int(d["iterations"]),
+            rollouts=int(d["rollouts"]),
+            stopped_by=str(d["stopped_by"]),
+            history=list(d.get("history", [])),
+            config=CEMConfig(**d.get("config", {})),
+            initial=GaussianSpace.from_dict(d["initial"]) if d.get("initial") else None,
+        )
+
+
+Evaluate = Callable[[torch.Tensor], torch.Tensor]
+
+
+def cross_entropy_method(evaluate: Evaluate, space0: GaussianSpace, cfg: CEMConfig = CEMConfig(),
+                         progress: bool = True,
+                         callback: Callable[[dict, GaussianSpace], bool | None] | None = None) -> CEMResult:
+    """Refine ``space0`` with Algorithm 1.
+
+    ``evaluate(batch)`` gets the whole iteration at once: ``batch`` is a float32 CPU tensor
+    ``[m*n, D]``, each candidate repeated n times (candidate i in rows i*n .. i*n+n-1); it runs all
+    ``m*n`` rollouts together (one batched env of ``num_envs = m*n``; move the tensor to the env's
+    device) and returns their returns, ``[m*n]`` (any device). It is called exactly once per
+    iteration.
+
+    ``callback(record, space)`` runs after each iteration with that iteration's history record and the
+    refitted space; a truthy return stops the run (``stopped_by="callback"``).
+
+    History records (plain JSON types): ``iteration`` (1-based), ``mean``/``cov`` (the distribution
+    the candidates were drawn from), ``candidates`` [m][D], ``returns`` [m] (mean per candidate),
+    ``returns_std`` [m] (over its n rollouts), ``elite_indices`` [k] (best first), ``mean_return``
+    (over candidates), ``elite_return`` (mean over elites), ``best_return`` (this iteration's best
+    candidate), ``new_mean``/``new_cov`` (the refit), ``cov_norm`` (||new_cov||_F), ``noise_std``.
+    """
+    from tqdm.auto import tqdm
+
+    if not isinstance(space0, GaussianSpace):
+        raise TypeError(f"space0 must be a GaussianSpace, got {type(space0).__name__}")
+    m, n, k, d = cfg.m, cfg.n, cfg.k, space0.dim
+    floor_norm = cfg.min_std**2 * math.sqrt(d)
+    if floor_norm >= cfg.eps:
+        warnings.warn(f"CEM: min_std={cfg.min_std} alone gives ||Sigma||_F >= {floor_norm:.3g} >= eps={cfg.eps}; "
+                      "the eps stop can never fire", stacklevel=2)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    eye = torch.eye(d, dtype=torch.float64)
+    space = space0
+    history: list[dict] = []
+    best, best_return = space0.mean.clone(), -math.inf
+    stopped_by = "max_iters"
+
+    bar = tqdm(total=cfg.max_iters, disable=not progress, desc="CEM", unit="it")
+    try:
+        for t in range(cfg.max_iters):
+            cands = space.sample(m, gen)  # [m, D]
+            batch = cands.repeat_interleave(n, dim=0).to(torch.float32)  # [m*n, D]
+            out = evaluate(batch)
+            ret = torch.as_tensor(out).detach().to("cpu", torch.float64)
+            if ret.numel() != m * n or ret.ndim not in (1, 2) or (ret.ndim == 2 and ret.shape[1] != 1):
+                raise ValueError(f"CEM: evaluate must return [m*n] = [{m * n}] returns for a batch of "
+                                 f"[{m * n}, {d}], got shape {list(ret.shape)}")
+            ret = ret.reshape(m, n)
+            if not torch.isfinite(ret).all():
+                bad = (~torch.isfinite(ret)).reshape(-1).nonzero().flatten().tolist()
+                raise ValueError(f"CEM: evaluate returned non-finite returns in rows {bad[:10]}"
+                                 f"{' ...' if len(bad) > 10 else ''} (iteration {t + 1})")
+            returns = ret.mean(1)  # [m]
+            elite_idx = returns.topk(k).indices  # best first
+            elites = cands[elite_idx]
+            new_mean = elites.mean(0)
+            dev = elites - new_mean
+            new_cov = dev.T @ dev / k  # maximum likelihood
+            noise = cfg.noise_std * cfg.noise_decay**t
+            new_cov = (new_cov + new_cov.T) / 2 + (cfg.min_std**2 + noise**2) * eye
+            new_space = GaussianSpace(new_mean, new_cov)
+            norm = new_space.cov_norm()
+
+            i_best = int(elite_idx[0])
+            if returns[i_best].item() > best_return:
+                best, best_return = cands[i_best].clone(), returns[i_best].item()
+            record = {
+                "iteration": t + 1,
+                "mean": space.mean.tolist(),
+                "cov": space.cov.tolist(),
+                "candidates": cands.tolist(),
+                "returns": returns.tolist(),
+                "returns_std": (ret.std(1, unbiased=False)).tolist(),
+                "elite_indices": elite_idx.tolist(),
+                "mean_return": returns.mean().item(),
+                "elite_return": returns[elite_idx].mean().item(),
+                "best_return": returns[i_best].item(),
+                "new_mean": new_mean.tolist(),
+                "new_cov": new_space.cov.tolist(),
+                "cov_norm": norm,
+                "noise_std": noise,
+            }
+            history.append(record)
+            space = new_space
+            bar.update(1)
+            bar.set_postfix(best=f"{best_return:.4g}", cov=f"{norm:.2e}")
+            if callback is not None and callback(record, space):
+                stopped_by = "callback"
+                break
+            if norm < cfg.eps:
+                stopped_by = "eps"
+                break
+    finally:
+        bar.close()
+
+    it = len(history)
+    return CEMResult(space=space, best=best, best_return=best_return, iterations=it, rollouts=it * m * n,
+                     stopped_by=stopped_by, history=history, config=cfg, initial=space0)
+
+
+# --------------------------------------------------------------------------------- outputs
+def _write_text(path: str, text: str) -> None:
+    with open(path, "w") as f:
+        f.write(text)
+
+
+def save_history(result: CEMResult, path_json: str | os.PathLike) -> Path:
+    """The result and its per-iteration history as JSON, written atomically."""
+    text = json.dumps(result.to_dict(), indent=2, allow_nan=False)
+    save_atomic(lambda tmp: _write_text(tmp, text), path_json)
+    return Path(path_json)
+
+
+def load_history(path_json: str | os.PathLike) -> CEMResult:
+    return CEMResult.from_dict(json.loads(Path(path_json).read_text()))
+
+
+def _dim_labels(d: int) -> list[str]:
+    names = ["x", "y", "z", "rx", "ry", "rz"]
+    return names[:d] if d in (3, 6) else [f"d{i}" for i in range(d)]
+
+
+def plot_history(result: CEMResult, path_png: str | os.PathLike) -> Path:
+    """Three panels: (a) returns per iteration (mean over candidates, elite mean, iteration best),
+    (b) ||Sigma||_F per iteration (log axis, iteration 0 is the prior) with eps, (c) the mean's
+    trajectory per dimension as the offset from the prior mean, with a +-1 std band. Agg backend, no
+    pyplot state; written atomically."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
+    h = result.history
+    its = [r["iteration"] for r in h]
+    fig = Figure(figsize=(15, 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax_r, ax_s, ax_m = fig.subplots(1, 3)
+
+    ax_r.plot(its, [r["mean_return"] for r in h], "o-", label="mean of candidates")
+    ax_r.plot(its, [r["elite_return"] for r in h], "s-", label=f"elite mean (k={result.config.k})")
+    ax_r.plot(its, [r["best_return"] for r in h], "^-", label="best candidate")
+    ax_r.set(xlabel="iteration", ylabel=f"return (mean of n={result.config.n} rollouts)", title="(a) return")
+    ax_r.legend(fontsize=8)
+
+    if h:
+        prior = GaussianSpace(h[0]["mean"], h[0]["cov"])
+        means = torch.tensor([h[0]["mean"]] + [r["new_mean"] for r in h], dtype=torch.float64)
+        stds = torch.stack([prior.std] + [torch.tensor(r["new_cov"], dtype=torch.float64).diagonal().sqrt() for r in h])
+        norms = [prior.cov_norm()] + [r["cov_norm"] for r in h]
+    else:
+        means = result.space.mean[None]
+        stds = result.space.std[None]
+        norms = [result.space.cov_norm()]
+    x = list(range(len(norms)))
+    ax_s.semilogy(x, norms, "o-", label=r"$\|\Sigma\|_F$")
+    ax_s.axhline(result.config.eps, color="r", ls="--", label=f"eps = {result.config.eps:g}")
+    ax_s.set(xlabel="iteration (0 = prior)", ylabel=r"$\|\Sigma\|_F$", title=r"(b) covariance norm")
+    ax_s.legend(fontsize=8)
+
+    off = means - means[0]
+    for j, lab in enumerate(_dim_labels(off.shape[1])):
+        (line,) = ax_m.plot(x, off[:, j].tolist(), "o-", label=lab)
+        ax_m.fill_between(x, (off[:, j] - stds[:, j]).tolist(), (off[:, j] + stds[:, j]).tolist(),
+                          color=line.get_color(), alpha=0.15)
+    ax_m.set(xlabel="iteration (0 = prior)", ylabel="mean - prior mean (+-1 std)", title="(c) mean trajectory")
+    ax_m.legend(fontsize=8)
+    for ax in (ax_r, ax_s, ax_m):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    fig.suptitle(f"CEM: {result.iterations} iterations, {result.rollouts} rollouts, stopped by {result.stopped_by}; "
+                 f"best return {result.best_return:.4g}", fontsize=10)
+    fig.tight_layout()
+    save_atomic(lambda tmp: fig.savefig(tmp, format="png"), path_png)
+    return Path(path_png)
+
+
+__all__ = [
+    "DEFAULT_REF_QUAT",
+    "CEMConfig",
+    "CEMResult",
+    "GaussianSpace",
+    "cross_entropy_method",
+    "load_history",
+    "plot_history",
+    "pose_to_pose_vector",
+    "pose_vector_to_pose",
+    "save_history",
+]
