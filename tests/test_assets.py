@@ -303,3 +303,23 @@ def test_writing_is_atomic_and_refuses_degenerate_parts(tmp_path):
         make_object("teapot")
     assert set(LIBRARY) >= {"banana", "bread", "cup", "drawer_cabinet", "oven", "microwave", "spoon", "basting_brush",
                             "grill", "skewers", "pan", "pan_lid", "cereal_container", "cereal", "food"}
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA for physx_cuda (none on this machine)")
+def test_packages_load_on_the_gpu_simulator_with_one_shape_per_part(library):
+    """The same builder on physx_cuda, several sub-scenes: shapes per sub-scene equal convex parts."""
+    dirs = [library["banana"], library["drawer_cabinet"], library["oven"]]
+    AssetDropEnv.package_dirs = dirs
+    env = AssetDropEnv(robot_uids="piper", obs_mode="state_dict", num_envs=4, sim_backend="physx_cuda")
+    try:
+        env.reset(seed=0)
+        for path, entity in zip(dirs, env.assets):
+            parts = sum(len(lk["collision_parts"]) for lk in read_package(path)["links"])
+            assert collision_shape_count(entity) == parts, path.name
+        zero = torch.zeros(4, env.action_space.shape[0], device=env.device)
+        for _ in range(20):
+            env.step(zero)
+        assert torch.isfinite(env.assets[0].pose.p).all()
+    finally:
+        env.close()

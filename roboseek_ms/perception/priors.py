@@ -10,6 +10,9 @@ Conventions
   and its centre is ``(i + 0.5, j + 0.5)``: that is what SAPIEN's intrinsics mean (a renderer's
   ``cx = W / 2`` is the image centre, on a pixel corner), so the image spans ``[0, W) x [0, H)``. For a
   real camera calibrated with OpenCV (pixel centres on integers) pass ``pixel_center=0.0``.
+  Capture folders use OpenCV's convention (``roboseek capture`` shifts SAPIEN's principal point by
+  half a pixel when it writes ``cameras.json``), so ``CameraView.from_frame`` and
+  ``CameraView.from_capture`` default to ``pixel_center=0.0``.
 - ``depth`` is the z coordinate in the camera frame (not the range along the ray), metres, 0 = no
   reading.
 - Quaternions are ``wxyz`` (SAPIEN / ManiSkill), world frame.
@@ -98,12 +101,12 @@ class CameraView:
         return self.cam_to_world[:3, 3].copy()
 
     @classmethod
-    def from_frame(cls, frame, K, pixel_center: float = 0.5) -> CameraView:
+    def from_frame(cls, frame, K, pixel_center: float = 0.0) -> CameraView:
         """From a capture :class:`~roboseek_ms.reconstruct.capture.Frame` and the capture's ``K``."""
         return cls(frame.color, frame.depth, K, frame.cam_to_world, pixel_center)
 
     @classmethod
-    def from_capture(cls, capture, frame: int | str = 0, pixel_center: float = 0.5) -> CameraView:
+    def from_capture(cls, capture, frame: int | str = 0, pixel_center: float = 0.0) -> CameraView:
         """Frame ``frame`` (an index or a frame id) of a loaded capture (``load_capture(dir)``)."""
         if isinstance(frame, str):
             found = [f for f in capture.frames if f.id == frame]

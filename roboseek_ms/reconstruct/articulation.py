@@ -355,8 +355,9 @@ def _write_two_link(out_dir, name, m_fixed, m_mov, surf_t, est: JointEstimate, T
     else:
         tmpl = tmpl or TEMPLATES["door_left"]
         limits = [0.0, float(max(est.value, tmpl.get("range", 0.0)))]
-    hull_f, _ = decompose(fixed_p, CoacdConfig())
-    hull_m, _ = decompose(mov_c, CoacdConfig())
+    # at most 32 hulls for the whole object: 24 for the fixed link, 8 for the moving one
+    hull_f, _ = decompose(fixed_p, CoacdConfig(max_convex_hull=24))
+    hull_m, _ = decompose(mov_c, CoacdConfig(max_convex_hull=8))
     links = []
     for lname, mesh, hulls in (("base", fixed_p, hull_f), ("moving", mov_c, hull_m)):
         mass = float(mesh.volume * density)

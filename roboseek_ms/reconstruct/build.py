@@ -165,7 +165,7 @@ def reconstruct_capture(capture_dir: str | os.PathLike, out_dir: str | os.PathLi
         t = time.time()
         name = names[k] if names else f"object_{seg.id}"
         bar.set_postfix_str(f"{name}: fuse")
-        rec = reconstruct_object(cap, seg, plane, cfg.fusion)
+        rec = reconstruct_object(cap, seg, plane, cfg.fusion, progress=progress)
         t_fuse = time.time() - t
         if not is_closed(rec.mesh) or rec.mesh.volume <= 0:
             raise ValueError(f"{capture_dir}: object {seg.id} ({name}) gives a mesh that is not closed "

@@ -2,8 +2,9 @@
 
 The folder (DESIGN.md contract)::
 
-    cameras.json              width, height, intrinsics (3x3, pixels), depth_scale (depth units per
-                              metre), frames: [{"id", "cam_to_world" (4x4, OpenCV axes)}]
+    cameras.json              width, height, intrinsics (3x3, pixels, OpenCV: pixel centres on
+                              integers), depth_scale (depth units per metre),
+                              frames: [{"id", "cam_to_world" (4x4, OpenCV axes)}]
     frames/<id>.color.png     8-bit RGB
     frames/<id>.depth.png     16-bit, 0 = no reading
     frames/<id>.mask.png      optional, 16-bit instance ids (0 = background)
@@ -406,7 +407,11 @@ def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: 
     radius = float(np.linalg.norm(hi - lo)) / 2
     distance = cfg.distance or max(0.35, 1.3 * radius / math.tan(fovy / 2) * max(1.0, cfg.height / cfg.width))
     cam = make_camera(scene, cfg.width, cfg.height, fovy, 0.02, cfg.depth_max + 1.0)
-    K = cam.get_intrinsic_matrix()
+    # SAPIEN's matrix puts pixel i's centre at i + 0.5; capture folders follow OpenCV (centres on
+    # integers, as calibrated real cameras and open3d's integration take them)
+    K = cam.get_intrinsic_matrix().astype(np.float64)
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
     lut = np.zeros(max(ids) + 1, dtype=np.uint16)
     for sid, inst in ids.items():
         lut[sid] = inst

@@ -232,11 +232,11 @@ def carve_solid(cap: Capture, seg: Segment, plane: Plane | None, cfg: FusionConf
 
 
 def floor_fix(solid: np.ndarray, cfg: FusionConfig) -> np.ndarray:
-    """Voxels within a carving margin of the table cannot be seen free (the table reading lies just
-    behind them), so the bottom layers would stay solid everywhere: a bottom voxel is kept only
-    where the voxel above it is solid too."""
+    """Voxels lower than the carving margin cannot be seen free (the table reading lies within the
+    margin behind them), so the bottom layer would stay solid everywhere: a bottom voxel is kept
+    only where the voxel above it is solid too."""
     out = solid.copy()
-    layers = int(np.ceil(2 * cfg.carve_margin_voxels)) + 1
+    layers = int(np.ceil(cfg.carve_margin_voxels))
     for k in reversed(range(min(layers, out.shape[2] - 1))):
         out[:, :, k] &= out[:, :, k + 1]
     return out
@@ -273,8 +273,9 @@ def seen_free(cap: Capture, pts: np.ndarray, cfg: FusionConfig, stop_at: int | N
         z = pc[:, 2]
         ok = z > 1e-3
         zs = np.where(ok, z, 1.0)
-        u = np.floor(pc[:, 0] / zs * cap.K[0, 0] + cap.K[0, 2]).astype(np.int64)
-        v = np.floor(pc[:, 1] / zs * cap.K[1, 1] + cap.K[1, 2]).astype(np.int64)
+        # OpenCV pixel centres on integers: the nearest pixel is the rounded coordinate
+        u = np.floor(pc[:, 0] / zs * cap.K[0, 0] + cap.K[0, 2] + 0.5).astype(np.int64)
+        v = np.floor(pc[:, 1] / zs * cap.K[1, 1] + cap.K[1, 2] + 0.5).astype(np.int64)
         ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
         d = np.zeros(len(z), dtype=np.float32)
         d[ok] = f.depth[v[ok], u[ok]]
