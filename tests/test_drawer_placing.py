@@ -1,0 +1,224 @@
+"""RoboSeek-DrawerPlacing-v1: both worlds, the five steps, their success predicates on scripted
+states, step keypoints, errors and the proxy-real control delay (CPU simulator)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import sapien
+import torch
+
+import roboseek_ms  # noqa: F401
+from roboseek_ms.reconstruct.package import read_package
+from roboseek_ms.tasks.drawer_placing import ENV_ID
+from roboseek_ms.tasks.steps import TaskStep, step_keypoint_pose
+
+STEPS = ["grasp_handle", "open_drawer", "grasp_banana", "place_banana", "close_drawer"]
+
+
+def make(world, **kw):
+    return gym.make(ENV_ID, robot_uids="kinova_gen3", obs_mode="state_dict", world=world, sim_backend="physx_cpu", **kw)
+
+
+@pytest.fixture(scope="module")
+def sim_env():
+    env = make("sim")
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def real_env():
+    env = make("proxy-real")
+    yield env
+    env.close()
+
+
+def hold(env):
+    """Zero arm deltas, gripper open: holds the arm where it is."""
+    a = torch.zeros(env.action_space.shape)
+    a[..., -1] = 1.0
+    return a
+
+
+def test_both_worlds_build_reset_and_expose_the_five_steps(sim_env, real_env):
+    for env in (sim_env, real_env):
+        u = env.unwrapped
+        assert u.step_names == STEPS
+        assert all(isinstance(s, TaskStep) for s in u.task_steps)
+        cabs, bans = [], []
+        for seed in (0, 1):
+            obs, info = env.reset(seed=seed)
+            cabs.append(u.cabinet.pose.raw_pose.clone())
+            bans.append(u.banana.pose.raw_pose.clone())
+            assert set(obs["extra"]) >= {"tcp_pose", "drawer_opening", "banana_pose", "handle_pose"}
+            assert int(info["step_index"][0]) == 0 and not bool(info["success"][0])
+            assert 0.55 <= float(u.cabinet.pose.p[0, 0]) <= 0.65
+            handle, _ = u.keypoint_pose("drawer_cabinet", "handle")
+            assert 0.33 < float(handle[0, :2].norm()) < 0.47  # the handle about 0.4 m from the base
+            assert float(handle[0, 0]) < float(u.cabinet.pose.p[0, 0])  # the front faces the robot
+        assert not torch.allclose(cabs[0], cabs[1]) and not torch.allclose(bans[0], bans[1])
+        env.reset(seed=0)
+        assert torch.allclose(u.cabinet.pose.raw_pose, cabs[0]), "placements are not seeded"
+    assert sim_env.unwrapped.world_params["control_delay"] == 0
+    wp = real_env.unwrapped.world_params
+    assert wp["world"] == "proxy-real" and wp["control_delay"] == 1 and wp["obs_noise_std"] > 0
+    assert set(wp["physics"]) >= {"friction_scale", "banana_mass_scale", "drawer_damping_scale"}
+
+
+def test_task_camera_gives_rgb_and_depth(sim_env):
+    sim_env.reset(seed=0)
+    im = sim_env.unwrapped.task_camera_images()
+    assert im["rgb"].shape == (1, 240, 320, 3) and im["rgb"].dtype == torch.uint8
+    assert im["depth"].shape == (1, 240, 320) and im["depth"].dtype == torch.float32
+    d = im["depth"][0]
+    assert float(d.max()) > 0.2 and float((d > 0).float().mean()) > 0.9
+    assert im["rgb"][0].float().std() > 5  # not a blank image
+
+
+def test_success_predicates_on_scripted_states(sim_env):
+    env = sim_env
+    u = env.unwrapped
+    env.reset(seed=2)
+    info = u.get_info()
+    assert not bool(info["step_success/open_drawer"][0]) and not bool(info["success"][0])
+    assert not bool(info["banana_in_drawer"][0])  # the banana on the table
+
+    u.set_drawer_opening(0.16)
+    info = u.get_info()
+    assert bool(info["step_success/open_drawer"][0]) and abs(float(info["drawer_opening"][0]) - 0.16) < 1e-4
+    assert not bool(info["step_success/close_drawer"][0]) and not bool(info["success"][0])
+
+    # the banana into the open drawer's tray, lying on its floor
+    inside, _ = u.keypoint_pose("drawer_cabinet", "inside")
+    grasp_off = torch.as_tensor(read_package(u.package_dirs["banana"])["keypoints"]["grasp"]["position"], dtype=torch.float32)
+    p = inside[0] - grasp_off + torch.tensor([0.0, 0.0, 0.0])
+    u.banana.set_pose(sapien.Pose(p.tolist(), u.drawer_link.pose.q[0].tolist()))
+    info = u.get_info()
+    assert bool(info["banana_in_drawer"][0]) and bool(info["step_success/place_banana"][0])
+    assert not bool(info["success"][0]), "the drawer is still open"
+    for _ in range(5):  # it stays in the tray under physics
+        env.step(hold(env))
+    assert bool(u.get_info()["banana_in_drawer"][0])
+
+    u.set_drawer_opening(0.0, carry_banana=True)
+    info = u.get_info()
+    assert bool(info["banana_in_drawer"][0]) and bool(info["step_success/close_drawer"][0])
+    assert bool(info["success"][0])
+
+    # the banana back on the table beside the closed drawer: no success
+    u.banana.set_pose(sapien.Pose([0.45, -0.33, 0.002]))
+    info = u.get_info()
+    assert not bool(info["banana_in_drawer"][0]) and bool(info["step_success/close_drawer"][0])
+    assert not bool(info["success"][0])
+
+
+def test_step_index_advances_and_dense_reward_grows_with_it(sim_env):
+    env = sim_env
+    u = env.unwrapped
+    env.reset(seed=3)
+    r0 = float(u.compute_dense_reward(None, None, u.get_info())[0])
+    u.step_index[:] = 1  # grasp_handle done: now the opening counts
+    u.set_drawer_opening(0.16)
+    info = u.get_info()
+    assert int(info["step_index"][0]) == 2, "open_drawer held: the index moves on"
+    r2 = float(u.compute_dense_reward(None, None, info)[0])
+    assert r2 > r0 + 1.0
+
+
+def test_step_keypoint_follows_the_drawer_link(sim_env):
+    env = sim_env
+    u = env.unwrapped
+    env.reset(seed=4)
+    kp = read_package(u.package_dirs["drawer_cabinet"])["keypoints"]["handle"]
+    step = u.step_by_name("grasp_handle")
+    assert step.keypoint == "handle" and step.object == "drawer_cabinet" and step.gripper == "open_then_close"
+
+    def by_hand():
+        link = u.cabinet.links_map[kp["link"]].pose.sp  # sub-scene 0 as a sapien.Pose
+        return link * sapien.Pose(kp["position"], kp["orientation"])
+
+    for opening in (0.0, 0.1):
+        u.set_drawer_opening(opening)
+        pos, quat = step_keypoint_pose(env, step)
+        ref = by_hand()
+        assert pos.shape == (1, 3) and quat.shape == (1, 4)
+        np.testing.assert_allclose(pos[0].numpy(), ref.p, atol=1e-5)
+        assert abs(abs(float(np.dot(quat[0].numpy(), ref.q))) - 1) < 1e-5
+    u.set_drawer_opening(0.0)
+    closed, _ = step_keypoint_pose(env, "grasp_handle")
+    u.set_drawer_opening(0.1)
+    opened, _ = step_keypoint_pose(env, "grasp_handle")
+    axis = u.cabinet.pose.to_transformation_matrix()[0, :3, :3] @ torch.tensor([-1.0, 0.0, 0.0])
+    np.testing.assert_allclose((opened - closed)[0].numpy(), (0.1 * axis).numpy(), atol=1e-4)
+    # open_drawer's target: where the handle gets at the target opening, whatever the opening now
+    target, _ = step_keypoint_pose(env, "open_drawer")
+    np.testing.assert_allclose(target[0].numpy(), (closed[0] + u.drawer_target * axis).numpy(), atol=1e-4)
+    u.set_drawer_opening(u.drawer_target)
+    now, _ = step_keypoint_pose(env, "grasp_handle")
+    np.testing.assert_allclose(now[0].numpy(), target[0].numpy(), atol=1e-4)
+    front, _ = step_keypoint_pose(env, "close_drawer")
+    np.testing.assert_allclose(front[0].numpy(), closed[0].numpy(), atol=1e-4)
+    above, _ = step_keypoint_pose(env, "place_banana")
+    inside, _ = u.keypoint_pose("drawer_cabinet", "inside")
+    assert float(above[0, 2]) > float(inside[0, 2]) + 0.05
+
+
+def test_unknown_names_and_other_robots_raise_clear_errors(sim_env):
+    u = sim_env.unwrapped
+    with pytest.raises(KeyError, match=r"unknown step 'open_oven'.*grasp_handle.*close_drawer"):
+        u.step_by_name("open_oven")
+    with pytest.raises(KeyError, match=r"unknown keypoint 'knob'.*handle.*inside"):
+        u.keypoint_pose("drawer_cabinet", "knob")
+    with pytest.raises(KeyError, match=r"unknown object 'oven'.*drawer_cabinet.*banana"):
+        u.keypoint_pose("oven", "handle")
+    with pytest.raises(ValueError, match=r"Kinova Gen3 task.*kinova_gen3.*'piper'"):
+        gym.make(ENV_ID, robot_uids="piper", obs_mode="state_dict", sim_backend="physx_cpu")
+    with pytest.raises(ValueError, match=r"unknown world 'real'.*proxy-real"):
+        make("real")
+    with pytest.raises(ValueError, match="gripper 'squeeze'"):
+        TaskStep("x", "banana", "grasp", "squeeze", reward=lambda e: 0, success=lambda e: 0)
+
+
+def test_proxy_real_applies_actions_one_step_late(sim_env, real_env):
+    moved = {}
+    for name, env in (("sim", sim_env), ("proxy-real", real_env)):
+        env.reset(seed=0)
+        arm = env.unwrapped.agent.controller.controllers["arm"]
+        t0 = arm._target_qpos.clone()
+        a = hold(env)
+        a[..., 0] = 1.0  # the largest step of joint 1 (normalised delta)
+        env.step(a)
+        t1 = arm._target_qpos.clone()
+        env.step(hold(env))
+        t2 = arm._target_qpos.clone()
+        moved[name] = (float((t1 - t0)[0, 0]), float((t2 - t1)[0, 0]))
+    d = moved["sim"][0]
+    assert d > 0.02 and moved["sim"][1] < 0.5 * d, moved  # no second move (the target is qpos + delta)
+    assert abs(moved["proxy-real"][0]) < 1e-3, moved  # the first step holds
+    assert moved["proxy-real"][1] == pytest.approx(d, rel=0.3), moved
+
+
+def test_proxy_real_observations_are_noisy_and_sim_ones_exact(sim_env, real_env):
+    for env, noisy in ((sim_env, False), (real_env, True)):
+        obs, _ = env.reset(seed=0)
+        u = env.unwrapped
+        err = float((obs["extra"]["tcp_pose"][0, :3] - u.agent.tcp_pose.p[0]).norm())
+        assert (err > 1e-5) == noisy, err
+        assert err < 0.02
+
+
+def test_sim_world_loads_given_packages(tmp_path):
+    from roboseek_ms.reconstruct.objects import write_library
+
+    pk = write_library(tmp_path, seed=5, categories=["drawer_cabinet", "banana"])
+    env = make("sim", packages=dict(pk))
+    try:
+        env.reset(seed=0)
+        u = env.unwrapped
+        assert u.package_dirs["banana"] == pk["banana"]
+        assert read_package(pk["drawer_cabinet"])["name"] == "drawer_cabinet_5"
+        assert u.step_names == STEPS
+    finally:
+        env.close()
+    with pytest.raises(KeyError, match=r"unknown package key.*'oven'.*drawer_cabinet"):
+        make("sim", packages={"oven": tmp_path})
