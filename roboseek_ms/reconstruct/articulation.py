@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from roboseek_ms.reconstruct.capture import CaptureError, load_capture
-from roboseek_ms.reconstruct.fusion import (FusionConfig, carve_grid, colorize, floor_fix, seen_free, segment,
+from roboseek_ms.reconstruct.fusion import (FusionConfig, carve_grid, colorize, floor_fix, pick_segment, seen_free,
                                             solid_mesh, surface_in, tsdf_fuse, tsdf_mesh)
 
 TEMPLATES = {
@@ -73,18 +73,6 @@ class JointEstimate:
     def as_dict(self) -> dict:
         return {"type": self.type, "axis": self.axis.tolist(), "origin": self.origin.tolist(), "value": float(self.value),
                 "fitness": float(self.fitness), "rmse_m": float(self.rmse)}
-
-
-def _object_segment(cap, cfg: FusionConfig, segment_id: int | None):
-    segs, plane = segment(cap, cfg)
-    if segment_id is None:
-        seg = max(segs, key=lambda s: len(s.points))
-    else:
-        by_id = {s.id: s for s in segs}
-        if segment_id not in by_id:
-            raise CaptureError(f"{cap.root}: no object {segment_id}; objects: {sorted(by_id)}")
-        seg = by_id[segment_id]
-    return seg, plane
 
 
 def _o3d_cloud(pts, normals=None):
@@ -242,8 +230,8 @@ def estimate_joint(capture_closed, capture_open, cfg: ArticulationConfig = Artic
                    segment_id: int | None = None):
     """Joint of the object seen in two captures. Returns (JointEstimate, details)."""
     cap_a, cap_b = load_capture(capture_closed), load_capture(capture_open)
-    seg_a, plane = _object_segment(cap_a, cfg.fusion, segment_id)
-    seg_b, _ = _object_segment(cap_b, cfg.fusion, segment_id)
+    seg_a, plane = pick_segment(cap_a, cfg.fusion, segment_id)
+    seg_b, _ = pick_segment(cap_b, cfg.fusion, segment_id)
     surf_a = tsdf_mesh(tsdf_fuse(cap_a, cfg.fusion, seg_a.masks))
     surf_b = tsdf_mesh(tsdf_fuse(cap_b, cfg.fusion, seg_b.masks))
     if surf_a is None or surf_b is None:
@@ -392,7 +380,7 @@ def fit_template(capture, template: str, out_dir=None, name: str = "articulated"
     from scipy import ndimage
 
     cap = load_capture(capture)
-    seg, plane = _object_segment(cap, cfg.fusion, segment_id)
+    seg, plane = pick_segment(cap, cfg.fusion, segment_id)
     T = plane.frame() if plane is not None else np.eye(4)
     Tinv = np.linalg.inv(T)
     vs = cfg.fusion.voxel_size

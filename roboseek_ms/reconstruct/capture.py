@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from roboseek_ms.utils.io import read_json
+
 # SAPIEN's camera entity frame (x forward, y left, z up) in OpenCV camera axes (x right, y down, z forward)
 CV_TO_SAPIEN = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
@@ -94,10 +96,7 @@ def load_capture(path: str | os.PathLike) -> Capture:
     meta = root / "cameras.json"
     if not meta.exists():
         raise CaptureError(f"{meta}: missing (a capture folder holds cameras.json and frames/)")
-    try:
-        data = json.loads(meta.read_text())
-    except json.JSONDecodeError as e:
-        raise CaptureError(f"{meta}: not valid JSON ({e})") from e
+    data = read_json(meta, CaptureError)
     for key in ("width", "height", "intrinsics", "depth_scale", "frames"):
         if key not in data:
             raise CaptureError(f"{meta}: field {key!r} missing")

@@ -133,6 +133,17 @@ def segment(cap: Capture, cfg: FusionConfig) -> tuple[list[Segment], Plane | Non
     return _segment_by_clustering(cap, cfg)
 
 
+def pick_segment(cap: Capture, cfg: FusionConfig, segment_id: int | None = None) -> tuple[Segment, Plane | None]:
+    """One object of a capture: ``segment_id``, or the one with the most depth points."""
+    segs, plane = segment(cap, cfg)
+    if segment_id is None:
+        return max(segs, key=lambda s: len(s.points)), plane
+    by_id = {s.id: s for s in segs}
+    if segment_id not in by_id:
+        raise CaptureError(f"{cap.root}: no object {segment_id}; objects: {sorted(by_id)}")
+    return by_id[segment_id], plane
+
+
 def _segment_by_clustering(cap: Capture, cfg: FusionConfig) -> tuple[list[Segment], Plane | None]:
     from scipy.spatial import cKDTree
 

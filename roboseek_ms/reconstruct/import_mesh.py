@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from roboseek_ms.reconstruct.capture import CaptureError, load_capture
-from roboseek_ms.reconstruct.fusion import FusionConfig, seen_free, segment
+from roboseek_ms.reconstruct.capture import load_capture
+from roboseek_ms.reconstruct.fusion import FusionConfig, pick_segment, seen_free
 
 
 def load_mesh(path: str | os.PathLike):
@@ -159,14 +159,7 @@ def import_mesh(mesh_path, capture_dir, out_dir, name: str | None = None, segmen
     fusion = fusion or FusionConfig()
     mesh = load_mesh(mesh_path)
     cap = load_capture(capture_dir)
-    segs, plane = segment(cap, fusion)
-    if segment_id is None:
-        seg = max(segs, key=lambda s: len(s.points))
-    else:
-        by = {s.id: s for s in segs}
-        if segment_id not in by:
-            raise CaptureError(f"{capture_dir}: no object {segment_id}; objects: {sorted(by)}")
-        seg = by[segment_id]
+    seg, plane = pick_segment(cap, fusion, segment_id)
     up = plane.normal if plane is not None else np.array([0.0, 0.0, 1.0])
 
     def free_space(pts):  # model points the cameras saw through (a little inside the surface)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from roboseek_ms.utils.io import read_json
+
 SCHEMA_VERSION = 1
 
 
@@ -112,12 +114,7 @@ def read_package(path: str | os.PathLike) -> dict:
     """Load and validate ``asset.json``; paths in it become absolute."""
     root = Path(path)
     meta = root / "asset.json"
-    if not meta.exists():
-        raise AssetPackageError(f"{meta}: missing")
-    try:
-        data = json.loads(meta.read_text())
-    except json.JSONDecodeError as e:
-        raise AssetPackageError(f"{meta}: not valid JSON ({e})") from e
+    data = read_json(meta, AssetPackageError)
     for key in ("schema_version", "name", "category", "units", "links", "keypoints", "provenance"):
         if key not in data:
             raise AssetPackageError(f"{meta}: field {key!r} missing")

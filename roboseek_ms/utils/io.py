@@ -29,3 +29,13 @@ def save_atomic(obj, path: str | os.PathLike) -> None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def read_json(path: Path, error: type[Exception] = ValueError) -> dict:
+    """``path`` parsed, or ``error`` naming the file: missing, or not valid JSON."""
+    if not path.exists():
+        raise error(f"{path}: missing")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise error(f"{path}: not valid JSON ({e})") from e
