@@ -110,6 +110,11 @@ class _DrawerModel:
         for name, kp in kps.items():
             self.keypoints[name] = (kp["link"], np.asarray(kp["position"], float),
                                     np.asarray(kp.get("orientation") or (1.0, 0, 0, 0), float))
+        # where the handle sits in the root (carcass) frame with the drawer closed
+        hk = next((self.keypoints[n] for n in KEYPOINT_ALIASES["drawer_cabinet"]["handle"] if n in self.keypoints), None)
+        self.handle_in_root = np.zeros(3)
+        if hk is not None:
+            self.handle_in_root = hk[1] + (np.asarray(j["origin"]["xyz"], float) if hk[0] == self.link_name else 0.0)
         if "inside" not in self.keypoints:  # a reconstructed drawer: the tray's centre, 3 cm above its floor
             c = (lo + hi) / 2
             c[2] = lo[2] + 0.03
@@ -126,7 +131,9 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
     ``place_banana``, ``close_drawer``; ``info["step_index"]`` is the current one per env (it
     advances when the current step's success predicate holds).
 
-    **Randomizations:** the cabinet's x/y/yaw (x about 0.6 m, the drawer front facing the robot)
+    **Randomizations:** the cabinet's x/y/yaw (its handle ``handle_x`` = 0.61 m in front of the
+    base with the drawer closed, 0.46 m when open by 0.15 m: the Gen3 reaches a horizontal grasp at
+    the handle's height from about 0.42 m out, not nearer; the drawer front faces the robot)
     and the banana's x/y/yaw on the table beside it, from the env's episode RNG; the robot's rest
     pose plus small joint noise. Proxy-real also scales friction, masses and the drawer slide's
     damping and friction per episode.
@@ -144,7 +151,8 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", world: str = "sim", packages: dict | None = None,
                  drawer_target: float = 0.15, obs_noise_std: float = 0.002, control_delay: int | None = None,
-                 robot_init_qpos_noise: float = 0.02, placement_jitter: tuple = (0.03, 0.03, 0.1),
+                 handle_x: float = 0.61, robot_init_qpos_noise: float = 0.02,
+                 placement_jitter: tuple = (0.015, 0.03, 0.08),
                  task_camera_size: tuple[int, int] = (320, 240), **kwargs):
         if robot_uids != "kinova_gen3":
             valid = [r for r in ROBOT_UIDS if r == "kinova_gen3"]
@@ -158,6 +166,7 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
         self.drawer_target = float(min(drawer_target, self.drawer_model.limits[1]))
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.placement_jitter = tuple(map(float, placement_jitter))
+        self.handle_x = float(handle_x)
         self.task_camera_size = tuple(map(int, task_camera_size))
         proxy = world == "proxy-real"
         self.control_delay = int(control_delay if control_delay is not None else (1 if proxy else 0))
@@ -222,7 +231,7 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
     @property
     def _default_sensor_configs(self):
         w, h = self.task_camera_size
-        pose = sapien_utils.look_at(eye=[0.2, 0.45, 0.75], target=[0.55, -0.12, 0.05])
+        pose = sapien_utils.look_at(eye=[0.05, -0.45, 0.8], target=[0.5, -0.12, 0.05])
         return [CameraConfig("task_camera", pose=pose, width=w, height=h, fov=1.0, near=0.01, far=5)]
 
     @property
@@ -360,9 +369,11 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
 
             rng = self._batched_episode_rng[env_idx]
             jx, jy, jyaw = self.placement_jitter
-            cab = np.stack([0.6 + rng.uniform(-jx, jx), rng.uniform(-jy, jy), np.zeros(b)], -1)
+            # the cabinet placed by its handle (drawer closed): handle_x in front of the base
+            h = self.drawer_model.handle_in_root
+            cab = np.stack([self.handle_x - h[0] + rng.uniform(-jx, jx), -h[1] + rng.uniform(-jy, jy), np.zeros(b)], -1)
             cab_yaw = rng.uniform(-jyaw, jyaw)
-            ban = np.stack([0.45 + rng.uniform(-jx, jx), -0.33 + rng.uniform(-jy, jy), np.full(b, 0.002)], -1)
+            ban = np.stack([0.5 + rng.uniform(-2 * jx, 2 * jx), -0.33 + rng.uniform(-jy, jy), np.full(b, 0.002)], -1)
             ban_yaw = rng.uniform(-3 * jyaw, 3 * jyaw)
             self.cabinet.set_pose(Pose.create_from_pq(p=torch.as_tensor(cab, dtype=torch.float32),
                                                       q=torch.as_tensor(_yaw_quat(cab_yaw), dtype=torch.float32)))
