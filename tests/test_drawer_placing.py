@@ -223,3 +223,41 @@ def test_sim_world_loads_given_packages(tmp_path):
         env.close()
     with pytest.raises(KeyError, match=r"unknown package key.*'oven'.*drawer_cabinet"):
         make("sim", packages={"oven": tmp_path})
+
+
+def test_scripted_grasp_and_pull_satisfy_the_first_steps(sim_env):
+    """IK waypoints to the step keypoints (the executor's job, scripted): the handle grasp, the
+    pull to the open_drawer target and the banana grasp hold their predicates in physics."""
+    from roboseek_ms.execute.scripted import IKReachPolicy
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    env = sim_env
+    u = env.unwrapped
+    env.reset(seed=0)
+    pol = IKReachPolicy("kinova_gen3", u.agent.arm_delta_limit)
+
+    def go(pos, quat, grip, n):
+        pol.gripper = grip
+        for _ in range(n):
+            _, _, _, _, info = env.step(pol(u.agent.arm_qpos, pos, quat))
+        return info
+
+    hp, hq = step_keypoint_pose(env, "grasp_handle")
+    approach = quat_to_matrix(hq)[..., :, 2]
+    go(hp - 0.08 * approach, hq, 1.0, 60)
+    go(hp, hq, 1.0, 40)
+    info = go(hp, hq, -1.0, 15)
+    assert bool(info["step_success/grasp_handle"][0]) and int(info["step_index"][0]) == 1
+    op, oq = step_keypoint_pose(env, "open_drawer")
+    info = go(op, oq, -1.0, 50)
+    assert float(info["drawer_opening"][0]) > u.drawer_target - 0.01
+    assert bool(info["step_success/open_drawer"][0]) and int(info["step_index"][0]) == 2
+    go(op, oq, 1.0, 8)
+    go(op - 0.08 * approach, oq, 1.0, 25)
+    bp, bq = step_keypoint_pose(env, "grasp_banana")
+    go(bp + torch.tensor([0.0, 0.0, 0.15]), bq, 1.0, 60)
+    go(bp, bq, 1.0, 25)
+    info = go(bp, bq, -1.0, 10)
+    info = go(bp + torch.tensor([0.0, 0.0, 0.15]), bq, -1.0, 20)
+    assert bool(info["step_success/grasp_banana"][0]) and int(info["step_index"][0]) == 3
+    assert float(u.banana.pose.p[0, 2]) > 0.08, "the banana is lifted"
