@@ -7,6 +7,10 @@ ground-truth library packages (written once into ``$ROBOSEEK_CACHE/library`` or
 ``~/.cache/roboseek_ms/library``) and has physics of its own (per-episode friction, mass and
 damping scales), a one-step control delay and Gaussian noise on the extra observations; these
 are recorded in ``world_params``.
+
+Steps advance in ``evaluate`` (``step_index`` per env); ``compute_dense_reward`` is
+``2 * step_index`` plus the current step's task-completion reward. ``set_drawer_opening`` and
+``task_camera_images`` serve scripted states, perception and tests.
 """
 
 from __future__ import annotations
@@ -136,7 +140,8 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
     the handle's height from about 0.42 m out, not nearer; the drawer front faces the robot)
     and the banana's x/y/yaw on the table beside it, from the env's episode RNG; the robot's rest
     pose plus small joint noise. Proxy-real also scales friction, masses and the drawer slide's
-    damping and friction per episode.
+    damping and friction per episode (CPU simulator; on the GPU simulator they stay nominal and
+    ``world_params["physics"]`` is empty).
 
     **Success conditions:** the banana inside the drawer's tray, released, and the drawer closed
     (opening < 1 cm).
