@@ -94,8 +94,9 @@ def changed_points(surf_a, surf_b, tol: float):
     """Surface vertices (and normals) of each state farther than ``tol`` from the other's surface."""
     from scipy.spatial import cKDTree
 
-    da, _ = cKDTree(surf_b.vertices).query(surf_a.vertices)
-    db, _ = cKDTree(surf_a.vertices).query(surf_b.vertices)
+    # only "nearer than tol or not" matters: bounded queries are several times faster
+    da, _ = cKDTree(surf_b.vertices).query(surf_a.vertices, distance_upper_bound=2 * tol)
+    db, _ = cKDTree(surf_a.vertices).query(surf_b.vertices, distance_upper_bound=2 * tol)
     ma, mb = da > tol, db > tol
     return (surf_a.vertices[ma], surf_a.vertex_normals_o3d[ma]), (surf_b.vertices[mb], surf_b.vertex_normals_o3d[mb])
 
