@@ -11,6 +11,7 @@ import roboseek_ms  # noqa: F401
 from roboseek_ms.reconstruct.package import read_package
 from roboseek_ms.tasks.drawer_placing import ENV_ID
 from roboseek_ms.tasks.steps import TaskStep, step_keypoint_pose
+from roboseek_ms.utils.geometry import quat_to_matrix
 
 STEPS = ["grasp_handle", "open_drawer", "grasp_banana", "place_banana", "close_drawer"]
 
@@ -157,8 +158,12 @@ def test_step_keypoint_follows_the_drawer_link(sim_env):
     u.set_drawer_opening(u.drawer_target)
     now, _ = step_keypoint_pose(env, "grasp_handle")
     np.testing.assert_allclose(now[0].numpy(), target[0].numpy(), atol=1e-4)
-    front, _ = step_keypoint_pose(env, "close_drawer")
-    np.testing.assert_allclose(front[0].numpy(), closed[0].numpy(), atol=1e-4)
+    # close_drawer's target: the front face where it is when closed, above the handle, TCP down
+    front, fq = step_keypoint_pose(env, "close_drawer")
+    depth = -kp["position"][0]  # the handle stands out of the front face (the drawer frame's x = 0)
+    np.testing.assert_allclose(front[0].numpy(), (closed[0] - depth * axis + torch.tensor([0, 0, u.PUSH_HEIGHT])).numpy(),
+                               atol=1e-4)
+    assert float(quat_to_matrix(fq)[0, 2, 2]) < -0.99, "the TCP points down"
     above, _ = step_keypoint_pose(env, "place_banana")
     inside, _ = u.keypoint_pose("drawer_cabinet", "inside")
     assert float(above[0, 2]) > float(inside[0, 2]) + 0.05
@@ -225,15 +230,10 @@ def test_sim_world_loads_given_packages(tmp_path):
         make("sim", packages={"oven": tmp_path})
 
 
-def test_scripted_grasp_and_pull_satisfy_the_first_steps(sim_env):
-    """IK waypoints to the step keypoints (the executor's job, scripted): the handle grasp, the
-    pull to the open_drawer target and the banana grasp hold their predicates in physics."""
+def _ik_driver(env):
     from roboseek_ms.execute.scripted import IKReachPolicy
-    from roboseek_ms.utils.geometry import quat_to_matrix
 
-    env = sim_env
     u = env.unwrapped
-    env.reset(seed=0)
     pol = IKReachPolicy("kinova_gen3", u.agent.arm_delta_limit)
 
     def go(pos, quat, grip, n):
@@ -242,6 +242,16 @@ def test_scripted_grasp_and_pull_satisfy_the_first_steps(sim_env):
             _, _, _, _, info = env.step(pol(u.agent.arm_qpos, pos, quat))
         return info
 
+    return go
+
+
+def test_scripted_grasp_and_pull_satisfy_the_first_steps(sim_env):
+    """IK waypoints to the step keypoints (the executor's job, scripted): the handle grasp and
+    the pull to the open_drawer target hold their predicates in physics."""
+    env = sim_env
+    u = env.unwrapped
+    env.reset(seed=0)
+    go = _ik_driver(env)
     hp, hq = step_keypoint_pose(env, "grasp_handle")
     approach = quat_to_matrix(hq)[..., :, 2]
     go(hp - 0.08 * approach, hq, 1.0, 60)
@@ -252,12 +262,37 @@ def test_scripted_grasp_and_pull_satisfy_the_first_steps(sim_env):
     info = go(op, oq, -1.0, 50)
     assert float(info["drawer_opening"][0]) > u.drawer_target - 0.01
     assert bool(info["step_success/open_drawer"][0]) and int(info["step_index"][0]) == 2
-    go(op, oq, 1.0, 8)
-    go(op - 0.08 * approach, oq, 1.0, 25)
+
+
+def test_scripted_pick_place_and_push_from_an_open_drawer(sim_env):
+    """From the drawer open (teleported, step 2): pick the banana at its keypoint, release it
+    above the drawer's inside, push the front shut at close_drawer's keypoint: overall success."""
+    env = sim_env
+    u = env.unwrapped
+    env.reset(seed=0)
+    u.set_drawer_opening(0.16)
+    u.step_index[:] = 2
+    go = _ik_driver(env)
+    up = torch.tensor([0.0, 0.0, 1.0])
     bp, bq = step_keypoint_pose(env, "grasp_banana")
-    go(bp + torch.tensor([0.0, 0.0, 0.15]), bq, 1.0, 60)
+    go(bp + 0.15 * up, bq, 1.0, 60)
     go(bp, bq, 1.0, 25)
-    info = go(bp, bq, -1.0, 10)
-    info = go(bp + torch.tensor([0.0, 0.0, 0.15]), bq, -1.0, 20)
+    go(bp, bq, -1.0, 10)
+    info = go(bp + 0.2 * up, bq, -1.0, 30)
     assert bool(info["step_success/grasp_banana"][0]) and int(info["step_index"][0]) == 3
-    assert float(u.banana.pose.p[0, 2]) > 0.08, "the banana is lifted"
+    assert float(u.banana.pose.p[0, 2]) > 0.1, "the banana is lifted"
+    ap, aq = step_keypoint_pose(env, "place_banana")
+    go(ap + 0.15 * up, aq, -1.0, 50)
+    go(ap, aq, -1.0, 25)
+    info = go(ap, aq, 1.0, 20)
+    assert bool(info["banana_in_drawer"][0]) and bool(info["step_success/place_banana"][0])
+    assert int(info["step_index"][0]) == 4 and not bool(info["success"][0])
+    go(ap + 0.2 * up, aq, 1.0, 40)
+    fp, fq = step_keypoint_pose(env, "close_drawer")
+    axis = u._drawer_axis_world()
+    front = fp + axis * u.drawer_opening[:, None]  # the face where it is now
+    go(front + 0.06 * axis + 0.08 * up, fq, -1.0, 50)
+    go(front + 0.04 * axis, fq, -1.0, 30)
+    info = go(fp - 0.03 * axis, fq, -1.0, 60)  # a little past the closed front: the carcass stops it
+    assert float(info["drawer_opening"][0]) < 0.01
+    assert bool(info["banana_in_drawer"][0]) and bool(info["success"][0]) and int(info["step_index"][0]) == 5

@@ -105,6 +105,7 @@ class _DrawerModel:
         front = np.array([float((v @ self.axis).max()) for v in parts])
         body = np.concatenate([v for v, f in zip(parts, front) if f <= np.median(front) + 0.005])
         lo, hi = body.min(0), body.max(0)
+        self.body_front = float((body @ self.axis).max())  # the front face, along the opening axis
         margin = 0.01
         self.tray_lo = lo + margin
         self.tray_hi = hi - margin
@@ -119,6 +120,8 @@ class _DrawerModel:
         self.handle_in_root = np.zeros(3)
         if hk is not None:
             self.handle_in_root = hk[1] + (np.asarray(j["origin"]["xyz"], float) if hk[0] == self.link_name else 0.0)
+        # how far the handle stands out of the front face
+        self.handle_depth = max(0.0, float(hk[1] @ self.axis) - self.body_front) if hk is not None else 0.0
         if "inside" not in self.keypoints:  # a reconstructed drawer: the tray's centre, 3 cm above its floor
             c = (lo + hi) / 2
             c[2] = lo[2] + 0.03
@@ -153,6 +156,7 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
     SUPPORTED_ROBOTS = ["kinova_gen3"]
     SUPPORTED_REWARD_MODES = ["dense", "normalized_dense", "sparse", "none"]
     STEP_BONUS = 2.0  # dense reward per completed step
+    PUSH_HEIGHT = 0.05  # m above the handle where close_drawer pushes the front
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", world: str = "sim", packages: dict | None = None,
                  drawer_target: float = 0.15, obs_noise_std: float = 0.002, control_delay: int | None = None,
@@ -286,19 +290,32 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
         """World pose (pos [N, 3], quat [N, 4]) of keypoint ``name`` of ``obj``: a package keypoint
         (its link's pose composed with the package offset) or a derived target:
         ``handle_open`` (the handle when the drawer is open by ``drawer_target``), ``front_closed``
-        (the handle, on the drawer's front, when the drawer is closed), ``above_inside`` (10 cm
-        above the drawer's ``inside`` keypoint)."""
+        (the drawer's front face where it is when closed, ``PUSH_HEIGHT`` above the handle, the
+        TCP pointing down to push with the closed fingers), ``above_inside`` (10 cm above the
+        drawer's ``inside`` keypoint moved to the middle of the tray's part out of the carcass at
+        the target opening, turned a quarter about the vertical so that a banana held across the
+        fingers lies along the drawer's width)."""
         valid = self.keypoint_names(obj)
         if name not in valid:
             raise KeyError(f"unknown keypoint {name!r} of {obj!r}; valid keypoints: {valid}")
         if name in DERIVED_KEYPOINTS[obj]:
             base = {"handle_open": "handle", "front_closed": "handle", "above_inside": "inside"}[name]
             p, q = self.keypoint_pose(obj, base)
-            if name == "above_inside":
-                return p + torch.tensor([0.0, 0.0, 0.10], device=p.device), q
+            up = torch.tensor([0.0, 0.0, 1.0], device=p.device)
             axis_w = self._drawer_axis_world()
-            target = self.drawer_target if name == "handle_open" else 0.0
-            return p + axis_w * (target - self.drawer_opening)[:, None], q
+            if name == "above_inside":
+                # over the middle of the part of the tray out of the carcass at the target opening,
+                # turned a quarter about the TCP's z: an object held across the fingers then lies
+                # along the drawer's width (the open part of the tray is short)
+                dm = self.drawer_model
+                shift = dm.body_front - self.drawer_target / 2 - float(dm.keypoints["inside"][1] @ dm.axis)
+                quarter = torch.tensor([[np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]], device=q.device, dtype=q.dtype)
+                return p + axis_w * shift + 0.10 * up, _quat_mul(q, quarter.expand_as(q))
+            if name == "handle_open":
+                return p + axis_w * (self.drawer_target - self.drawer_opening)[:, None], q
+            _, q_down = self.keypoint_pose(obj, "inside")
+            face = p - axis_w * (self.drawer_opening[:, None] + self.drawer_model.handle_depth)
+            return face + self.PUSH_HEIGHT * up, q_down
         link_name, pos, quat = self._package_keypoint(obj, name)
         entity = self.objects[obj]
         link = entity.links_map[link_name] if hasattr(entity, "links_map") else entity
