@@ -61,7 +61,7 @@ def test_maniskill_demo_tool_runs_our_id(tmp_path):
     "args,message",
     [
         (["render", "--robot", "ur5"], "unknown robot uid 'ur5'; valid: ['kinova_gen3', 'piper']"),
-        (["render", "--env", "Nope-v1"], "unknown env id 'Nope-v1'; valid: ['RoboSeek-Reach-v1']"),
+        (["render", "--env", "Nope-v1"], "unknown env id 'Nope-v1'; valid: ['RoboSeek-DrawerPlacing-v1', 'RoboSeek-Reach-v1']"),
         (["render", "--policy", "magic"], "unknown policy 'magic'"),
         (["render", "--out", "video.avi"], "--out must name an .mp4 file"),
     ],
