@@ -61,6 +61,24 @@ def _check_finite(path: Path, field_name: str, value, n: int | None = None):
     return arr
 
 
+def _with_material(mesh):
+    """A mesh of one colour gets it as a PBR base colour: SAPIEN's renderer shows glTF materials,
+    not vertex or face colours. Meshes with many colours (reconstructions) keep their vertex
+    colours for other viewers."""
+    import trimesh
+
+    vis = getattr(mesh, "visual", None)
+    if not isinstance(vis, trimesh.visual.ColorVisuals) or not vis.defined:
+        return mesh
+    colors = np.asarray(vis.face_colors)
+    if len(colors) and np.all(colors == colors[0]):
+        out = mesh.copy()
+        out.visual = trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(
+            baseColorFactor=[int(c) for c in colors[0]], metallicFactor=0.0, roughnessFactor=0.7, alphaMode="OPAQUE"))
+        return out
+    return mesh
+
+
 def write_package(spec: AssetSpec, out_dir: str | os.PathLike, overwrite: bool = False) -> Path:
     """Write ``spec`` as a package folder at ``out_dir`` (temporary folder, then rename)."""
     import trimesh
@@ -79,7 +97,7 @@ def write_package(spec: AssetSpec, out_dir: str | os.PathLike, overwrite: bool =
             visual = "visual.glb" if i == 0 else f"visual_{link.name}.glb"
             scene = trimesh.Scene()
             for j, m in enumerate(link.visual_meshes):
-                scene.add_geometry(m, node_name=f"{link.name}_{j}")
+                scene.add_geometry(_with_material(m), node_name=f"{link.name}_{j}")
             scene.export(tmp / visual)
             parts = []
             for part in link.parts:
