@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from roboseek_ms.utils.io import read_json
+from roboseek_ms.utils.io import atomic_dir, read_json
 
 # SAPIEN's camera entity frame (x forward, y left, z up) in OpenCV camera axes (x right, y down, z forward)
 CV_TO_SAPIEN = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
@@ -150,9 +150,7 @@ def write_capture(out_dir: str | os.PathLike, K, frames: list[Frame], depth_scal
     if out.exists() and not overwrite:
         raise FileExistsError(f"capture folder {out} exists")
     h, w = frames[0].depth.shape
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
+    with atomic_dir(out) as tmp:
         (tmp / "frames").mkdir()
         meta = {"width": int(w), "height": int(h), "intrinsics": np.asarray(K, float).tolist(),
                 "depth_scale": float(depth_scale), "frames": []}
@@ -166,12 +164,6 @@ def write_capture(out_dir: str | os.PathLike, K, frames: list[Frame], depth_scal
         (tmp / "cameras.json").write_text(json.dumps(meta, indent=1))
         for name, src in (extra_dirs or {}).items():
             shutil.move(str(src), tmp / name)
-        if out.exists():
-            shutil.rmtree(out)
-        os.rename(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

@@ -17,7 +17,7 @@ import itertools
 import math
 import os
 import time
-from dataclasses import asdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -162,8 +162,10 @@ def import_mesh(mesh_path, capture_dir, out_dir, name: str | None = None, segmen
     seg, plane = pick_segment(cap, fusion, segment_id)
     up = plane.normal if plane is not None else np.array([0.0, 0.0, 1.0])
 
-    def free_space(pts):  # model points the cameras saw through (a little inside the surface)
-        return seen_free(cap, pts, FusionConfig(**{**asdict(fusion), "carve_margin_voxels": 2.0})) >= fusion.carve_min_views
+    inside = replace(fusion, carve_margin_voxels=2.0)  # a little inside the surface
+
+    def free_space(pts):  # model points the cameras saw through
+        return seen_free(cap, pts, inside) >= fusion.carve_min_views
 
     T, fit = align_to_points(mesh, seg.points, up=up, free_space=free_space,
                              table=None if plane is None or not resting else (plane.normal, plane.offset))

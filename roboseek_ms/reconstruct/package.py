@@ -15,14 +15,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from roboseek_ms.utils.io import read_json
+from roboseek_ms.utils.io import atomic_dir, read_json
 
 SCHEMA_VERSION = 1
 
@@ -88,9 +86,7 @@ def write_package(spec: AssetSpec, out_dir: str | os.PathLike, overwrite: bool =
         raise FileExistsError(f"asset package {out} exists (pass overwrite=True)")
     if not spec.links:
         raise AssetPackageError(f"{out}: an asset needs at least one link")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
+    with atomic_dir(out) as tmp:
         (tmp / "collision").mkdir()
         links_json, k = [], 0
         for i, link in enumerate(spec.links):
@@ -119,12 +115,6 @@ def write_package(spec: AssetSpec, out_dir: str | os.PathLike, overwrite: bool =
         }
         (tmp / "asset.json").write_text(json.dumps(data, indent=2))
         read_package(tmp)  # validate what was written before it becomes visible
-        if out.exists():
-            shutil.rmtree(out)
-        os.rename(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

@@ -34,7 +34,7 @@ from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.reconstruct.package import read_package
 from roboseek_ms.tasks.assets import build_asset
-from roboseek_ms.tasks.scene import build_tabletop
+from roboseek_ms.tasks.scene import build_tabletop, reset_robot_to_rest
 from roboseek_ms.tasks.steps import StepsMixin, TaskStep
 
 log = logging.getLogger(__name__)
@@ -382,12 +382,7 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         with torch.device(self.device):
             b = len(env_idx)
-            rest = torch.as_tensor(self.agent.keyframes["rest"].qpos, dtype=torch.float32)
-            qpos = rest.expand(b, -1).clone()
-            n_arm = len(self.agent.arm_joint_names)
-            qpos[:, :n_arm] += torch.randn(b, n_arm) * self.robot_init_qpos_noise
-            self.agent.reset(qpos)
-            self.agent.robot.set_pose(sapien.Pose())
+            reset_robot_to_rest(self.agent, b, self.robot_init_qpos_noise)
 
             rng = self._batched_episode_rng[env_idx]
             jx, jy, jyaw = self.placement_jitter

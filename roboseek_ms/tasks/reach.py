@@ -20,7 +20,7 @@ from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.tasks.attention import AttentionSpace
 from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
-from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop
+from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop, reset_robot_to_rest
 
 # Reachable tabletop regions in front of each robot, TCP pointing down (checked by IK in
 # tests/test_reach.py::test_default_attention_space_is_reachable).
@@ -168,14 +168,10 @@ class ReachEnv(BaseEnv):
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         with torch.device(self.device):
             b = len(env_idx)
-            rest = torch.as_tensor(self.agent.keyframes["rest"].qpos, dtype=torch.float32)
-            qpos = rest.expand(b, -1).clone()
-            n_arm = len(self.agent.arm_joint_names)
-            qpos[:, :n_arm] += torch.randn(b, n_arm) * self.robot_init_qpos_noise
-            self.agent.reset(qpos)
-            self.agent.robot.set_pose(sapien.Pose())
+            qpos = reset_robot_to_rest(self.agent, b, self.robot_init_qpos_noise)
             if self.randomization is not None:
                 qvel = torch.zeros_like(qpos)
+                n_arm = len(self.agent.arm_joint_names)
                 qvel[:, :n_arm] = torch.randn(b, n_arm) * self.randomization.init_qvel_std
                 self.agent.robot.set_qvel(qvel)
                 if not self.gpu_sim_enabled:

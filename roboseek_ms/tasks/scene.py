@@ -59,3 +59,17 @@ def build_keypoint_marker(scene, name: str = "keypoint", radius: float = 0.012, 
     )
     b.initial_pose = sapien.Pose([0, 0, 0.3])
     return b.build_kinematic(name=name)
+
+
+def reset_robot_to_rest(agent, b: int, qpos_noise: float):
+    """Put ``b`` sub-scenes' robots at the ``rest`` keyframe with Gaussian noise on the arm joints
+    and the base at the origin; returns the qpos set (call inside ``torch.device(env.device)``)."""
+    import torch
+
+    rest = torch.as_tensor(agent.keyframes["rest"].qpos, dtype=torch.float32)
+    qpos = rest.expand(b, -1).clone()
+    n_arm = len(agent.arm_joint_names)
+    qpos[:, :n_arm] += torch.randn(b, n_arm) * qpos_noise
+    agent.reset(qpos)
+    agent.robot.set_pose(sapien.Pose())
+    return qpos
