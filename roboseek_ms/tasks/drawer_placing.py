@@ -128,7 +128,7 @@ class _DrawerModel:
             self.keypoints["inside"] = (self.link_name, c, np.asarray(DOWN_QUAT))
 
 
-@register_env(ENV_ID, max_episode_steps=400)
+@register_env(ENV_ID, max_episode_steps=900)
 class DrawerPlacingEnv(StepsMixin, BaseEnv):
     """
     **Task description:** the Kinova Gen3 opens the cabinet's drawer by its handle, picks the
@@ -218,19 +218,34 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
         return (
             TaskStep("grasp_handle", "drawer_cabinet", "handle", "open_then_close",
                      reward=lambda e: -e._dist_tcp("drawer_cabinet", "handle") + 0.5 * e._handle_grasped().float(),
-                     success=lambda e: e._step_success_grasp_handle(), budget=60),
+                     success=lambda e: e._step_success_grasp_handle(), budget=130),
             TaskStep("open_drawer", "drawer_cabinet", "handle_open", "closed",
                      reward=lambda e: e.drawer_opening, success=lambda e: e.drawer_opening >= e.drawer_target - 0.01,
-                     budget=60),
+                     budget=80),
             TaskStep("grasp_banana", "banana", "grasp", "open_then_close",
                      reward=lambda e: -e._dist_tcp("banana", "grasp") + 0.5 * e._banana_grasped().float(),
-                     success=lambda e: e._banana_grasped(), budget=80),
+                     success=lambda e: e._banana_grasped(), budget=130),
             TaskStep("place_banana", "drawer_cabinet", "above_inside", "release",
                      reward=lambda e: -e._banana_to_tray_dist() + 0.5 * e.banana_in_drawer.float(),
-                     success=lambda e: e.banana_in_drawer & ~e._banana_grasped(), budget=80),
+                     success=lambda e: e.banana_in_drawer & ~e._banana_grasped(), budget=130),
             TaskStep("close_drawer", "drawer_cabinet", "front_closed", "closed",
-                     reward=lambda e: -e.drawer_opening, success=lambda e: e.drawer_opening < 0.01, budget=60),
+                     reward=lambda e: -e.drawer_opening, success=lambda e: e.drawer_opening < 0.01, budget=160,
+                     motion=lambda e, p, q: e._push_motion(p, q)),
         )
+
+    def _push_motion(self, pos: torch.Tensor, quat: torch.Tensor) -> list:
+        """close_drawer's waypoints for a keypoint ``pos`` (the front where it is when closed):
+        over the front where it is now and in front of it (robot side), down in front of it,
+        then through the keypoint to a little past it (the carcass stops the drawer), fingers
+        closed."""
+        from roboseek_ms.execute.executor import CLOSED, Waypoint
+
+        axis = self._drawer_axis_world().to(pos.device)
+        up = torch.tensor([0.0, 0.0, 1.0], device=pos.device)
+        face = pos + axis * self.drawer_opening[:, None].to(pos.device)
+        return [Waypoint(face + 0.07 * axis + 0.08 * up, quat, CLOSED, 0.02, 50),
+                Waypoint(face + 0.045 * axis, quat, CLOSED, 0.01, 30),
+                Waypoint(pos - 0.03 * axis, quat, CLOSED, 0.005, 70)]
 
     # ------------------------------------------------------------------ configuration
     @property

@@ -36,6 +36,9 @@ class TaskStep:
     """env -> [num_envs] bool."""
     budget: int = 60
     """Control steps (20 Hz) the step may take."""
+    motion: Callable | None = None
+    """``(env, pos [N, 3], quat [N, 4]) -> [Waypoint]``: how the TCP moves to act at the keypoint,
+    when the gripper mode's default (:func:`roboseek_ms.execute.executor.step_motion`) does not fit."""
 
     def __post_init__(self):
         if self.gripper not in GRIPPER_MODES:

@@ -1,0 +1,290 @@
+"""CEM on one step of a long-horizon task (``roboseek cem``): Algorithm 1 with physics rollouts.
+
+1. The env is reset with ``seed``; the steps before the chosen one run with the executor (their
+   keypoints from ``residuals``, else the env's own), and that state is the start of every rollout.
+2. The prior: the noisy oracle in its 3-D mode (``--prior-noise`` metres per axis) proposes the
+   step's keypoint; the attention space is N(mu0, Sigma0) over the keypoint's position (D=3, world
+   frame), with Sigma0 = max(prior_noise, 1 cm)^2 I; the orientation stays the prior's.
+3. Each candidate is rolled out ``n`` times from the restored start state (``n > 1`` adds
+   ``rollout_qpos_noise`` to the arm joints, like the env's reset noise): the step's motion to the
+   candidate, stopped on the step's success predicate or budget; its return is the step's
+   task-completion reward when the step ends.
+4. The prior's and the final mean's rollouts are judged the same way for the report.
+
+With the CPU simulator (one env per process) the m*n rollouts of an iteration run one after the
+other in one env; on the GPU simulator (``num_envs > 1``) they run together, one per sub-scene.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from roboseek_ms.cem.optimizer import CEMConfig, GaussianSpace, cross_entropy_method, plot_history, save_history
+from roboseek_ms.utils.io import save_atomic
+
+
+@dataclass(frozen=True)
+class CemCmd:
+    """Refine one step's attention space with CEM in simulation; write a JSON report."""
+
+    env: str = "RoboSeek-DrawerPlacing-v1"
+    robot: str = "kinova_gen3"
+    step: str = "grasp_handle"
+    prior_noise: float = 0.03
+    """Standard deviation, per axis, of the noisy oracle's 3D error (metres)."""
+    seed: int = 0
+    world: str = "sim"
+    packages_dir: Path | None = None
+    """A folder with reconstructed packages (``drawer_cabinet/``, ``banana/``) for the sim world."""
+    m: int = 12
+    n: int = 1
+    k: int = 3
+    iters: int = 6
+    eps: float = 1e-6
+    noise_std: float = 0.01
+    """Noisy CEM's extra std (m), decaying by 0.8 per iteration; 0 gives the paper's update."""
+    reacher: str = "auto"
+    """auto (the actuator inside its training spaces, IK elsewhere), actuator or ik."""
+    checkpoint: Path | None = None
+    """Actuator checkpoint (default: the packaged one of --robot)."""
+    finetune_steps: int = 0
+    """Fine-tune the actuator around the prior first (DAgger on the kinematic twin, uniform over
+    the prior's 2-sigma box), this many twin steps; 0: the actuator as it is."""
+    rollout_qpos_noise: float = 0.005
+    report: Path | None = None
+    """JSON report; the history goes beside it (``<report>.history.json`` and ``.png``)."""
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.prior_noise < 0:
+            raise ValueError(f"--prior-noise must be >= 0 metres, got {self.prior_noise}")
+        if self.finetune_steps < 0:
+            raise ValueError(f"--finetune-steps must be >= 0, got {self.finetune_steps}")
+        CEMConfig(m=self.m, n=self.n, k=self.k, max_iters=self.iters, eps=self.eps, noise_std=self.noise_std)
+
+
+class EnvSnapshot:
+    """The physical state of all sub-scenes, the controllers' joint targets and the task's step
+    index and pending (delayed) action, to restart rollouts from."""
+
+    def __init__(self, env):
+        u = env.unwrapped
+        self.state = {k: _clone(v) for k, v in u.get_state_dict().items()}
+        self.targets = {n: (_c(c, "_start_qpos"), _c(c, "_target_qpos")) for n, c in u.agent.controller.controllers.items()}
+        self.step_index = u.step_index.clone() if hasattr(u, "step_index") else None
+        self.pending = (u._pending_action.clone(), u._pending_valid.clone()) if getattr(u, "_pending_action", None) is not None else None
+        self.elapsed = u._elapsed_steps.clone()
+
+    def restore(self, env, qpos_noise: float = 0.0, generator: torch.Generator | None = None) -> None:
+        u = env.unwrapped
+        u.set_state_dict({k: _clone(v) for k, v in self.state.items()})
+        if qpos_noise > 0:
+            q = u.agent.robot.get_qpos().clone()
+            n = len(u.agent.arm_joint_names)
+            q[:, :n] += torch.randn(q.shape[0], n, generator=generator).to(q.device) * qpos_noise
+            u.agent.robot.set_qpos(q)
+        for name, c in u.agent.controller.controllers.items():
+            start, target = self.targets[name]
+            if target is not None:
+                c._start_qpos, c._target_qpos = start.clone(), target.clone()
+                c.set_drive_targets(c._target_qpos)
+        if self.step_index is not None:
+            u.step_index = self.step_index.clone()
+        if self.pending is not None:
+            u._pending_action, u._pending_valid = self.pending[0].clone(), self.pending[1].clone()
+        u._elapsed_steps = self.elapsed.clone()
+        if u.gpu_sim_enabled:
+            u.scene._gpu_apply_all()
+            u.scene.px.gpu_update_articulation_kinematics()
+            u.scene._gpu_fetch_all()
+
+
+def _c(ctrl, attr):
+    v = getattr(ctrl, attr, None)
+    return None if v is None else v.clone()
+
+
+def _clone(v):
+    if isinstance(v, dict):
+        return {k: _clone(x) for k, x in v.items()}
+    return v.clone() if isinstance(v, torch.Tensor) else v
+
+
+def make_task_env(env_id: str, robot: str, world: str = "sim", packages_dir: Path | None = None,
+                  render: bool = False, **kw):
+    """The task env on the CPU simulator, with reconstructed packages from ``packages_dir``."""
+    from roboseek_ms.eval.video import make_env
+
+    extra = dict(kw)
+    if packages_dir is not None:
+        extra["packages"] = package_dirs(packages_dir)
+    if render:
+        extra["render_mode"] = "rgb_array"
+    return make_env(env_id, robot, obs_mode="state_dict", sim_backend="physx_cpu", world=world, **extra)
+
+
+def package_dirs(root: Path) -> dict[str, Path]:
+    """``root/<object>`` for the task's objects (DrawerPlacing: drawer_cabinet, banana)."""
+    from roboseek_ms.tasks.drawer_placing import OBJECTS
+
+    root = Path(root)
+    missing = [c for c in OBJECTS if not (root / c / "asset.json").exists()]
+    if missing:
+        raise FileNotFoundError(f"{root}: no package for {missing} (want {[str(root / c) for c in OBJECTS]})")
+    return {c: root / c for c in OBJECTS}
+
+
+def load_reacher(env, kind: str, robot: str, checkpoint: Path | None = None, extra_spaces=()):
+    """The executor's reacher; the actuator's training spaces are its robot's default Reach
+    attention space plus ``extra_spaces`` (where it was fine-tuned)."""
+    from roboseek_ms.execute.executor import make_reacher
+
+    if kind == "ik":
+        return make_reacher(env, "ik")
+    from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
+    from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
+
+    policy, meta = load_actuator(checkpoint or packaged_checkpoint(robot))
+    spaces = [DEFAULT_ATTENTION_SPACES[robot]] + list(extra_spaces)
+    return make_reacher(env, kind, policy, spaces)
+
+
+def run_to_step(env, step_name: str, seed: int, reacher, residuals: dict | None = None) -> dict:
+    """Reset with ``seed`` and run the steps before ``step_name``; returns their outcomes."""
+    from roboseek_ms.execute.executor import KeypointSource, execute_task
+
+    u = env.unwrapped
+    target = u.step_by_name(step_name)
+    env.reset(seed=seed)
+    before = u.step_names[: u.step_names.index(target.name)]
+    if not before:
+        return {"steps": []}
+    return execute_task(env, KeypointSource(residuals=dict(residuals or {})), reacher, steps=before)
+
+
+def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig, reacher,
+             residuals: dict | None = None, rollout_qpos_noise: float = 0.005, progress: bool = True) -> dict:
+    """CEM on ``step_name`` (module docstring). Returns the report (without the history)."""
+    from roboseek_ms.execute.executor import run_step
+    from roboseek_ms.perception.priors import NoisyOracle
+    from roboseek_ms.tasks.steps import step_keypoint_pose
+
+    u = env.unwrapped
+    step = u.step_by_name(step_name)  # KeyError with the valid names
+    t0 = time.time()
+    before = run_to_step(env, step_name, seed, reacher, residuals)
+    prev_ok = all(all(o.success) for o in before["steps"])
+    previous = u.task_steps[u.step_names.index(step.name) - 1] if before["steps"] else None
+    snap = EnvSnapshot(env)
+    kp_pos, kp_quat = (t.cpu().float() for t in step_keypoint_pose(u, step))
+    oracle = NoisyOracle({step.keypoint: (kp_pos[0].numpy(), kp_quat[0].numpy())}, noise_3d=prior_noise,
+                         wrong_part_prob=0.0, seed=seed)
+    prop = oracle.propose(None, [step.keypoint])[0]
+    mu0 = torch.as_tensor(np.asarray(prop.position, dtype=float))
+    sigma0 = max(prior_noise, 0.01)
+    space0 = GaussianSpace(mu0, torch.eye(3, dtype=torch.float64) * sigma0 ** 2)
+    g = torch.Generator().manual_seed(seed)
+    rollouts = {"n": 0}
+
+    def rollout(batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        rewards, succ = [], []
+        for row in batch:
+            snap.restore(env, rollout_qpos_noise if cfg.n > 1 else 0.0, g)
+            out = run_step(env, step, row[None].float(), kp_quat, reacher, previous)
+            rewards.append(out.reward[0])
+            succ.append(out.success[0])
+            rollouts["n"] += 1
+        return torch.tensor(rewards), torch.tensor(succ)
+
+    def evaluate(batch):
+        return rollout(batch)[0]
+
+    res = cross_entropy_method(evaluate, space0, cfg, progress=progress)
+    final = res.space.mean
+    judge = torch.stack([mu0.float()] * cfg.n + [final.float()] * cfg.n)
+    r, s = rollout(judge)
+    r0, r1 = r[: cfg.n], r[cfg.n:]
+    s0, s1 = s[: cfg.n], s[cfg.n:]
+    rot = quat_to_matrix_np(kp_quat[0].numpy())
+    residual = rot.T @ (final.numpy() - kp_pos[0].double().numpy())
+    return {
+        "command": "cem",
+        "step": step.name,
+        "keypoint": f"{step.object}/{step.keypoint}",
+        "seed": seed,
+        "prior_noise_m": prior_noise,
+        "previous_steps_succeeded": prev_ok,
+        "reward_prior": float(r0.mean()),
+        "reward_final": float(r1.mean()),
+        "success_prior": float(s0.float().mean()),
+        "success_final": float(s1.float().mean()),
+        "keypoint_error_prior_m": float(torch.linalg.norm(mu0 - kp_pos[0].double())),
+        "keypoint_error_final_m": float(torch.linalg.norm(final - kp_pos[0].double())),
+        "keypoint_true": kp_pos[0].tolist(),
+        "mean_prior": mu0.tolist(),
+        "mean_final": final.tolist(),
+        "residual_in_keypoint_frame": residual.tolist(),
+        "iterations": res.iterations,
+        "rollouts": rollouts["n"],
+        "stopped_by": res.stopped_by,
+        "wall_time_s": time.time() - t0,
+        "_result": res,
+    }
+
+
+def quat_to_matrix_np(q) -> np.ndarray:
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    return quat_to_matrix(torch.as_tensor(q, dtype=torch.float64)).numpy()
+
+
+def run_cem_cmd(cfg: CemCmd) -> dict:
+    from roboseek_ms.eval.video import check_env_id
+
+    check_env_id(cfg.env)
+    if cfg.report is not None and Path(cfg.report).suffix != ".json":
+        raise ValueError(f"--report must name a .json file, got {str(cfg.report)!r}")
+    env = make_task_env(cfg.env, cfg.robot, cfg.world, cfg.packages_dir)
+    try:
+        u = env.unwrapped
+        if not hasattr(u, "task_steps") or not u.task_steps:
+            raise ValueError(f"--env {cfg.env} has no task steps to refine")
+        u.step_by_name(cfg.step)
+        extra = []
+        ckpt = cfg.checkpoint
+        if cfg.finetune_steps and cfg.reacher != "ik":
+            from roboseek_ms.rl.finetune import finetune_around_step
+
+            ft = finetune_around_step(env, cfg.step, cfg.robot, cfg.prior_noise, cfg.seed, cfg.finetune_steps,
+                                      checkpoint=ckpt, progress=cfg.progress)
+            ckpt, extra = ft["checkpoint"], [ft["space"]]
+        reacher = load_reacher(env, cfg.reacher, cfg.robot, ckpt, extra)
+        ccfg = CEMConfig(m=cfg.m, n=cfg.n, k=cfg.k, max_iters=cfg.iters, eps=cfg.eps, noise_std=cfg.noise_std,
+                         seed=cfg.seed)
+        rep = step_cem(env, cfg.step, cfg.prior_noise, cfg.seed, ccfg, reacher,
+                       rollout_qpos_noise=cfg.rollout_qpos_noise, progress=cfg.progress)
+    finally:
+        env.close()
+    res = rep.pop("_result")
+    rep.update({"env": cfg.env, "robot": cfg.robot, "world": cfg.world, "reacher": cfg.reacher,
+                "cem_config": ccfg.as_dict(),
+                "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}})
+    if cfg.report is not None:
+        base = Path(cfg.report).with_suffix("")
+        rep["history"] = str(save_history(res, base.with_name(base.name + ".history.json")))
+        rep["history_plot"] = str(plot_history(res, base.with_name(base.name + ".history.png")))
+        save_atomic(rep, Path(cfg.report))
+    return rep
+
+
+def summary(rep: dict) -> str:
+    return (f"{rep['step']} (seed {rep['seed']}, prior noise {100 * rep['prior_noise_m']:.1f} cm): reward "
+            f"{rep['reward_prior']:.3f} -> {rep['reward_final']:.3f}, success {rep['success_prior']:.0%} -> "
+            f"{rep['success_final']:.0%}, keypoint error {1000 * rep['keypoint_error_prior_m']:.1f} -> "
+            f"{1000 * rep['keypoint_error_final_m']:.1f} mm; {rep['iterations']} iterations, "
+            f"{rep['rollouts']} rollouts, {rep['wall_time_s']:.0f} s")
