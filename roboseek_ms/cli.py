@@ -108,6 +108,27 @@ def run_package(cfg) -> int:
     return 0
 
 
+def run_cem(cfg) -> int:
+    from roboseek_ms.cem.step import run_cem_cmd, summary
+
+    print(summary(run_cem_cmd(cfg)))
+    return 0
+
+
+def run_eval(cfg) -> int:
+    from roboseek_ms.eval.task import run_eval_cmd, summary
+
+    print(summary(run_eval_cmd(cfg)))
+    return 0
+
+
+def run_pipeline(cfg) -> int:
+    from roboseek_ms.pipeline import run_pipeline, summary
+
+    print(summary(run_pipeline(cfg)))
+    return 0
+
+
 def run_check(_: Check) -> int:
     from roboseek_ms.utils.render_device import render_device_problem
 
@@ -126,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.policy.package import PackageActuator
     from roboseek_ms.rl.train import TrainConfig
 
+    from roboseek_ms.cem.step import CemCmd
+    from roboseek_ms.eval.task import EvalCmd
+    from roboseek_ms.pipeline import PipelineCmd
     from roboseek_ms.reconstruct.commands import COMMANDS as REAL2SIM
 
     cmd = tyro.extras.subcommand_cli_from_dict(
@@ -137,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
             "train": TrainConfig,
             "eval-actuator": EvalActuatorConfig,
             "package-actuator": PackageActuator,
+            "cem": CemCmd,
+            "eval": EvalCmd,
+            "pipeline": PipelineCmd,
         },
         args=argv,
         prog="roboseek",
@@ -147,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
 
     handlers = {Render: run_render, Demo: run_demo, Check: run_check, TrainConfig: run_train,
                 EvalActuatorConfig: run_eval_actuator, PackageActuator: run_package,
+                CemCmd: run_cem, EvalCmd: run_eval, PipelineCmd: run_pipeline,
                 **{c: run for c, run in REAL2SIM.values()}}
     try:
         return handlers[type(cmd)](cmd)

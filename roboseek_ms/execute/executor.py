@@ -38,10 +38,12 @@ log = logging.getLogger(__name__)
 OPEN, CLOSED = 1.0, -1.0
 APPROACH_BACKOFF = 0.08  # m before a grasp keypoint, along its approach axis
 RELEASE_HEIGHT = 0.12  # m above a release keypoint
-BACK_OFF = 0.12  # m back along the approach axis after letting go
-RISE = 0.12  # m up after backing off
+BACK_OFF = 0.05  # m back along the approach axis after letting go (a horizontal grasp of the
+# Gen3 is reachable only low and far out: it cannot back far away holding its orientation)
+RISE = 0.12  # m up after backing off, turning on the way to the next grasp's orientation
 LIFT = 0.15  # m back along the approach axis (up, for a top grasp) before carrying
 GRIP_STEPS = 12  # control steps for the gripper to close or open
+FREE_SPACE_PIECE = 0.08  # m: free-space moves go along a line, in pieces of at most this
 
 
 @dataclass
@@ -81,10 +83,12 @@ def step_motion(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor) -> l
     return [Waypoint(pos, quat, CLOSED, 0.004, 80), Waypoint(pos, quat, CLOSED, hold=6)]
 
 
-def transition(env, previous: TaskStep | None, step: TaskStep, quat_next: torch.Tensor | None = None) -> list[Waypoint]:
-    """Safe moves between two steps, from where the TCP is now (module docstring); before a new
-    grasp the TCP also turns, where it has risen, to the next keypoint's orientation
-    ``quat_next``, so that the arm does not sweep through what it just let go of."""
+def transition(env, previous: TaskStep | None, step: TaskStep, pos_next: torch.Tensor | None = None,
+               quat_next: torch.Tensor | None = None) -> list[Waypoint]:
+    """Safe moves between two steps, from where the TCP is now (module docstring): before a new
+    grasp the TCP turns, while it rises, to the next keypoint's orientation ``quat_next``, so
+    that the arm does not sweep through what it just let go of; what is carried to a release
+    keypoint ``pos_next`` is first lifted straight up to the height it will travel at."""
     if previous is None:
         return []
     tcp = env.agent.tcp_pose
@@ -93,14 +97,14 @@ def transition(env, previous: TaskStep | None, step: TaskStep, quat_next: torch.
     up = torch.tensor([0.0, 0.0, 1.0], device=p.device)
     held = previous.gripper in ("open_then_close", "closed")
     if held and step.gripper == "open_then_close":  # let go, back away, rise, then reach anew
-        w = [Waypoint(p, q, OPEN, hold=GRIP_STEPS // 2 + 2),
-             Waypoint(p + BACK_OFF * back, q, OPEN, 0.02, 40),
-             Waypoint(p + BACK_OFF * back + RISE * up, q, OPEN, 0.02, 40)]
-        if quat_next is not None:
-            w.append(Waypoint(p + BACK_OFF * back + RISE * up, quat_next.to(p.device), OPEN, 0.02, 40))
-        return w
+        w = [Waypoint(p, q, OPEN, hold=GRIP_STEPS // 2 + 2), Waypoint(p + BACK_OFF * back, q, OPEN, 0.015, 30)]
+        q_end = quat_next.to(p.device) if quat_next is not None else q
+        return w + interpolate(p + BACK_OFF * back, q, p + BACK_OFF * back + RISE * up, q_end, OPEN, pieces=3)
     if previous.gripper == "open_then_close" and step.gripper == "release":  # lift what is carried
-        return [Waypoint(p + LIFT * back, q, CLOSED, 0.02, 40)]
+        lift = p + LIFT * back
+        if pos_next is not None:  # up to the travel height over the release point
+            lift = torch.cat([lift[:, :2], torch.maximum(lift[:, 2:], pos_next[:, 2:].to(p.device) + RELEASE_HEIGHT)], -1)
+        return interpolate(p, q, lift, q, CLOSED, pieces=2)
     if previous.gripper == "release":  # away from what was put down
         w = [Waypoint(p + BACK_OFF * back, q, OPEN, 0.02, 40)]
         if step.gripper == "closed":
@@ -109,34 +113,90 @@ def transition(env, previous: TaskStep | None, step: TaskStep, quat_next: torch.
     return []
 
 
+def interpolate(p0, q0, p1, q1, gripper: float, pieces: int = 3, tol: float = 0.02, max_steps: int = 30) -> list[Waypoint]:
+    """Waypoints along the straight line p0 -> p1 with the orientation slerped q0 -> q1, so that
+    a reacher that moves in joint space keeps close to the line."""
+    from roboseek_ms.utils.geometry import quat_slerp
+
+    return [Waypoint(p0 + (p1 - p0) * (i / pieces), quat_slerp(q0, q1, i / pieces), gripper, tol, max_steps)
+            for i in range(1, pieces + 1)]
+
+
 # ---------------------------------------------------------------------- reachers
 class IKReacher:
     """The scripted reference: IK to the waypoint, then joint steps towards the solution."""
 
     name = "ik"
 
-    def __init__(self, env):
+    def __init__(self, env, gain: float = 0.7):
         from roboseek_ms.execute.scripted import IKReachPolicy
 
         u = env.unwrapped
-        self.policy = IKReachPolicy(u.robot_uids, u.agent.arm_delta_limit)
+        # a gain below 1 keeps the loop stable under proxy-real's one-step control delay
+        self.policy = IKReachPolicy(u.robot_uids, u.agent.arm_delta_limit, gain=gain)
         rest = torch.as_tensor(u.agent.keyframes["rest"].qpos, dtype=torch.float64)[: self.policy.model.chain.dof]
-        solve = self.policy.solve
+        model = self.policy.model
+        lower, upper = model.lower, model.upper
+        full_turn = (upper - lower) >= 2 * torch.pi - 1e-6
+        gen = torch.Generator().manual_seed(0)
 
-        def solve_with_restart(qpos, key_pos, key_quat):
-            # a far target can trap damped least squares in a local minimum: try from rest too
-            q = solve(qpos, key_pos, key_quat)
-            pe, re = self.policy.ik_position_error, self.policy.ik_rotation_error
-            bad = (pe > 0.003) | (re > 0.03)
-            if bad.any():
-                q2 = solve(rest.expand_as(qpos).clone(), key_pos, key_quat)
-                better = bad & (self.policy.ik_position_error + 0.1 * self.policy.ik_rotation_error < pe + 0.1 * re)
-                q = torch.where(better[:, None], q2, q)
-                self.policy.ik_position_error = torch.where(better, self.policy.ik_position_error, pe)
-                self.policy.ik_rotation_error = torch.where(better, self.policy.ik_rotation_error, re)
-            return q
+        def path_dip(qpos, q):
+            """[B, K]: how far (m) any link dips, on the joint-space line qpos -> q, below the lower
+            of its heights at the two ends, or below the table top (z = 0)."""
+            b, k, dof = q.shape
+            ts = torch.linspace(0.0, 1.0, 9, dtype=torch.float64)
+            path = qpos[:, None, None] + (q[:, :, None] - qpos[:, None, None]) * ts[None, None, :, None]
+            links = model.chain.forward(path.reshape(-1, dof), all_links=True)
+            z = torch.stack([t[:, 2, 3] for name, t in links.items() if name != model.chain.root], -1)
+            z = z.reshape(b, k, len(ts), -1)
+            floor = torch.minimum(torch.minimum(z[:, :, :1], z[:, :, -1:]), torch.zeros(()) + 1.0).clamp(min=0.0)
+            return (floor - z).clamp(min=0).amax((-1, -2))
 
-        self.policy.solve = solve_with_restart
+        def solve_clear(qpos, key_pos, key_quat):
+            # several IK solutions (continued along the line from where the TCP is, so that it
+            # stays on the arm's branch; from the rest pose; from perturbed starts), then the
+            # valid one whose joint-space path keeps every link out of the table and out of a
+            # dip below its two ends (a flipped wrist sweeps the hand down through the table),
+            # nearest to where the arm is
+            from roboseek_ms.agents.kinematics import homogeneous, solve_ik
+            from roboseek_ms.utils.geometry import matrix_to_quat, quat_slerp
+
+            qpos = qpos.double()
+            b, dof = qpos.shape
+            goal = homogeneous(quat_to_matrix(key_quat.double()), key_pos.double())
+            # first the plain solve from where the arm is; kept where it is valid and its path clear
+            q1, pe1, re1 = solve_ik(model.chain, goal, qpos, lower, upper)
+            d = q1 - qpos
+            q1 = torch.where(full_turn, (qpos + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), q1)
+            keep = (pe1 < 0.003) & (re1 < 0.03) & (path_dip(qpos, q1[:, None])[:, 0] < 0.01)
+            if keep.all():
+                self.policy.ik_position_error, self.policy.ik_rotation_error = pe1, re1
+                return q1
+            tcp = model.chain.forward(qpos)
+            p0, q0w = tcp[:, :3, 3], matrix_to_quat(tcp[:, :3, :3])
+            q = qpos
+            for t in (0.33, 0.67):
+                g = homogeneous(quat_to_matrix(quat_slerp(q0w, key_quat.double(), t)), p0 + (key_pos.double() - p0) * t)
+                q, _, _ = solve_ik(model.chain, g, q, lower, upper, iters=40)
+            starts = [q, rest.expand(b, dof)] + [
+                (base + torch.randn(b, dof, generator=gen, dtype=torch.float64) * 0.5).clamp(lower, upper)
+                for base in (qpos, rest) for _ in range(3)]
+            k = len(starts)
+            qs, pes, res = solve_ik(model.chain, goal.repeat_interleave(k, 0), torch.stack(starts, 1).reshape(b * k, dof),
+                                    lower, upper)
+            qs, pes, res = qs.reshape(b, k, dof), pes.reshape(b, k), res.reshape(b, k)
+            d = qs - qpos[:, None]
+            qs = torch.where(full_turn, (qpos[:, None] + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), qs)
+            qs, pes, res = torch.cat([q1[:, None], qs], 1), torch.cat([pe1[:, None], pes], 1), torch.cat([re1[:, None], res], 1)
+            ok = (pes < 0.003) & (res < 0.03)
+            dip = path_dip(qpos, qs)
+            score = torch.where(ok, (qs - qpos[:, None]).abs().sum(-1) + 100.0 * dip, 1e3 + pes * 1e3 + res * 1e2)
+            best = torch.where(keep, torch.zeros_like(score[:, 0], dtype=torch.long), score.argmin(1))
+            sel = torch.arange(b)
+            self.policy.ik_position_error, self.policy.ik_rotation_error = pes[sel, best], res[sel, best]
+            return qs[sel, best]
+
+        self.policy.solve = solve_clear
 
     def reset(self) -> None:
         self.policy._key = None
@@ -300,11 +360,19 @@ def run_step(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor, reacher
     u = env.unwrapped
     n = u.num_envs
     active = torch.ones(n, dtype=torch.bool) if active is None else active.cpu().bool()
-    pre = transition(u, previous, step, quat)
+    pre = transition(u, previous, step, pos, quat)
     if pre:
         run_waypoints(env, pre, reacher, active, budget=sum(w.hold or w.max_steps for w in pre), on_step=on_step)
-    r = run_waypoints(env, step_motion(u, step, pos.to(u.device), quat.to(u.device)), reacher, active,
-                      budget=step.budget, success=step.success, on_step=on_step)
+    motion = step_motion(u, step, pos.to(u.device), quat.to(u.device))
+    # between steps, through the free space to the first waypoint along a line rather than the
+    # reacher's own path (from the rest pose, where a task starts, the direct path is clear)
+    tcp = u.agent.tcp_pose
+    first = motion[0]
+    pieces = int(torch.ceil(torch.linalg.norm(first.pos - tcp.p, dim=-1).max() / FREE_SPACE_PIECE).clamp(min=1))
+    if pieces > 1 and previous is not None:
+        go = interpolate(tcp.p.clone(), tcp.q.clone(), first.pos, first.quat, first.gripper, pieces)[:-1]
+        run_waypoints(env, go, reacher, active, budget=sum(w.max_steps for w in go), on_step=on_step)
+    r = run_waypoints(env, motion, reacher, active, budget=step.budget, success=step.success, on_step=on_step)
     ok = step.success(u).cpu().bool() | r["succeeded"]
     frac = None
     if isinstance(reacher, AutoReacher):

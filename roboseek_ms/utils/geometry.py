@@ -82,3 +82,17 @@ def euler_to_quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, 
         cr * sp * cy + sr * cp * sy,
         cr * cp * sy - sr * sp * cy,
     )
+
+
+def quat_slerp(a: torch.Tensor, b: torch.Tensor, t: float) -> torch.Tensor:
+    """Spherical interpolation of unit quaternions [..., 4] (wxyz), the short way round."""
+    dot = (a * b).sum(-1, keepdim=True)
+    b = torch.where(dot < 0, -b, b)
+    dot = dot.abs().clamp(max=1.0)
+    theta = torch.acos(dot)
+    s = torch.sin(theta)
+    small = s < 1e-6
+    wa = torch.where(small, 1 - t, torch.sin((1 - t) * theta) / torch.where(small, torch.ones_like(s), s))
+    wb = torch.where(small, torch.full_like(s, t), torch.sin(t * theta) / torch.where(small, torch.ones_like(s), s))
+    q = wa * a + wb * b
+    return q / q.norm(dim=-1, keepdim=True)
