@@ -31,7 +31,7 @@ import torch
 
 from roboseek_ms.tasks.attention import AttentionSpace
 from roboseek_ms.tasks.steps import TaskStep
-from roboseek_ms.utils.geometry import quat_to_matrix
+from roboseek_ms.utils.geometry import quat_angle, quat_to_matrix
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +49,8 @@ FREE_SPACE_PIECE = 0.08  # m: free-space moves go along a line, in pieces of at 
 @dataclass
 class Waypoint:
     """A target of the TCP for all envs: ``pos`` [N, 3], ``quat`` [N, 4] (wxyz, world); the TCP is
-    there within ``tol`` metres, or after ``max_steps``. ``hold`` > 0: stay ``hold`` steps (the
-    gripper acts) instead of testing ``tol``."""
+    there within ``tol`` metres and ``rot_tol`` radians, or after ``max_steps``. ``hold`` > 0:
+    stay ``hold`` steps (the gripper acts) instead."""
 
     pos: torch.Tensor
     quat: torch.Tensor
@@ -58,6 +58,9 @@ class Waypoint:
     tol: float = 0.01
     max_steps: int = 50
     hold: int = 0
+    rot_tol: float = 0.15
+    via: bool = False
+    """A via point: dropped where the reacher finds it out of the arm's reach."""
 
 
 def approach_axis(quat: torch.Tensor) -> torch.Tensor:
@@ -99,7 +102,8 @@ def transition(env, previous: TaskStep | None, step: TaskStep, pos_next: torch.T
     if held and step.gripper == "open_then_close":  # let go, back away, rise, then reach anew
         w = [Waypoint(p, q, OPEN, hold=GRIP_STEPS // 2 + 2), Waypoint(p + BACK_OFF * back, q, OPEN, 0.015, 30)]
         q_end = quat_next.to(p.device) if quat_next is not None else q
-        return w + interpolate(p + BACK_OFF * back, q, p + BACK_OFF * back + RISE * up, q_end, OPEN, pieces=3)
+        b = p + BACK_OFF * back
+        return w + interpolate(b, q, b + RISE * up, q_end, OPEN, pieces=3)
     if previous.gripper == "open_then_close" and step.gripper == "release":  # lift what is carried
         lift = p + LIFT * back
         if pos_next is not None:  # up to the travel height over the release point
@@ -118,8 +122,8 @@ def interpolate(p0, q0, p1, q1, gripper: float, pieces: int = 3, tol: float = 0.
     a reacher that moves in joint space keeps close to the line."""
     from roboseek_ms.utils.geometry import quat_slerp
 
-    return [Waypoint(p0 + (p1 - p0) * (i / pieces), quat_slerp(q0, q1, i / pieces), gripper, tol, max_steps)
-            for i in range(1, pieces + 1)]
+    return [Waypoint(p0 + (p1 - p0) * (i / pieces), quat_slerp(q0, q1, i / pieces), gripper, tol, max_steps,
+                     via=i < pieces) for i in range(1, pieces + 1)]
 
 
 # ---------------------------------------------------------------------- reachers
@@ -201,6 +205,12 @@ class IKReacher:
     def reset(self) -> None:
         self.policy._key = None
 
+    @property
+    def unreachable(self) -> torch.Tensor | None:
+        """[N] bool: the last target's IK solution misses it (by 5 mm or 0.05 rad)."""
+        pe, re = self.policy.ik_position_error, self.policy.ik_rotation_error
+        return None if pe is None else (pe > 0.005) | (re > 0.05)
+
     def arm_action(self, env, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
         pos_b, quat_b = to_base(env, pos, quat)
         return self.policy(env.agent.arm_qpos.cpu(), pos_b.cpu(), quat_b.cpu())[:, :-1]
@@ -256,6 +266,10 @@ class AutoReacher:
     def reset(self) -> None:
         self.actuator.reset()
         self.ik.reset()
+
+    @property
+    def unreachable(self):
+        return self.ik.unreachable
 
     def arm_action(self, env, pos, quat) -> torch.Tensor:
         pb, qb = to_base(env, pos, quat)
@@ -327,6 +341,11 @@ def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor,
         quat = torch.stack([waypoints[int(i)].quat[e] for e, i in enumerate(idx.tolist())]).to(dev)
         grip = torch.tensor([waypoints[int(i)].gripper for i in idx.tolist()])
         arm = reacher.arm_action(u, pos, quat).cpu().float()
+        unreachable = getattr(reacher, "unreachable", None)
+        skip = torch.zeros(n, dtype=torch.bool)
+        if unreachable is not None:
+            via = torch.tensor([waypoints[int(i)].via for i in idx.tolist()])
+            skip = via & unreachable.cpu() & running
         if isinstance(reacher, AutoReacher) and reacher.last_used is not None:
             used_actuator += (reacher.last_used.cpu() & running).float()
         hold_grip = torch.where(running, grip, hold_grip)
@@ -339,14 +358,17 @@ def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor,
             on_step()
         if success is not None:
             succeeded |= success(u).cpu().bool() & running
-        tcp = u.agent.tcp_pose.p.cpu()
+        tcp = u.agent.tcp_pose
+        tcp_p, tcp_q = tcp.p.cpu(), tcp.q.cpu()
         reached = torch.zeros(n, dtype=torch.bool)
         for e in torch.nonzero(running)[:, 0].tolist():
             w = waypoints[int(idx[e])]
             if w.hold > 0:
                 reached[e] = in_seg[e] >= w.hold
             else:
-                reached[e] = bool(torch.linalg.norm(tcp[e] - w.pos[e].cpu()) <= w.tol) or in_seg[e] >= w.max_steps
+                there = bool(torch.linalg.norm(tcp_p[e] - w.pos[e].cpu()) <= w.tol)
+                turned = float(quat_angle(tcp_q[e], w.quat[e].cpu().to(tcp_q.dtype))) <= w.rot_tol
+                reached[e] = (there and turned) or in_seg[e] >= w.max_steps or bool(skip[e])
         seg = torch.where(reached & running, seg + 1, seg)
         in_seg = torch.where(reached, torch.zeros_like(in_seg), in_seg)
         running &= ~succeeded & (seg <= last) & (steps < budget)
