@@ -153,19 +153,21 @@ def solve_ik(
     """Batched damped-least-squares IK.
 
     goal: [B, 4, 4] target tip pose in the root frame; q0: [B, dof] start. Returns
-    ``(q, position_error [B], rotation_error [B])``.
+    ``(q, position_error [B], rotation_error [B])``. Stops early once every error is below 1e-7.
     """
     q = q0.to(chain.dtype).clone()
     goal = goal.to(chain.dtype)
     lower, upper = lower.to(q), upper.to(q)
     eye = torch.eye(6, dtype=q.dtype, device=q.device)
     w = torch.tensor([1, 1, 1, rot_weight, rot_weight, rot_weight], dtype=q.dtype, device=q.device)
-    for _ in range(iters):
+    for i in range(iters):
         t = chain.forward(q)
         if tip_offset is not None:
             t = t @ tip_offset.to(t)
         e = torch.cat([goal[:, :3, 3] - t[:, :3, 3], rotation_error(t[:, :3, :3], goal[:, :3, :3])], -1)
         e = e * w
+        if i % 5 == 4 and float(e.abs().amax()) < 1e-7:  # every one has converged
+            break
         j = chain.jacobian(q, tip_offset) * w[None, :, None]
         jt = j.transpose(-1, -2)
         dq = (jt @ torch.linalg.solve(j @ jt + damping**2 * eye, e[..., None]))[..., 0]

@@ -171,7 +171,6 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
              residuals: dict | None = None, rollout_qpos_noise: float = 0.005, progress: bool = True) -> dict:
     """CEM on ``step_name`` (module docstring). Returns the report (without the history)."""
     from roboseek_ms.execute.executor import run_step
-    from roboseek_ms.perception.priors import NoisyOracle
     from roboseek_ms.tasks.steps import step_keypoint_pose
 
     u = env.unwrapped
@@ -182,10 +181,7 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
     previous = u.task_steps[u.step_names.index(step.name) - 1] if before["steps"] else None
     snap = EnvSnapshot(env)
     kp_pos, kp_quat = (t.cpu().float() for t in step_keypoint_pose(u, step))
-    oracle = NoisyOracle({step.keypoint: (kp_pos[0].numpy(), kp_quat[0].numpy())}, noise_3d=prior_noise,
-                         wrong_part_prob=0.0, seed=seed)
-    prop = oracle.propose(None, [step.keypoint])[0]
-    mu0 = torch.as_tensor(np.asarray(prop.position, dtype=float))
+    mu0 = step_prior(u, step, prior_noise, seed)
     sigma0 = max(prior_noise, 0.01)
     space0 = GaussianSpace(mu0, torch.eye(3, dtype=torch.float64) * sigma0 ** 2)
     g = torch.Generator().manual_seed(seed)
@@ -235,6 +231,19 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
         "wall_time_s": time.time() - t0,
         "_result": res,
     }
+
+
+def step_prior(env, step, prior_noise: float, seed: int) -> torch.Tensor:
+    """The noisy oracle's 3-D proposal of ``step``'s keypoint where the env is now, [3] float64;
+    each step of a task draws its own noise (stream ``seed * 1000 + step index``)."""
+    from roboseek_ms.perception.priors import NoisyOracle
+    from roboseek_ms.tasks.steps import step_keypoint_pose
+
+    u = env.unwrapped
+    p, q = step_keypoint_pose(u, step)
+    oracle = NoisyOracle({step.keypoint: (p[0].cpu().numpy(), q[0].cpu().numpy())}, noise_3d=prior_noise,
+                         wrong_part_prob=0.0, seed=seed * 1000 + u.step_names.index(step.name))
+    return torch.as_tensor(np.asarray(oracle.propose(None, [step.keypoint])[0].point, dtype=float))
 
 
 def quat_to_matrix_np(q) -> np.ndarray:

@@ -127,7 +127,7 @@ def evaluate_task(cfg: EvalCmd) -> dict:
             on_step = None
             if render and i < cfg.video_trials:
                 frames.append(_frame(env))
-                on_step = lambda: frames.append(_frame(env))  # noqa: E731
+                on_step = lambda fr=frames: fr.append(_frame(env))  # noqa: E731
             ks = KeypointSource(residuals, noise, torch.Generator().manual_seed(seed))
             r = execute_task(env, ks, reacher, on_step=on_step)
             trial = {"seed": seed, "success": bool(r["success"][0]),

@@ -169,7 +169,7 @@ class IKReacher:
             b, dof = qpos.shape
             goal = homogeneous(quat_to_matrix(key_quat.double()), key_pos.double())
             # first the plain solve from where the arm is; kept where it is valid and its path clear
-            q1, pe1, re1 = solve_ik(model.chain, goal, qpos, lower, upper)
+            q1, pe1, re1 = solve_ik(model.chain, goal, qpos, lower, upper, iters=100)
             d = q1 - qpos
             q1 = torch.where(full_turn, (qpos + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), q1)
             keep = (pe1 < 0.003) & (re1 < 0.03) & (path_dip(qpos, q1[:, None])[:, 0] < 0.01)
@@ -187,7 +187,7 @@ class IKReacher:
                 for base in (qpos, rest) for _ in range(3)]
             k = len(starts)
             qs, pes, res = solve_ik(model.chain, goal.repeat_interleave(k, 0), torch.stack(starts, 1).reshape(b * k, dof),
-                                    lower, upper)
+                                    lower, upper, iters=100)
             qs, pes, res = qs.reshape(b, k, dof), pes.reshape(b, k), res.reshape(b, k)
             d = qs - qpos[:, None]
             qs = torch.where(full_turn, (qpos[:, None] + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), qs)

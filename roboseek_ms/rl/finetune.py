@@ -63,18 +63,15 @@ def finetune_around_step(env, step_name: str, robot: str, prior_noise: float, se
                          checkpoint: Path | None = None, progress: bool = True, reacher=None) -> dict:
     """Fine-tune around the prior of ``step_name`` as :func:`roboseek_ms.cem.step.step_cem` draws
     it for ``seed`` (the same oracle and seed, from the same start state)."""
-    from roboseek_ms.cem.step import run_to_step
+    from roboseek_ms.cem.step import run_to_step, step_prior
     from roboseek_ms.execute.executor import IKReacher, to_base
-    from roboseek_ms.perception.priors import NoisyOracle
     from roboseek_ms.tasks.steps import step_keypoint_pose
 
     u = env.unwrapped
     step = u.step_by_name(step_name)
     run_to_step(env, step_name, seed, reacher or IKReacher(env))
     p, q = step_keypoint_pose(u, step)
-    oracle = NoisyOracle({step.keypoint: (p[0].cpu().numpy(), q[0].cpu().numpy())}, noise_3d=prior_noise,
-                         wrong_part_prob=0.0, seed=seed)
-    mu0 = torch.as_tensor(np.asarray(oracle.propose(None, [step.keypoint])[0].position), dtype=torch.float32)
+    mu0 = step_prior(u, step, prior_noise, seed).float()
     pb, qb = to_base(u, mu0[None].to(p.device), q)
     space = prior_space(pb[0].cpu().numpy(), qb[0].cpu().numpy(), prior_noise)
     rep = finetune_actuator(robot, space, steps, checkpoint, seed=seed, progress=progress)

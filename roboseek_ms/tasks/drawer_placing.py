@@ -113,8 +113,10 @@ class _DrawerModel:
         kps = pkg["keypoints"]
         self.keypoints: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
         for name, kp in kps.items():
-            self.keypoints[name] = (kp["link"], np.asarray(kp["position"], float),
-                                    np.asarray(kp.get("orientation") or (1.0, 0, 0, 0), float))
+            quat = kp.get("orientation")
+            if quat is None:  # a reconstructed package: positions only
+                quat = self.handle_grasp_quat() if name in KEYPOINT_ALIASES["drawer_cabinet"]["handle"] else DOWN_QUAT
+            self.keypoints[name] = (kp["link"], np.asarray(kp["position"], float), np.asarray(quat, float))
         # where the handle sits in the root (carcass) frame with the drawer closed
         hk = next((self.keypoints[n] for n in KEYPOINT_ALIASES["drawer_cabinet"]["handle"] if n in self.keypoints), None)
         self.handle_in_root = np.zeros(3)
@@ -126,6 +128,21 @@ class _DrawerModel:
             c = (lo + hi) / 2
             c[2] = lo[2] + 0.03
             self.keypoints["inside"] = (self.link_name, c, np.asarray(DOWN_QUAT))
+
+
+    def handle_grasp_quat(self) -> tuple[float, float, float, float]:
+        """The TCP orientation (moving link frame, wxyz) that grasps a handle from the front: the
+        approach axis (TCP z) into the drawer, against the opening axis; the TCP's y up, so that
+        the fingers close vertically around a horizontal handle (the library's own handle
+        orientation for an axis along -x)."""
+        z = -self.axis
+        y = np.array([0.0, 0.0, 1.0]) - z[2] * z
+        y /= np.linalg.norm(y)
+        x = np.cross(y, z)
+        from scipy.spatial.transform import Rotation
+
+        qx, qy, qz, qw = Rotation.from_matrix(np.stack([x, y, z], -1)).as_quat()
+        return (float(qw), float(qx), float(qy), float(qz))
 
 
 @register_env(ENV_ID, max_episode_steps=900)

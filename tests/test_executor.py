@@ -1,0 +1,163 @@
+"""The long-horizon executor: waypoints and gripper logic per mode, safe transitions, a whole
+scripted run of Drawer Placing, rollout snapshots, and CEM on one step in physics."""
+
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import roboseek_ms  # noqa: F401
+from roboseek_ms.execute import executor as ex
+from roboseek_ms.tasks.drawer_placing import ENV_ID
+from roboseek_ms.tasks.steps import TaskStep, step_keypoint_pose
+from roboseek_ms.utils.geometry import quat_to_matrix
+
+DOWN = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
+
+
+def _step(gripper, motion=None):
+    return TaskStep("s", "banana", "grasp", gripper, reward=lambda e: torch.zeros(1),
+                    success=lambda e: torch.zeros(1, dtype=torch.bool), motion=motion)
+
+
+def _fake_env(p=(0.4, 0.0, 0.2), q=(0.0, 1.0, 0.0, 0.0)):
+    pose = SimpleNamespace(p=torch.tensor([p]), q=torch.tensor([q]))
+    return SimpleNamespace(agent=SimpleNamespace(tcp_pose=pose))
+
+
+def test_default_motions_follow_the_gripper_modes():
+    pos = torch.tensor([[0.5, 0.1, 0.05]])
+    w = ex.step_motion(None, _step("open_then_close"), pos, DOWN)
+    assert [x.gripper for x in w] == [ex.OPEN, ex.OPEN, ex.CLOSED]
+    # the back-off point lies before the keypoint along the approach axis (down: above it)
+    np.testing.assert_allclose(w[0].pos[0].numpy(), [0.5, 0.1, 0.05 + ex.APPROACH_BACKOFF], atol=1e-6)
+    assert torch.equal(w[1].pos, pos) and w[2].hold > 0 and w[1].hold == 0
+    w = ex.step_motion(None, _step("release"), pos, DOWN)
+    assert [x.gripper for x in w] == [ex.CLOSED, ex.CLOSED, ex.OPEN]
+    assert float(w[0].pos[0, 2]) == pytest.approx(0.05 + ex.RELEASE_HEIGHT) and w[2].hold > 0
+    w = ex.step_motion(None, _step("closed"), pos, DOWN)
+    assert all(x.gripper == ex.CLOSED for x in w) and torch.equal(w[0].pos, pos)
+    custom = [ex.Waypoint(pos, DOWN, ex.CLOSED)]
+    assert ex.step_motion(None, _step("closed", motion=lambda e, p, q: custom), pos, DOWN) == custom
+
+
+def test_transitions_let_go_before_a_new_grasp_and_lift_before_carrying():
+    horizontal = torch.tensor([[0.5, 0.5, 0.5, 0.5]])  # approach axis along +x
+    env = _fake_env((0.46, 0.0, 0.09), horizontal[0].tolist())
+    assert ex.transition(env, None, _step("open_then_close")) == []
+    w = ex.transition(env, _step("closed"), _step("open_then_close"), None, DOWN)
+    assert w[0].gripper == ex.OPEN and w[0].hold > 0, "opens where it is first"
+    assert all(x.gripper == ex.OPEN for x in w)
+    axis = quat_to_matrix(horizontal)[0, :, 2]
+    assert float((w[1].pos[0] - torch.tensor([0.46, 0.0, 0.09])) @ axis) == pytest.approx(-ex.BACK_OFF, abs=1e-6)
+    assert float(w[-1].pos[0, 2]) == pytest.approx(0.09 + ex.RISE, abs=1e-6)
+    assert torch.allclose(w[-1].quat, DOWN, atol=1e-6), "turned to the next grasp's orientation when risen"
+    # carrying: straight up to the travel height over the release point, fingers closed
+    env = _fake_env((0.5, -0.3, 0.02))
+    w = ex.transition(env, _step("open_then_close"), _step("release"), torch.tensor([[0.7, 0.0, 0.16]]), DOWN)
+    assert all(x.gripper == ex.CLOSED for x in w)
+    np.testing.assert_allclose(w[-1].pos[0].numpy(), [0.5, -0.3, 0.16 + ex.RELEASE_HEIGHT], atol=1e-6)
+    # after a release: back away (up for a top grasp), and close the fingers before a push
+    env = _fake_env((0.7, 0.0, 0.16))
+    w = ex.transition(env, _step("release"), _step("closed"))
+    assert w[0].gripper == ex.OPEN and float(w[0].pos[0, 2]) == pytest.approx(0.16 + ex.BACK_OFF)
+    assert w[-1].gripper == ex.CLOSED and w[-1].hold > 0
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make(ENV_ID, robot_uids="kinova_gen3", obs_mode="state_dict", sim_backend="physx_cpu")
+    yield e
+    e.close()
+
+
+class GripperLog(gym.Wrapper):
+    """Records the gripper command and TCP-to-keypoint distance of every control step."""
+
+    def __init__(self, env, step):
+        super().__init__(env)
+        self.task_step, self.log = step, []
+
+    def step(self, action):
+        out = self.env.step(action)
+        p, _ = step_keypoint_pose(self.env, self.task_step)
+        d = float(torch.linalg.norm(self.env.unwrapped.agent.tcp_pose.p - p))
+        self.log.append((float(torch.as_tensor(action).reshape(-1)[-1]), d))
+        return out
+
+
+def test_grasp_step_keeps_the_gripper_open_until_the_keypoint_then_closes(env):
+    u = env.unwrapped
+    env.reset(seed=0)
+    step = u.step_by_name("grasp_handle")
+    logged = GripperLog(env, step)
+    pos, quat = ex.KeypointSource()(u, step)
+    out = ex.run_step(logged, step, pos, quat, ex.IKReacher(env))
+    grip = np.array([g for g, _ in logged.log])
+    dist = np.array([d for _, d in logged.log])
+    first_close = int(np.argmax(grip < 0))
+    assert grip[0] == ex.OPEN and (grip[:first_close] == ex.OPEN).all() and (grip[first_close:] == ex.CLOSED).all()
+    assert dist[first_close - 1] <= 0.006 + 1e-4, "closes only once the keypoint is reached"
+    assert dist[:first_close].min() > 0 and out.success == [True] and out.steps[0] <= step.budget
+
+
+def test_executor_runs_drawer_placing_to_success(env):
+    """The executor with the IK reacher and the task's own keypoints, from the reset state."""
+    env.reset(seed=0)
+    r = ex.execute_task(env, reacher=ex.IKReacher(env))
+    assert r["success"] == [True], r["step_success"]
+    assert all(v == [True] for v in r["step_success"].values())
+    assert [o.name for o in r["steps"]] == env.unwrapped.step_names
+    assert r["elapsed_steps"] < 600
+
+
+def test_keypoint_source_applies_residuals_in_the_keypoint_frame(env):
+    u = env.unwrapped
+    env.reset(seed=1)
+    step = u.step_by_name("grasp_handle")
+    p0, q0 = ex.KeypointSource()(u, step)
+    p1, q1 = ex.KeypointSource(residuals={"grasp_handle": [0.0, 0.0, 0.02]})(u, step)
+    axis = quat_to_matrix(q0)[0, :, 2]  # the residual's z is the approach axis
+    np.testing.assert_allclose((p1 - p0)[0].numpy(), (0.02 * axis).numpy(), atol=1e-6)
+    g = torch.Generator().manual_seed(0)
+    pn = torch.stack([ex.KeypointSource(noise_std=0.01, generator=g)(u, step)[0][0] for _ in range(200)])
+    assert 0.007 < float((pn - p0[0]).std(0).mean()) < 0.013
+
+
+def test_snapshot_restores_the_start_of_a_step(env):
+    from roboseek_ms.cem.step import EnvSnapshot, run_to_step
+
+    u = env.unwrapped
+    reacher = ex.IKReacher(env)
+    run_to_step(env, "open_drawer", 0, reacher)
+    assert int(u.step_index[0]) == 1
+    snap = EnvSnapshot(env)
+    step = u.step_by_name("open_drawer")
+    prev = u.step_by_name("grasp_handle")
+    results = []
+    for _ in range(2):
+        snap.restore(env)
+        assert int(u.step_index[0]) == 1 and bool(u._handle_grasped()[0])
+        pos, quat = ex.KeypointSource()(u, step)
+        out = ex.run_step(env, step, pos, quat, reacher, prev)
+        results.append((out.reward[0], out.steps[0], float(u.drawer_opening[0])))
+    assert results[0][2] > 0.13 and results[0][0] == pytest.approx(results[1][0], abs=2e-3)
+    assert results[0][1] == results[1][1]
+
+
+@pytest.mark.slow
+def test_cem_on_a_physics_step_moves_a_noisy_prior_onto_the_keypoint(env):
+    """grasp_handle with a 3 cm prior: the handle is missed at the prior's mean and held at the
+    refined one (a few minutes on 2 cores)."""
+    from roboseek_ms.cem.optimizer import CEMConfig
+    from roboseek_ms.cem.step import step_cem
+
+    cfg = CEMConfig(m=8, n=1, k=3, max_iters=4, eps=1e-7, noise_std=0.01, seed=3)
+    rep = step_cem(env, "grasp_handle", 0.03, seed=3, cfg=cfg, reacher=ex.IKReacher(env), progress=False)
+    assert rep["keypoint_error_prior_m"] > 0.02
+    assert rep["keypoint_error_final_m"] < 0.6 * rep["keypoint_error_prior_m"]
+    assert rep["reward_final"] > rep["reward_prior"]
+    assert rep["rollouts"] == 8 * rep["iterations"] + 2
+    assert len(rep["_result"].history) == rep["iterations"]
