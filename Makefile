@@ -17,8 +17,11 @@ python:
 check:
 	@$(PY) -m roboseek_ms.cli check
 
+# reach videos of both robots, then the RoboSeek pipeline on Drawer Placing with the packaged
+# actuator (runs/demo: packages, CEM histories, evaluations, videos, report.json)
 demo: setup
 	$(PY) -m roboseek_ms.cli demo --out-dir videos --report videos/demo_report.json
+	$(PY) -m roboseek_ms.cli pipeline --task DrawerPlacing --robot kinova_gen3 --no-finetune --out runs/demo
 
 test: setup
 	$(PY) -m pytest -q
@@ -30,4 +33,4 @@ bench: setup
 	$(PY) bench/sim_throughput.py
 
 clean:
-	rm -rf videos .pytest_cache
+	rm -rf videos runs/demo .pytest_cache

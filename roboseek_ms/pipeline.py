@@ -11,7 +11,8 @@ atomically; ``report.json`` at the end):
    the sim world built from the reconstructed packages;
 4. **fine-tune** (unless ``--no-finetune``): the actuator, around each step's prior;
 5. **CEM** per step (in order; each step starts where the refined earlier steps leave the scene),
-   its history as JSON and PNG; the residuals go into ``attention.json``;
+   its history as JSON and PNG; the residuals (refined mean minus the keypoint, in the keypoint's
+   frame) go into ``attention.json``, where the refined mean's reward is at least the prior's;
 6. **evaluate** in the sim world (reconstructed packages) and the proxy-real world (ground-truth
    library, its own physics, noise and control delay), ``--trials`` each, with a video of the
    first trial of each world.
@@ -45,9 +46,9 @@ class PipelineCmd:
     prior_noise: float = 0.03
     cem_steps: tuple[str, ...] = ()
     """Steps to refine with CEM (default: all)."""
-    cem_m: int = 10
+    cem_m: int = 8
     cem_k: int = 3
-    cem_iters: int = 5
+    cem_iters: int = 4
     no_finetune: bool = False
     """Use the packaged actuator as it is."""
     finetune_steps: int = 8192
@@ -177,10 +178,16 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
             rep["history"] = str(save_history(res, cem_dir / f"{s}.history.json"))
             rep["history_plot"] = str(plot_history(res, cem_dir / f"{s}.history.png"))
             save_atomic(rep, cem_dir / f"{s}.json")
-            residuals[s] = rep["residual_in_keypoint_frame"]
+            # the refined mean is kept where it does at least as well as the prior's; otherwise
+            # (a budget too small to search) the step keeps perception's keypoint
+            accepted = rep["reward_final"] >= rep["reward_prior"] - 1e-3
+            residual = rep["residual_in_keypoint_frame"] if accepted else [0.0, 0.0, 0.0]
+            residuals[s] = residual
             cem_reports[s] = {k: rep[k] for k in ("reward_prior", "reward_final", "success_prior", "success_final",
                                                   "keypoint_error_prior_m", "keypoint_error_final_m", "iterations",
-                                                  "rollouts", "residual_in_keypoint_frame", "wall_time_s")}
+                                                  "rollouts", "wall_time_s")}
+            cem_reports[s].update(accepted=accepted, cem_residual=rep["residual_in_keypoint_frame"],
+                                  residual_in_keypoint_frame=residual, report=str(cem_dir / f"{s}.json"))
             print(f"[pipeline] cem {s}: reward {rep['reward_prior']:.3f} -> {rep['reward_final']:.3f}, keypoint error "
                   f"{1000 * rep['keypoint_error_prior_m']:.0f} -> {1000 * rep['keypoint_error_final_m']:.0f} mm "
                   f"({rep['wall_time_s']:.0f} s)", flush=True)
@@ -213,7 +220,8 @@ def summary(rep: dict) -> str:
     lines = [f"RoboSeek pipeline: {rep['task']} with {rep['robot']} ({rep['wall_time_s'] / 60:.1f} min)"]
     for s, c in rep.get("cem", {}).items():
         lines.append(f"  cem {s:14s} reward {c['reward_prior']:7.3f} -> {c['reward_final']:7.3f}   keypoint error "
-                     f"{1000 * c['keypoint_error_prior_m']:5.1f} -> {1000 * c['keypoint_error_final_m']:5.1f} mm")
+                     f"{1000 * c['keypoint_error_prior_m']:5.1f} -> {1000 * c['keypoint_error_final_m']:5.1f} mm"
+                     + ("" if c.get("accepted", True) else "   (not better: perception's keypoint kept)"))
     for w, e in rep.get("eval", {}).items():
         steps = ", ".join(f"{k} {100 * v:.0f}%" for k, v in e["step_success"].items())
         lines.append(f"  eval {w:10s} success {100 * e['success_rate']:3.0f}%  ({steps})")

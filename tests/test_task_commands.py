@@ -89,3 +89,32 @@ def test_eval_command_reports_trials_and_renders_a_video(tmp_path):
     video = tmp_path / "videos" / "proxy-real_trial_000.mp4"
     assert video.exists() and video.stat().st_size > 10_000
     assert [p.name for p in (tmp_path / "videos").iterdir()] == [video.name], "no temporary files left"
+
+
+@pytest.mark.slow
+@pytest.mark.render
+def test_pipeline_on_a_tiny_budget(tmp_path, capsys):
+    """Captures, reconstruction, CEM on one step, one trial per world with videos (~3 min)."""
+    out = tmp_path / "run"
+    rc = main(["pipeline", "--out", str(out), "--no-finetune", "--views", "8", "--capture-size", "320", "240",
+               "--cem-steps", "grasp_handle", "--cem-m", "2", "--cem-k", "1", "--cem-iters", "1", "--trials", "1",
+               "--no-progress"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "RoboSeek pipeline: DrawerPlacing with kinova_gen3" in printed and "eval proxy-real" in printed
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["stages"]) >= {"capture", "reconstruct", "finetune", "cem", "eval_sim", "eval_proxy-real"}
+    assert rep["stages"]["reconstruct"]["drawer_joint"] == "prismatic"
+    for obj in ("drawer_cabinet", "banana"):
+        assert (out / "packages" / obj / "asset.json").exists()
+    att = json.loads((out / "attention.json").read_text())
+    assert list(att["steps"]) == ["grasp_handle"] and len(att["steps"]["grasp_handle"]["residual_in_keypoint_frame"]) == 3
+    c = rep["cem"]["grasp_handle"]
+    assert c["iterations"] == 1 and c["rollouts"] == 2 + 2
+    assert (out / "cem" / "grasp_handle.history.png").exists()
+    for world in ("sim", "proxy-real"):
+        ev = json.loads((out / f"eval_{world}.json").read_text())
+        assert ev["world"] == world and ev["trials_run"] == 1 and set(ev["step_success"]) == set(STEPS)
+        assert (out / "videos" / f"{world}_trial_000.mp4").stat().st_size > 10_000
+    sim = json.loads((out / "eval_sim.json").read_text())
+    assert sim["world_params"]["packages"]["banana"] == str(out / "packages" / "banana"), "sim uses the reconstruction"
