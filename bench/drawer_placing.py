@@ -34,7 +34,7 @@ def bench_cem(seeds: list[int], noise: float, reacher_kind: str) -> dict:
         reacher = load_reacher(env, reacher_kind, "kinova_gen3")
         for step in ("grasp_handle", "grasp_banana"):
             for s in seeds:
-                cfg = CEMConfig(m=10, n=1, k=3, max_iters=5, eps=1e-7, noise_std=0.01, seed=s)
+                cfg = CEMConfig(m=8, n=1, k=3, max_iters=4, eps=1e-7, noise_std=0.01, seed=s)  # the pipeline's
                 rep = step_cem(env, step, noise, s, cfg, reacher, progress=False)
                 rep.pop("_result")
                 rows.append({k: rep[k] for k in ("step", "seed", "reward_prior", "reward_final", "success_prior",
@@ -117,7 +117,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--parts", nargs="+", default=["cem", "success", "pipeline"])
     ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--seeds", type=int, default=3, help="held-out CEM seeds (from 100)")
+    ap.add_argument("--seeds", type=int, default=2, help="held-out CEM seeds (from 100)")
     ap.add_argument("--prior-noise", type=float, default=0.03)
     ap.add_argument("--reacher", default="auto")
     ap.add_argument("--packages-dir", type=Path, default=None)

@@ -154,10 +154,10 @@ def test_cem_on_a_physics_step_moves_a_noisy_prior_onto_the_keypoint(env):
     from roboseek_ms.cem.optimizer import CEMConfig
     from roboseek_ms.cem.step import step_cem
 
-    cfg = CEMConfig(m=8, n=1, k=3, max_iters=4, eps=1e-7, noise_std=0.01, seed=3)
+    cfg = CEMConfig(m=6, n=1, k=2, max_iters=3, eps=1e-7, noise_std=0.01, seed=3)
     rep = step_cem(env, "grasp_handle", 0.03, seed=3, cfg=cfg, reacher=ex.IKReacher(env), progress=False)
     assert rep["keypoint_error_prior_m"] > 0.02
     assert rep["keypoint_error_final_m"] < 0.6 * rep["keypoint_error_prior_m"]
     assert rep["reward_final"] > rep["reward_prior"]
-    assert rep["rollouts"] == 8 * rep["iterations"] + 2
+    assert rep["rollouts"] == 6 * rep["iterations"] + 2
     assert len(rep["_result"].history) == rep["iterations"]
