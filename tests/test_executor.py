@@ -161,3 +161,23 @@ def test_cem_on_a_physics_step_moves_a_noisy_prior_onto_the_keypoint(env):
     assert rep["reward_final"] > rep["reward_prior"]
     assert rep["rollouts"] == 6 * rep["iterations"] + 2
     assert len(rep["_result"].history) == rep["iterations"]
+
+
+def test_finetuning_around_a_prior_writes_a_loadable_actuator(tmp_path):
+    """A short DAgger run on the twin over the prior's box: the checkpoint loads and the auto
+    reacher then counts that box as the actuator's."""
+    from roboseek_ms.policy.checkpoint import load_actuator
+    from roboseek_ms.rl.finetune import finetune_actuator, prior_space
+
+    space = prior_space((0.5, -0.3, 0.05), (0.0, 1.0, 0.0, 0.0), prior_noise=0.03)
+    assert space.half_extents == (0.06, 0.06, 0.06)
+    rep = finetune_actuator("kinova_gen3", space, steps=2048, out=tmp_path / "ft.pt", num_envs=64, progress=False)
+    policy, meta = load_actuator(rep["checkpoint"])
+    assert meta["finetune_space"]["center_pos"] == [0.5, -0.3, 0.05] and rep["iterations"] >= 1
+    assert 0.0 <= rep["twin_success_after"] <= 1.0
+    act = ex.ActuatorReacher(None, policy, [space])
+    inside = act.covers(torch.tensor([[0.52, -0.28, 0.06]]), DOWN)
+    outside = act.covers(torch.tensor([[0.3, 0.2, 0.3]]), DOWN)
+    assert inside.tolist() == [True] and outside.tolist() == [False]
+    with pytest.raises(ValueError, match="steps > 0"):
+        finetune_actuator("kinova_gen3", space, steps=0)
