@@ -119,7 +119,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seeds", type=int, default=2, help="held-out CEM seeds (from 100)")
     ap.add_argument("--prior-noise", type=float, default=0.03)
-    ap.add_argument("--reacher", default="auto")
+    ap.add_argument("--reacher", default="ik")
     ap.add_argument("--packages-dir", type=Path, default=None)
     ap.add_argument("--pipeline-report", type=Path, default=Path("runs/pipeline/report.json"))
     ap.add_argument("--out", type=Path, default=Path("bench_out/drawer_placing.json"))

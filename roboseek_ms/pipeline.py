@@ -52,7 +52,9 @@ class PipelineCmd:
     no_finetune: bool = False
     """Use the packaged actuator as it is."""
     finetune_steps: int = 8192
-    reacher: str = "auto"
+    reacher: str = "ik"
+    """ik (the default), auto or actuator: see ``roboseek eval --help``. Fine-tuning runs only
+    for auto and actuator."""
     trials: int = 10
     eval_seed: int = 10_000
     video: bool = True

@@ -48,8 +48,9 @@ class CemCmd:
     eps: float = 1e-6
     noise_std: float = 0.01
     """Noisy CEM's extra std (m), decaying by 0.8 per iteration; 0 gives the paper's update."""
-    reacher: str = "auto"
-    """auto (the actuator inside its training spaces, IK elsewhere), actuator or ik."""
+    reacher: str = "ik"
+    """ik (scripted IK; the default, see ``roboseek eval --help``), auto (the actuator inside its
+    training spaces, IK elsewhere) or actuator."""
     checkpoint: Path | None = None
     """Actuator checkpoint (default: the packaged one of --robot)."""
     finetune_steps: int = 0

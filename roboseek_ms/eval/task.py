@@ -44,7 +44,10 @@ class EvalCmd:
     """Attention file (per-step CEM residuals); without it the keypoints are perception's."""
     packages_dir: Path | None = None
     """Reconstructed packages for the sim world (``drawer_cabinet/``, ``banana/``)."""
-    reacher: str = "auto"
+    reacher: str = "ik"
+    """ik (scripted IK), auto (the actuator inside the spaces it was trained on, IK elsewhere) or
+    actuator. ik is the default: the packaged actuator's training space misses most of this
+    task's keypoints, and auto succeeded less often (25 % against 60 % in sim, 20 trials)."""
     checkpoint: Path | None = None
     perception_noise: float | None = None
     progress: bool = True
