@@ -202,6 +202,26 @@ def test_decomposition_is_cached_by_content(tmp_path, monkeypatch):
     assert all(np.allclose(a.vertices, b.vertices) for a, b in zip(parts, again))
 
 
+def test_flat_and_degenerate_coacd_parts_are_left_out(tmp_path, monkeypatch):
+    """CoACD can return slivers (three points, or points on one plane); qhull cannot hull them in
+    3-D. They have no volume and must be dropped, not crash the build (seen on a CI machine)."""
+    import coacd
+
+    box = trimesh.creation.box((0.04, 0.03, 0.02))
+    sliver = (np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0]], float), np.array([[0, 1, 2]]))
+    flat = (np.array([[0, 0, 0], [0.02, 0, 0], [0, 0.02, 0], [0.02, 0.02, 0]], float),
+            np.array([[0, 1, 2], [1, 3, 2]]))
+    raw = [sliver, (np.asarray(box.vertices), np.asarray(box.faces)), flat]
+    monkeypatch.setattr(coacd, "run_coacd", lambda *a, **k: raw)
+    monkeypatch.setenv("ROBOSEEK_CACHE", str(tmp_path))
+    parts, hit = decompose(trimesh.creation.icosphere(subdivisions=1, radius=0.02))
+    assert not hit and len(parts) == 1
+    assert parts[0].volume == pytest.approx(0.04 * 0.03 * 0.02, rel=1e-6)
+    monkeypatch.setattr(coacd, "run_coacd", lambda *a, **k: [sliver, flat])
+    with pytest.raises(ValueError, match="no convex part"):
+        decompose(trimesh.creation.icosphere(subdivisions=2, radius=0.02))
+
+
 # ------------------------------------------------------------------------------------ articulation
 
 

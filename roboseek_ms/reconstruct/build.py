@@ -79,8 +79,8 @@ def decompose(mesh, cfg: CoacdConfig = CoacdConfig(), cache: Path | None = None)
                           mcts_max_depth=cfg.mcts_max_depth, seed=cfg.seed)
     parts = []
     for v, f in raw:
-        h = trimesh.Trimesh(v, f, process=True).convex_hull
-        if len(h.faces) >= 4 and h.volume > 1e-9:
+        h = _hull_or_none(np.asarray(v, float))
+        if h is not None:
             parts.append(h)
     if not parts:
         raise ValueError("CoACD returned no convex part with volume (degenerate mesh?)")
@@ -90,6 +90,30 @@ def decompose(mesh, cfg: CoacdConfig = CoacdConfig(), cache: Path | None = None)
              **{f"f{i}": p.faces for i, p in enumerate(parts)})
     os.replace(tmp, path)
     return parts, False
+
+
+def _hull_or_none(points: np.ndarray, min_volume: float = 1e-9):
+    """Convex hull of a CoACD part, or None where the part is flat or degenerate.
+
+    CoACD now and then returns a sliver: three points, or points on one plane. qhull cannot build a
+    3-D hull of those and raises; such a part has no volume, so it is left out.
+    """
+    import trimesh
+    from scipy.spatial import QhullError
+
+    pts = np.unique(np.round(points, 9), axis=0)
+    if len(pts) < 4:
+        return None
+    centred = pts - pts.mean(axis=0)
+    if np.linalg.matrix_rank(centred, tol=1e-7) < 3:
+        return None
+    try:
+        h = trimesh.convex.convex_hull(pts)
+    except QhullError:
+        return None
+    if len(h.faces) < 4 or not h.is_volume or h.volume <= min_volume:
+        return None
+    return h
 
 
 def inertia_of(mesh, mass: float):
