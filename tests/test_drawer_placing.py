@@ -54,9 +54,10 @@ def test_both_worlds_build_reset_and_expose_the_five_steps(sim_env, real_env):
             assert set(obs["extra"]) >= {"tcp_pose", "drawer_opening", "banana_pose", "handle_pose"}
             assert int(info["step_index"][0]) == 0 and not bool(info["success"][0])
             handle, _ = u.keypoint_pose("drawer_cabinet", "handle")
-            assert 0.57 < float(handle[0, 0]) < 0.65 and abs(float(handle[0, 1])) < 0.05
-            opened, _ = u.keypoint_pose("drawer_cabinet", "handle_open")  # reachable: >= 0.42 m out
-            assert 0.42 < float(opened[0, 0]) < float(handle[0, 0]) - 0.14
+            assert 0.65 < float(handle[0, 0]) < 0.71 and abs(float(handle[0, 1])) < 0.05
+            # open, the handle stays where the Gen3 can still back away from it and turn (>= 0.5 m)
+            opened, _ = u.keypoint_pose("drawer_cabinet", "handle_open")
+            assert 0.5 < float(opened[0, 0]) < float(handle[0, 0]) - 0.14
             assert float(handle[0, 0]) < float(u.cabinet.pose.p[0, 0])  # the front faces the robot
         assert not torch.allclose(cabs[0], cabs[1]) and not torch.allclose(bans[0], bans[1])
         env.reset(seed=0)

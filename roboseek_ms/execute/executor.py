@@ -43,6 +43,7 @@ BACK_OFF = 0.05  # m back along the approach axis after letting go (a horizontal
 RISE = 0.12  # m up after backing off, turning on the way to the next grasp's orientation
 LIFT = 0.15  # m back along the approach axis (up, for a top grasp) before carrying
 GRIP_STEPS = 12  # control steps for the gripper to close or open
+APPROACH_PIECES = 4  # the last APPROACH_BACKOFF before a grasp goes along the axis in this many pieces
 FREE_SPACE_PIECE = 0.08  # m: free-space moves go along a line, in pieces of at most this
 
 
@@ -74,7 +75,13 @@ def step_motion(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor) -> l
     if step.motion is not None:
         return list(step.motion(env, pos, quat))
     if step.gripper == "open_then_close":
-        return [Waypoint(pos - APPROACH_BACKOFF * approach_axis(quat), quat, OPEN, 0.015, 50),
+        # to the back-off point (from far, often with a large turn), then in along the approach
+        # axis in pieces: a reacher that moves in joint space would otherwise cut the corner and
+        # come down on what it is to grasp
+        start = pos - APPROACH_BACKOFF * approach_axis(quat)
+        line = [Waypoint(start + (pos - start) * (i / APPROACH_PIECES), quat, OPEN, 0.008, 20)
+                for i in range(1, APPROACH_PIECES)]
+        return [Waypoint(start, quat, OPEN, 0.015, 90), *line,
                 Waypoint(pos, quat, OPEN, 0.006, 40),
                 Waypoint(pos, quat, CLOSED, hold=GRIP_STEPS)]
     if step.gripper == "release":
@@ -100,9 +107,10 @@ def transition(env, previous: TaskStep | None, step: TaskStep, pos_next: torch.T
     up = torch.tensor([0.0, 0.0, 1.0], device=p.device)
     held = previous.gripper in ("open_then_close", "closed")
     if held and step.gripper == "open_then_close":  # let go, back away, rise, then reach anew
-        w = [Waypoint(p, q, OPEN, hold=GRIP_STEPS // 2 + 2), Waypoint(p + BACK_OFF * back, q, OPEN, 0.015, 30)]
+        w = [Waypoint(p, q, OPEN, hold=GRIP_STEPS // 2 + 2)]
         q_end = quat_next.to(p.device) if quat_next is not None else q
         b = p + BACK_OFF * back
+        w.append(Waypoint(b, q, OPEN, 0.015, 30))
         return w + interpolate(b, q, b + RISE * up, q_end, OPEN, pieces=3)
     if previous.gripper == "open_then_close" and step.gripper == "release":  # lift what is carried
         lift = p + LIFT * back

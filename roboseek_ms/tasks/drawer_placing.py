@@ -145,7 +145,7 @@ class _DrawerModel:
         return (float(qw), float(qx), float(qy), float(qz))
 
 
-@register_env(ENV_ID, max_episode_steps=900)
+@register_env(ENV_ID, max_episode_steps=1200)
 class DrawerPlacingEnv(StepsMixin, BaseEnv):
     """
     **Task description:** the Kinova Gen3 opens the cabinet's drawer by its handle, picks the
@@ -155,9 +155,12 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
     ``place_banana``, ``close_drawer``; ``info["step_index"]`` is the current one per env (it
     advances when the current step's success predicate holds).
 
-    **Randomizations:** the cabinet's x/y/yaw (its handle ``handle_x`` = 0.61 m in front of the
-    base with the drawer closed, 0.46 m when open by 0.15 m: the Gen3 reaches a horizontal grasp at
-    the handle's height from about 0.42 m out, not nearer; the drawer front faces the robot)
+    **Randomizations:** the cabinet's x/y/yaw (its handle ``handle_x`` = 0.68 m in front of the
+    base with the drawer closed, 0.53 m when open by 0.15 m; the drawer front faces the robot).
+    The Gen3 reaches a horizontal grasp at the handle's height from about 0.42 m out, but nearer
+    than about 0.5 m its elbow is at its limit and it can neither back away from the handle nor
+    turn there (IK solved along short lines from the grasp), so the handle stays beyond that when
+    the drawer is open.
     and the banana's x/y/yaw on the table beside it, from the env's episode RNG; the robot's rest
     pose plus small joint noise. Proxy-real also scales friction, masses and the drawer slide's
     damping and friction per episode (CPU simulator; on the GPU simulator they stay nominal and
@@ -174,10 +177,11 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
     SUPPORTED_REWARD_MODES = ["dense", "normalized_dense", "sparse", "none"]
     STEP_BONUS = 2.0  # dense reward per completed step
     PUSH_HEIGHT = 0.05  # m above the handle where close_drawer pushes the front
+    PUSH_PIECE = 0.04  # m: close_drawer's push goes along a line in pieces of at most this
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", world: str = "sim", packages: dict | None = None,
                  drawer_target: float = 0.15, obs_noise_std: float = 0.002, control_delay: int | None = None,
-                 handle_x: float = 0.61, robot_init_qpos_noise: float = 0.02,
+                 handle_x: float = 0.68, robot_init_qpos_noise: float = 0.02,
                  placement_jitter: tuple = (0.015, 0.03, 0.08),
                  task_camera_size: tuple[int, int] = (320, 240), **kwargs):
         if robot_uids != "kinova_gen3":
@@ -235,13 +239,13 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
         return (
             TaskStep("grasp_handle", "drawer_cabinet", "handle", "open_then_close",
                      reward=lambda e: -e._dist_tcp("drawer_cabinet", "handle") + 0.5 * e._handle_grasped().float(),
-                     success=lambda e: e._step_success_grasp_handle(), budget=130),
+                     success=lambda e: e._step_success_grasp_handle(), budget=170),
             TaskStep("open_drawer", "drawer_cabinet", "handle_open", "closed",
                      reward=lambda e: e.drawer_opening, success=lambda e: e.drawer_opening >= e.drawer_target - 0.01,
                      budget=80),
             TaskStep("grasp_banana", "banana", "grasp", "open_then_close",
                      reward=lambda e: -e._dist_tcp("banana", "grasp") + 0.5 * e._banana_grasped().float(),
-                     success=lambda e: e._banana_grasped(), budget=130),
+                     success=lambda e: e._banana_grasped(), budget=170),
             TaskStep("place_banana", "drawer_cabinet", "above_inside", "release",
                      reward=lambda e: -e._banana_to_tray_dist() + 0.5 * e.banana_in_drawer.float(),
                      success=lambda e: e.banana_in_drawer & ~e._banana_grasped(), budget=130),
@@ -260,9 +264,14 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
         axis = self._drawer_axis_world().to(pos.device)
         up = torch.tensor([0.0, 0.0, 1.0], device=pos.device)
         face = pos + axis * self.drawer_opening[:, None].to(pos.device)
+        start, end = face + 0.045 * axis, pos - 0.03 * axis
+        # the push along a line, in pieces of at most PUSH_PIECE (a joint-space move to its far
+        # end would lift the fingers off the front on the way)
+        n = int(torch.ceil(torch.linalg.norm(end - start, dim=-1).max() / self.PUSH_PIECE).clamp(min=1))
+        push = [Waypoint(start + (end - start) * (i / n), quat, CLOSED, 0.01, 25) for i in range(1, n)]
         return [Waypoint(face + 0.07 * axis + 0.08 * up, quat, CLOSED, 0.02, 50),
-                Waypoint(face + 0.045 * axis, quat, CLOSED, 0.01, 30),
-                Waypoint(pos - 0.03 * axis, quat, CLOSED, 0.005, 70)]
+                Waypoint(start, quat, CLOSED, 0.01, 30), *push,
+                Waypoint(end, quat, CLOSED, 0.005, 50)]
 
     # ------------------------------------------------------------------ configuration
     @property
