@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 
-def bench_cem(seeds: list[int], noise: float, reacher_kind: str) -> dict:
+def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k: int = 3, iters: int = 6) -> dict:
     from roboseek_ms.cem.optimizer import CEMConfig
     from roboseek_ms.cem.step import load_reacher, make_task_env, step_cem
 
@@ -34,7 +34,7 @@ def bench_cem(seeds: list[int], noise: float, reacher_kind: str) -> dict:
         reacher = load_reacher(env, reacher_kind, "kinova_gen3")
         for step in ("grasp_handle", "grasp_banana"):
             for s in seeds:
-                cfg = CEMConfig(m=8, n=1, k=3, max_iters=4, eps=1e-7, noise_std=0.01, seed=s)  # the pipeline's
+                cfg = CEMConfig(m=m, n=1, k=k, max_iters=iters, eps=1e-7, noise_std=0.01, seed=s)
                 rep = step_cem(env, step, noise, s, cfg, reacher, progress=False)
                 rep.pop("_result")
                 rows.append({k: rep[k] for k in ("step", "seed", "reward_prior", "reward_final", "success_prior",
@@ -48,7 +48,7 @@ def bench_cem(seeds: list[int], noise: float, reacher_kind: str) -> dict:
         env.close()
     e0 = np.array([r["keypoint_error_prior_m"] for r in rows])
     e1 = np.array([r["keypoint_error_final_m"] for r in rows])
-    return {"rows": rows, "prior_noise_m": noise, "reacher": reacher_kind,
+    return {"rows": rows, "prior_noise_m": noise, "reacher": reacher_kind, "cem": {"m": m, "k": k, "iters": iters},
             "keypoint_error_prior_median_m": float(np.median(e0)), "keypoint_error_final_median_m": float(np.median(e1)),
             "error_ratio_final_over_prior": float(np.median(e1) / max(np.median(e0), 1e-9)),
             "within_1cm_final": float((e1 < 0.01).mean()), "within_1cm_prior": float((e0 < 0.01).mean()),
@@ -119,6 +119,9 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seeds", type=int, default=2, help="held-out CEM seeds (from 100)")
     ap.add_argument("--prior-noise", type=float, default=0.03)
+    ap.add_argument("--cem-m", type=int, default=12, help="candidates (default: roboseek cem's)")
+    ap.add_argument("--cem-k", type=int, default=3)
+    ap.add_argument("--cem-iters", type=int, default=6)
     ap.add_argument("--reacher", default="ik")
     ap.add_argument("--packages-dir", type=Path, default=None)
     ap.add_argument("--pipeline-report", type=Path, default=Path("runs/pipeline/report.json"))
@@ -126,7 +129,7 @@ def main() -> None:
     a = ap.parse_args()
     res: dict = {"machine": {"cpu_count": __import__("os").cpu_count()}}
     if "cem" in a.parts:
-        res["cem"] = bench_cem(list(range(100, 100 + a.seeds)), a.prior_noise, a.reacher)
+        res["cem"] = bench_cem(list(range(100, 100 + a.seeds)), a.prior_noise, a.reacher, a.cem_m, a.cem_k, a.cem_iters)
     if "success" in a.parts:
         res["success"] = bench_success(a.trials, a.packages_dir, a.reacher)
     if "pipeline" in a.parts:
@@ -137,7 +140,8 @@ def main() -> None:
     print("\n== Drawer Placing benchmark ==")
     if "cem" in res:
         c = res["cem"]
-        print(f"CEM (prior noise {100 * c['prior_noise_m']:.0f} cm, {len(c['rows'])} runs): keypoint error median "
+        print(f"CEM (prior noise {100 * c['prior_noise_m']:.0f} cm, m={c['cem']['m']} k={c['cem']['k']} "
+              f"T={c['cem']['iters']}, {len(c['rows'])} runs): keypoint error median "
               f"{1000 * c['keypoint_error_prior_median_m']:.1f} -> {1000 * c['keypoint_error_final_median_m']:.1f} mm "
               f"(ratio {c['error_ratio_final_over_prior']:.2f}); within 1 cm {100 * c['within_1cm_prior']:.0f}% -> "
               f"{100 * c['within_1cm_final']:.0f}%; reward gain median {c['reward_gain_median']:.3f}; step success "

@@ -47,8 +47,10 @@ class PipelineCmd:
     cem_steps: tuple[str, ...] = ()
     """Steps to refine with CEM (default: all)."""
     cem_m: int = 8
-    cem_k: int = 3
-    cem_iters: int = 4
+    cem_k: int = 2
+    cem_iters: int = 6
+    """48 rollouts a step: on a model of a grasp step's reward (``bench/cem_budget.py``), the
+    cheapest budget that brings a 3 cm prior within 1 cm about 4 times in 5."""
     no_finetune: bool = False
     """Use the packaged actuator as it is."""
     finetune_steps: int = 8192
