@@ -30,10 +30,15 @@ def _fake_env(p=(0.4, 0.0, 0.2), q=(0.0, 1.0, 0.0, 0.0)):
 def test_default_motions_follow_the_gripper_modes():
     pos = torch.tensor([[0.5, 0.1, 0.05]])
     w = ex.step_motion(None, _step("open_then_close"), pos, DOWN)
-    assert [x.gripper for x in w] == [ex.OPEN, ex.OPEN, ex.CLOSED]
-    # the back-off point lies before the keypoint along the approach axis (down: above it)
+    assert [x.gripper for x in w] == [ex.OPEN] * (ex.APPROACH_PIECES + 1) + [ex.CLOSED]
+    # the back-off point lies before the keypoint along the approach axis (down: above it) ...
     np.testing.assert_allclose(w[0].pos[0].numpy(), [0.5, 0.1, 0.05 + ex.APPROACH_BACKOFF], atol=1e-6)
-    assert torch.equal(w[1].pos, pos) and w[2].hold > 0 and w[1].hold == 0
+    # ... and the way in from it follows that axis, in equal pieces, to the keypoint
+    line = torch.stack([x.pos[0] for x in w[:-1]])
+    np.testing.assert_allclose(line[:, :2].numpy(), np.tile([[0.5, 0.1]], (len(line), 1)), atol=1e-6)
+    np.testing.assert_allclose(np.diff(line[:, 2].numpy()), -ex.APPROACH_BACKOFF / ex.APPROACH_PIECES, atol=1e-6)
+    assert torch.equal(w[-2].pos, pos) and w[-1].hold > 0 and all(x.hold == 0 for x in w[:-1])
+    assert not any(x.via for x in w), "the approach is not to be cut short"
     w = ex.step_motion(None, _step("release"), pos, DOWN)
     assert [x.gripper for x in w] == [ex.CLOSED, ex.CLOSED, ex.OPEN]
     assert float(w[0].pos[0, 2]) == pytest.approx(0.05 + ex.RELEASE_HEIGHT) and w[2].hold > 0

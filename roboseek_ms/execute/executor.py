@@ -31,7 +31,7 @@ import torch
 
 from roboseek_ms.tasks.attention import AttentionSpace
 from roboseek_ms.tasks.steps import TaskStep
-from roboseek_ms.utils.geometry import quat_angle, quat_to_matrix
+from roboseek_ms.utils.geometry import quat_angle, quat_slerp, quat_to_matrix
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,9 @@ BACK_OFF = 0.05  # m back along the approach axis after letting go (a horizontal
 RISE = 0.12  # m up after backing off, turning on the way to the next grasp's orientation
 LIFT = 0.15  # m back along the approach axis (up, for a top grasp) before carrying
 GRIP_STEPS = 12  # control steps for the gripper to close or open
+SIDE_GRASP_ANGLE = 0.5  # rad: a released grasp whose approach is this far off top-down is a side grasp
+SIDE_RISE = 0.10  # m up, holding the orientation, after backing off a side grasp
+TURN_PIECES = 6  # ... then the turn to the next grasp's orientation, in place, in this many pieces
 APPROACH_PIECES = 4  # the last APPROACH_BACKOFF before a grasp goes along the axis in this many pieces
 FREE_SPACE_PIECE = 0.08  # m: free-space moves go along a line, in pieces of at most this
 
@@ -62,6 +65,9 @@ class Waypoint:
     rot_tol: float = 0.15
     via: bool = False
     """A via point: dropped where the reacher finds it out of the arm's reach."""
+    relative: bool = False
+    """``pos`` is an offset from where the TCP is when the waypoint begins (a turn in place, or a
+    rise from wherever the via points before it got to)."""
 
 
 def approach_axis(quat: torch.Tensor) -> torch.Tensor:
@@ -111,7 +117,19 @@ def transition(env, previous: TaskStep | None, step: TaskStep, pos_next: torch.T
         q_end = quat_next.to(p.device) if quat_next is not None else q
         b = p + BACK_OFF * back
         w.append(Waypoint(b, q, OPEN, 0.015, 30))
-        return w + interpolate(b, q, b + RISE * up, q_end, OPEN, pieces=3)
+        side = torch.acos((-back * -up).sum(-1).clamp(-1, 1)) > SIDE_GRASP_ANGLE
+        if not bool(side.any()):
+            return w + interpolate(b, q, b + RISE * up, q_end, OPEN, pieces=3)
+        # a side grasp (a drawer handle, pulled out): the arm turns the hand only once it has
+        # risen clear, in place and in small pieces. The Gen3 holds a horizontal grasp only low
+        # and far out; a turn solved on the way up flips its wrist, and the flip swept the hand
+        # through the drawer's front (measured: 2 of 3 pushed drawers). Where it cannot rise
+        # the full SIDE_RISE it turns where it got to.
+        zero = torch.zeros_like(p)
+        w += [Waypoint(b + SIDE_RISE * up * (i / 4), q, OPEN, 0.01, 15, via=True) for i in range(1, 5)]
+        w += [Waypoint(zero, quat_slerp(q, q_end, i / TURN_PIECES), OPEN, 0.02, 20, via=i < TURN_PIECES, relative=True)
+              for i in range(1, TURN_PIECES + 1)]
+        return w + [Waypoint(zero + (RISE - SIDE_RISE) * up, q_end, OPEN, 0.02, 30, relative=True)]
     if previous.gripper == "open_then_close" and step.gripper == "release":  # lift what is carried
         lift = p + LIFT * back
         if pos_next is not None:  # up to the travel height over the release point
@@ -139,6 +157,9 @@ class IKReacher:
     """The scripted reference: IK to the waypoint, then joint steps towards the solution."""
 
     name = "ik"
+    JUMP = 0.5
+    """rad: a plain IK solution that moves any joint further than this is checked against the
+    solutions continued along the line and from other starts, and the nearest valid one wins."""
 
     def __init__(self, env, gain: float = 0.7):
         from roboseek_ms.execute.scripted import IKReachPolicy
@@ -150,7 +171,6 @@ class IKReacher:
         model = self.policy.model
         lower, upper = model.lower, model.upper
         full_turn = (upper - lower) >= 2 * torch.pi - 1e-6
-        gen = torch.Generator().manual_seed(0)
 
         def path_dip(qpos, q):
             """[B, K]: how far (m) any link dips, on the joint-space line qpos -> q, below the lower
@@ -180,16 +200,21 @@ class IKReacher:
             q1, pe1, re1 = solve_ik(model.chain, goal, qpos, lower, upper, iters=100)
             d = q1 - qpos
             q1 = torch.where(full_turn, (qpos + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), q1)
-            keep = (pe1 < 0.003) & (re1 < 0.03) & (path_dip(qpos, q1[:, None])[:, 0] < 0.01)
+            # ... and where it stays near: a solve that jumps far in joint space for a short move
+            # has flipped to another branch, and the flip sweeps the hand through the scene
+            keep = ((pe1 < 0.003) & (re1 < 0.03) & (path_dip(qpos, q1[:, None])[:, 0] < 0.01)
+                    & ((q1 - qpos).abs().amax(-1) <= self.JUMP))
             if keep.all():
                 self.policy.ik_position_error, self.policy.ik_rotation_error = pe1, re1
                 return q1
             tcp = model.chain.forward(qpos)
             p0, q0w = tcp[:, :3, 3], matrix_to_quat(tcp[:, :3, :3])
             q = qpos
-            for t in (0.33, 0.67):
+            for t in (0.2, 0.4, 0.6, 0.8):
                 g = homogeneous(quat_to_matrix(quat_slerp(q0w, key_quat.double(), t)), p0 + (key_pos.double() - p0) * t)
                 q, _, _ = solve_ik(model.chain, g, q, lower, upper, iters=40)
+            gen = torch.Generator().manual_seed(0)  # the same perturbations every solve: a trial
+            # does not depend on what the reacher solved before it
             starts = [q, rest.expand(b, dof)] + [
                 (base + torch.randn(b, dof, generator=gen, dtype=torch.float64) * 0.5).clamp(lower, upper)
                 for base in (qpos, rest) for _ in range(3)]
@@ -342,10 +367,18 @@ def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor,
     succeeded = torch.zeros(n, dtype=torch.bool)
     reacher.reset()
     hold_grip = torch.full((n,), OPEN)
+    anchor = torch.zeros(n, 3)  # per env: the TCP where its current relative waypoint began
     last = len(waypoints) - 1
     while running.any():
         idx = seg.clamp(max=last)
-        pos = torch.stack([waypoints[int(i)].pos[e] for e, i in enumerate(idx.tolist())]).to(dev)
+        starting = (in_seg == 0) & running
+        if starting.any() and any(waypoints[int(idx[e])].relative for e in torch.nonzero(starting)[:, 0].tolist()):
+            tcp_now = u.agent.tcp_pose.p.cpu()
+            for e in torch.nonzero(starting)[:, 0].tolist():
+                if waypoints[int(idx[e])].relative:
+                    anchor[e] = tcp_now[e]
+        pos = torch.stack([waypoints[int(i)].pos[e].cpu() + (anchor[e] if waypoints[int(i)].relative else 0.0)
+                           for e, i in enumerate(idx.tolist())]).to(dev)
         quat = torch.stack([waypoints[int(i)].quat[e] for e, i in enumerate(idx.tolist())]).to(dev)
         grip = torch.tensor([waypoints[int(i)].gripper for i in idx.tolist()])
         arm = reacher.arm_action(u, pos, quat).cpu().float()
@@ -374,7 +407,7 @@ def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor,
             if w.hold > 0:
                 reached[e] = in_seg[e] >= w.hold
             else:
-                there = bool(torch.linalg.norm(tcp_p[e] - w.pos[e].cpu()) <= w.tol)
+                there = bool(torch.linalg.norm(tcp_p[e] - pos[e].cpu()) <= w.tol)
                 turned = float(quat_angle(tcp_q[e], w.quat[e].cpu().to(tcp_q.dtype))) <= w.rot_tol
                 reached[e] = (there and turned) or in_seg[e] >= w.max_steps or bool(skip[e])
         seg = torch.where(reached & running, seg + 1, seg)
