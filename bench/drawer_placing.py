@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 
-def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k: int = 3, iters: int = 6) -> dict:
+def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k: int = 3, iters: int = 6,
+              steps: tuple[str, ...] = ("grasp_handle", "grasp_banana")) -> dict:
     from roboseek_ms.cem.optimizer import CEMConfig
     from roboseek_ms.cem.step import load_reacher, make_task_env, step_cem
 
@@ -32,7 +33,7 @@ def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k:
     rows = []
     try:
         reacher = load_reacher(env, reacher_kind, "kinova_gen3")
-        for step in ("grasp_handle", "grasp_banana"):
+        for step in steps:
             for s in seeds:
                 cfg = CEMConfig(m=m, n=1, k=k, max_iters=iters, eps=1e-7, noise_std=0.01, seed=s)
                 rep = step_cem(env, step, noise, s, cfg, reacher, progress=False)
@@ -122,6 +123,8 @@ def main() -> None:
     ap.add_argument("--cem-m", type=int, default=12, help="candidates (default: roboseek cem's)")
     ap.add_argument("--cem-k", type=int, default=3)
     ap.add_argument("--cem-iters", type=int, default=6)
+    ap.add_argument("--cem-steps", nargs="+", default=["grasp_handle", "grasp_banana"],
+                    help="the grasp steps, whose reward measures the keypoint error")
     ap.add_argument("--reacher", default="ik")
     ap.add_argument("--packages-dir", type=Path, default=None)
     ap.add_argument("--pipeline-report", type=Path, default=Path("runs/pipeline/report.json"))
@@ -129,7 +132,8 @@ def main() -> None:
     a = ap.parse_args()
     res: dict = {"machine": {"cpu_count": __import__("os").cpu_count()}}
     if "cem" in a.parts:
-        res["cem"] = bench_cem(list(range(100, 100 + a.seeds)), a.prior_noise, a.reacher, a.cem_m, a.cem_k, a.cem_iters)
+        res["cem"] = bench_cem(list(range(100, 100 + a.seeds)), a.prior_noise, a.reacher, a.cem_m, a.cem_k, a.cem_iters,
+                               tuple(a.cem_steps))
     if "success" in a.parts:
         res["success"] = bench_success(a.trials, a.packages_dir, a.reacher)
     if "pipeline" in a.parts:

@@ -12,7 +12,7 @@ import roboseek_ms  # noqa: F401
 from roboseek_ms.execute import executor as ex
 from roboseek_ms.tasks.drawer_placing import ENV_ID
 from roboseek_ms.tasks.steps import TaskStep, step_keypoint_pose
-from roboseek_ms.utils.geometry import quat_to_matrix
+from roboseek_ms.utils.geometry import quat_angle, quat_to_matrix
 
 DOWN = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
 
@@ -57,8 +57,22 @@ def test_transitions_let_go_before_a_new_grasp_and_lift_before_carrying():
     assert all(x.gripper == ex.OPEN for x in w)
     axis = quat_to_matrix(horizontal)[0, :, 2]
     assert float((w[1].pos[0] - torch.tensor([0.46, 0.0, 0.09])) @ axis) == pytest.approx(-ex.BACK_OFF, abs=1e-6)
-    assert float(w[-1].pos[0, 2]) == pytest.approx(0.09 + ex.RISE, abs=1e-6)
-    assert torch.allclose(w[-1].quat, DOWN, atol=1e-6), "turned to the next grasp's orientation when risen"
+    # a side grasp: straight up first, holding the orientation ...
+    rise = [x for x in w[2:] if not x.relative]
+    assert len(rise) == 4 and all(x.via and torch.allclose(x.quat, horizontal) for x in rise)
+    np.testing.assert_allclose(np.diff([float(x.pos[0, 2]) for x in w[1:2] + rise]), ex.SIDE_RISE / 4, atol=1e-6)
+    # ... then the turn in place (offsets of zero from where the rise got to), then the rest of the rise
+    turn = [x for x in w if x.relative]
+    assert len(turn) == ex.TURN_PIECES + 1 and all(float(x.pos.abs().max()) == 0 for x in turn[:-1])
+    angles = [float(quat_angle(x.quat[0], horizontal[0])) for x in turn[:-1]]
+    assert all(b > a for a, b in zip(angles, angles[1:])), "the turn goes in steps, one way"
+    assert torch.allclose(turn[-2].quat, DOWN, atol=1e-6), "turned to the next grasp's orientation when risen"
+    np.testing.assert_allclose(turn[-1].pos[0].numpy(), [0, 0, ex.RISE - ex.SIDE_RISE], atol=1e-6)
+    # a top grasp lets go, backs off up and rises turning on the way (no turn in place)
+    env = _fake_env((0.5, -0.3, 0.02))
+    w = ex.transition(env, _step("closed"), _step("open_then_close"), None, DOWN)
+    assert not any(x.relative for x in w)
+    assert float(w[-1].pos[0, 2]) == pytest.approx(0.02 + ex.BACK_OFF + ex.RISE, abs=1e-6)
     # carrying: straight up to the travel height over the release point, fingers closed
     env = _fake_env((0.5, -0.3, 0.02))
     w = ex.transition(env, _step("open_then_close"), _step("release"), torch.tensor([[0.7, 0.0, 0.16]]), DOWN)

@@ -160,6 +160,9 @@ class IKReacher:
     JUMP = 0.5
     """rad: a plain IK solution that moves any joint further than this is checked against the
     solutions continued along the line and from other starts, and the nearest valid one wins."""
+    VIA_JUMP = 1.5
+    """rad: a via point whose solution moves a joint further than this is dropped (a turn of the
+    hand by 15 degrees near the Gen3's elbow limit takes up to about 1.4 rad)."""
 
     def __init__(self, env, gain: float = 0.7):
         from roboseek_ms.execute.scripted import IKReachPolicy
@@ -230,13 +233,25 @@ class IKReacher:
             score = torch.where(ok, (qs - qpos[:, None]).abs().sum(-1) + 100.0 * dip, 1e3 + pes * 1e3 + res * 1e2)
             best = torch.where(keep, torch.zeros_like(score[:, 0], dtype=torch.long), score.argmin(1))
             sel = torch.arange(b)
-            self.policy.ik_position_error, self.policy.ik_rotation_error = pes[sel, best], res[sel, best]
-            return qs[sel, best]
+            pe, re, q = pes[sel, best], res[sel, best], qs[sel, best]
+            # a via point is local: one the arm reaches only far away in joint space (another
+            # branch: the flip sweeps the hand through the scene) or not at all is dropped, and
+            # the arm stays where it is
+            via = self._via if self._via is not None and self._via.shape[0] == b else torch.zeros(b, dtype=torch.bool)
+            drop = via & ((pe >= 0.003) | (re >= 0.03) | ((q - qpos).abs().amax(-1) > self.VIA_JUMP))
+            self.policy.ik_position_error = torch.where(drop, torch.full_like(pe, float("inf")), pe)
+            self.policy.ik_rotation_error = re
+            return torch.where(drop[:, None], qpos, q)
 
         self.policy.solve = solve_clear
+        self._via: torch.Tensor | None = None
 
     def reset(self) -> None:
         self.policy._key = None
+
+    def set_via(self, via: torch.Tensor | None) -> None:
+        """[N] bool: which envs' current targets are via points (see :class:`Waypoint`)."""
+        self._via = None if via is None else via.cpu().bool()
 
     @property
     def unreachable(self) -> torch.Tensor | None:
@@ -303,6 +318,9 @@ class AutoReacher:
     @property
     def unreachable(self):
         return self.ik.unreachable
+
+    def set_via(self, via: torch.Tensor | None) -> None:
+        self.ik.set_via(via)
 
     def arm_action(self, env, pos, quat) -> torch.Tensor:
         pb, qb = to_base(env, pos, quat)
@@ -381,12 +399,14 @@ def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor,
                            for e, i in enumerate(idx.tolist())]).to(dev)
         quat = torch.stack([waypoints[int(i)].quat[e] for e, i in enumerate(idx.tolist())]).to(dev)
         grip = torch.tensor([waypoints[int(i)].gripper for i in idx.tolist()])
+        via_now = torch.tensor([waypoints[int(i)].via for i in idx.tolist()])
+        if hasattr(reacher, "set_via"):
+            reacher.set_via(via_now)
         arm = reacher.arm_action(u, pos, quat).cpu().float()
         unreachable = getattr(reacher, "unreachable", None)
         skip = torch.zeros(n, dtype=torch.bool)
         if unreachable is not None:
-            via = torch.tensor([waypoints[int(i)].via for i in idx.tolist()])
-            skip = via & unreachable.cpu() & running
+            skip = via_now & unreachable.cpu() & running
         if isinstance(reacher, AutoReacher) and reacher.last_used is not None:
             used_actuator += (reacher.last_used.cpu() & running).float()
         hold_grip = torch.where(running, grip, hold_grip)
@@ -416,6 +436,26 @@ def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor,
     return {"steps": steps, "succeeded": succeeded, "actuator_steps": used_actuator}
 
 
+def free_space_path(p: torch.Tensor, q: torch.Tensor, to: Waypoint) -> list[Waypoint]:
+    """Via waypoints from the TCP pose (p [N, 3], q [N, 4]) to just before ``to``, in pieces of at
+    most ``FREE_SPACE_PIECE``: level at the TCP's height to above ``to`` (turning on the way),
+    then down, where ``to`` lies lower; else along the straight line. Nothing for a short move.
+    Going level first keeps the hand off what stands between (a drawer front it let go of)."""
+    drop = float((p[:, 2] - to.pos[:, 2].to(p)).max())
+    if drop > 0.02:
+        above = torch.cat([to.pos[:, :2].to(p), p[:, 2:]], -1)
+        legs = [(p, q, above, to.quat), (above, to.quat, to.pos, to.quat)]
+    else:
+        legs = [(p, q, to.pos, to.quat)]
+    out = []
+    for a, qa, b, qb in legs:
+        n = int(torch.ceil(torch.linalg.norm(b - a, dim=-1).max() / FREE_SPACE_PIECE).clamp(min=1))
+        out += interpolate(a, qa, b, qb, to.gripper, n)
+    if float(torch.linalg.norm(to.pos.to(p) - p, dim=-1).max()) <= FREE_SPACE_PIECE:
+        return []
+    return out[:-1]  # ``to`` itself is the motion's own first waypoint
+
+
 def run_step(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor, reacher, previous: TaskStep | None = None,
              active: torch.Tensor | None = None, on_step: Callable | None = None) -> StepOutcome:
     """One step: the safe transition from ``previous``, then the step's motion to the keypoint
@@ -427,14 +467,12 @@ def run_step(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor, reacher
     if pre:
         run_waypoints(env, pre, reacher, active, budget=sum(w.hold or w.max_steps for w in pre), on_step=on_step)
     motion = step_motion(u, step, pos.to(u.device), quat.to(u.device))
-    # between steps, through the free space to the first waypoint along a line rather than the
+    # between steps, through the free space to the first waypoint along lines rather than the
     # reacher's own path (from the rest pose, where a task starts, the direct path is clear)
-    tcp = u.agent.tcp_pose
-    first = motion[0]
-    pieces = int(torch.ceil(torch.linalg.norm(first.pos - tcp.p, dim=-1).max() / FREE_SPACE_PIECE).clamp(min=1))
-    if pieces > 1 and previous is not None:
-        go = interpolate(tcp.p.clone(), tcp.q.clone(), first.pos, first.quat, first.gripper, pieces)[:-1]
-        run_waypoints(env, go, reacher, active, budget=sum(w.max_steps for w in go), on_step=on_step)
+    if previous is not None:
+        go = free_space_path(u.agent.tcp_pose.p.clone(), u.agent.tcp_pose.q.clone(), motion[0])
+        if go:
+            run_waypoints(env, go, reacher, active, budget=sum(w.max_steps for w in go), on_step=on_step)
     r = run_waypoints(env, motion, reacher, active, budget=step.budget, success=step.success, on_step=on_step)
     ok = step.success(u).cpu().bool() | r["succeeded"]
     frac = None
