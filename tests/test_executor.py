@@ -85,6 +85,24 @@ def test_transitions_let_go_before_a_new_grasp_and_lift_before_carrying():
     assert w[-1].gripper == ex.CLOSED and w[-1].hold > 0
 
 
+def test_free_space_moves_go_level_then_down_and_stay_in_short_pieces():
+    p, q = torch.tensor([[0.5, 0.0, 0.25]]), DOWN
+    to = ex.Waypoint(torch.tensor([[0.5, -0.33, 0.08]]), DOWN, ex.OPEN)
+    w = ex.free_space_path(p, q, to)
+    pts = torch.cat([p, *[x.pos for x in w], to.pos])
+    corner = int(torch.nonzero(torch.isclose(pts[:, 1], torch.tensor(-0.33)))[0])
+    assert torch.allclose(pts[: corner + 1, 2], torch.tensor(0.25)), "level at the TCP's height first"
+    assert torch.allclose(pts[corner:, :2], torch.tensor([0.5, -0.33])), "then straight down"
+    assert float(torch.linalg.norm(pts.diff(dim=0), dim=-1).max()) <= ex.FREE_SPACE_PIECE + 1e-6
+    assert not torch.equal(w[-1].pos, to.pos), "the target itself is the motion's own waypoint"
+    # rising (or level): one straight line; a short move: nothing
+    w = ex.free_space_path(torch.tensor([[0.5, -0.33, 0.08]]), q, ex.Waypoint(torch.tensor([[0.6, 0.0, 0.25]]), DOWN, ex.OPEN))
+    d = torch.cat([x.pos for x in w]) - torch.tensor([0.5, -0.33, 0.08])
+    direction = torch.tensor([0.1, 0.33, 0.17]) / torch.linalg.norm(torch.tensor([0.1, 0.33, 0.17]))
+    assert torch.allclose(d / torch.linalg.norm(d, dim=-1, keepdim=True), direction.expand_as(d), atol=1e-5)
+    assert ex.free_space_path(p, q, ex.Waypoint(p + 0.03, DOWN, ex.OPEN)) == []
+
+
 @pytest.fixture(scope="module")
 def env():
     e = gym.make(ENV_ID, robot_uids="kinova_gen3", obs_mode="state_dict", sim_backend="physx_cpu")

@@ -155,8 +155,8 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
     ``place_banana``, ``close_drawer``; ``info["step_index"]`` is the current one per env (it
     advances when the current step's success predicate holds).
 
-    **Randomizations:** the cabinet's x/y/yaw (its handle ``handle_x`` = 0.68 m in front of the
-    base with the drawer closed, 0.53 m when open by 0.15 m; the drawer front faces the robot).
+    **Randomizations:** the cabinet's x/y/yaw (its handle ``handle_x`` = 0.69 m in front of the
+    base with the drawer closed, 0.54 m when open by 0.15 m; the drawer front faces the robot).
     The Gen3 reaches a horizontal grasp at the handle's height from about 0.42 m out, but nearer
     than about 0.5 m its elbow is at its limit and it can neither back away from the handle nor
     turn there (IK solved along short lines from the grasp), so the handle stays beyond that when
@@ -181,7 +181,7 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", world: str = "sim", packages: dict | None = None,
                  drawer_target: float = 0.15, obs_noise_std: float = 0.002, control_delay: int | None = None,
-                 handle_x: float = 0.68, robot_init_qpos_noise: float = 0.02,
+                 handle_x: float = 0.69, robot_init_qpos_noise: float = 0.02,
                  placement_jitter: tuple = (0.015, 0.03, 0.08),
                  task_camera_size: tuple[int, int] = (320, 240), **kwargs):
         if robot_uids != "kinova_gen3":
