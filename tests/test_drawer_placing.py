@@ -232,10 +232,10 @@ def test_sim_world_loads_given_packages(tmp_path):
 
 
 def _ik_driver(env):
-    from roboseek_ms.execute.scripted import IKReachPolicy
+    from roboseek_ms.execute.executor import IKReacher
 
     u = env.unwrapped
-    pol = IKReachPolicy("kinova_gen3", u.agent.arm_delta_limit)
+    pol = IKReacher(env).policy  # the executor's IK: it keeps to the arm's branch
 
     def go(pos, quat, grip, n):
         pol.gripper = grip
@@ -255,12 +255,13 @@ def test_scripted_grasp_and_pull_satisfy_the_first_steps(sim_env):
     go = _ik_driver(env)
     hp, hq = step_keypoint_pose(env, "grasp_handle")
     approach = quat_to_matrix(hq)[..., :, 2]
-    go(hp - 0.08 * approach, hq, 1.0, 60)
-    go(hp, hq, 1.0, 40)
+    go(hp - 0.08 * approach, hq, 1.0, 80)
+    for f in (0.75, 0.5, 0.25, 0.0):  # in along the approach axis, as the executor goes
+        go(hp - 0.08 * f * approach, hq, 1.0, 15)
     info = go(hp, hq, -1.0, 15)
     assert bool(info["step_success/grasp_handle"][0]) and int(info["step_index"][0]) == 1
     op, oq = step_keypoint_pose(env, "open_drawer")
-    info = go(op, oq, -1.0, 50)
+    info = go(op, oq, -1.0, 80)
     assert float(info["drawer_opening"][0]) > u.drawer_target - 0.01
     assert bool(info["step_success/open_drawer"][0]) and int(info["step_index"][0]) == 2
 
