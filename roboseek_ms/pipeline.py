@@ -48,9 +48,10 @@ class PipelineCmd:
     """Steps to refine with CEM (default: all)."""
     cem_m: int = 8
     cem_k: int = 2
-    cem_iters: int = 6
-    """48 rollouts a step: on a model of a grasp step's reward (``bench/cem_budget.py``), the
-    cheapest budget that brings a 3 cm prior within 1 cm about 4 times in 5."""
+    cem_iters: int = 4
+    """32 rollouts a step, to keep the demo near 10 minutes. On a model of a grasp step's reward
+    (``bench/cem_budget.py``) this ends within 1 cm in 45 % of runs (3 cm prior); with
+    ``--cem-iters 6`` (48 rollouts) it is 79 %."""
     no_finetune: bool = False
     """Use the packaged actuator as it is."""
     finetune_steps: int = 8192

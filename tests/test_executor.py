@@ -190,20 +190,18 @@ def test_snapshot_restores_the_start_of_a_step(env):
     "the approach axis, CEM on grasp_handle from this seed's 29 mm prior ends at 23 mm (48 rollouts): "
     "a candidate past the handle is stopped by it, and its TCP distance scores like a reached keypoint"))
 def test_cem_on_a_physics_step_moves_a_noisy_prior_onto_the_keypoint(env):
-    """grasp_handle with a 3 cm prior, at the pipeline's CEM budget (48 rollouts; smaller ones
-    are a coin toss, see bench/cem_budget.py): the refined keypoint is much nearer the handle
-    (a few minutes on 2 cores)."""
+    """grasp_handle with a 3 cm prior, at 48 rollouts (m=8, k=2, T=6; smaller budgets are a coin
+    toss, see bench/cem_budget.py): the refined keypoint is much nearer the handle (a few
+    minutes on 2 cores)."""
     from roboseek_ms.cem.optimizer import CEMConfig
     from roboseek_ms.cem.step import step_cem
-    from roboseek_ms.pipeline import PipelineCmd
 
-    p = PipelineCmd()
-    cfg = CEMConfig(m=p.cem_m, n=1, k=p.cem_k, max_iters=p.cem_iters, eps=1e-7, noise_std=0.01, seed=3)
+    cfg = CEMConfig(m=8, n=1, k=2, max_iters=6, eps=1e-7, noise_std=0.01, seed=3)
     rep = step_cem(env, "grasp_handle", 0.03, seed=3, cfg=cfg, reacher=ex.IKReacher(env), progress=False)
     assert rep["keypoint_error_prior_m"] > 0.02
     assert rep["keypoint_error_final_m"] < 0.6 * rep["keypoint_error_prior_m"]
     assert rep["reward_final"] > rep["reward_prior"]
-    assert rep["rollouts"] == p.cem_m * rep["iterations"] + 2
+    assert rep["rollouts"] == 8 * rep["iterations"] + 2
     assert len(rep["_result"].history) == rep["iterations"]
 
 
