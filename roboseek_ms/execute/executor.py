@@ -146,8 +146,6 @@ def transition(env, previous: TaskStep | None, step: TaskStep, pos_next: torch.T
 def interpolate(p0, q0, p1, q1, gripper: float, pieces: int = 3, tol: float = 0.02, max_steps: int = 30) -> list[Waypoint]:
     """Waypoints along the straight line p0 -> p1 with the orientation slerped q0 -> q1, so that
     a reacher that moves in joint space keeps close to the line."""
-    from roboseek_ms.utils.geometry import quat_slerp
-
     return [Waypoint(p0 + (p1 - p0) * (i / pieces), quat_slerp(q0, q1, i / pieces), gripper, tol, max_steps,
                      via=i < pieces) for i in range(1, pieces + 1)]
 
@@ -194,7 +192,7 @@ class IKReacher:
             # dip below its two ends (a flipped wrist sweeps the hand down through the table),
             # nearest to where the arm is
             from roboseek_ms.agents.kinematics import homogeneous, solve_ik
-            from roboseek_ms.utils.geometry import matrix_to_quat, quat_slerp
+            from roboseek_ms.utils.geometry import matrix_to_quat
 
             qpos = qpos.double()
             b, dof = qpos.shape
