@@ -138,6 +138,34 @@ def test_grasp_step_keeps_the_gripper_open_until_the_keypoint_then_closes(env):
     assert grip[0] == ex.OPEN and (grip[:first_close] == ex.OPEN).all() and (grip[first_close:] == ex.CLOSED).all()
     assert dist[first_close - 1] <= 0.006 + 1e-4, "closes only once the keypoint is reached"
     assert dist[:first_close].min() > 0 and out.success == [True] and out.steps[0] <= step.budget
+    assert dist.min() - 1e-4 <= out.reach_gap[0] < 0.006, (out.reach_gap, dist.min())
+
+
+def test_a_keypoint_behind_the_handle_leaves_a_reach_gap(env):
+    """3 cm past the handle along the approach axis the hand is stopped by the handle: the step's
+    reach gap (CEM's objective counts it) is most of those 3 cm (measured: 19.6 mm)."""
+    u = env.unwrapped
+    env.reset(seed=0)
+    step = u.step_by_name("grasp_handle")
+    pos, quat = ex.KeypointSource()(u, step)
+    deep = pos + 0.03 * ex.approach_axis(quat)
+    out = ex.run_step(env, step, deep, quat, ex.IKReacher(env))
+    assert out.reach_gap[0] > 0.015, out.reach_gap
+
+
+def test_a_keypoint_off_the_handle_along_the_closing_axis_leaves_a_reach_gap(env):
+    """2 cm off along the fingers' closing axis the grasp still holds and the task reward is
+    about the handle's own, but the closing fingers shove the hand onto the handle: the reach gap,
+    measured where the hand ends, shows it (measured: 15 mm)."""
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    u = env.unwrapped
+    env.reset(seed=0)
+    step = u.step_by_name("grasp_handle")
+    pos, quat = ex.KeypointSource()(u, step)
+    out = ex.run_step(env, step, pos + 0.02 * quat_to_matrix(quat)[..., :, 1], quat, ex.IKReacher(env))
+    assert out.success == [True] and out.reward[0] > 0.49
+    assert out.reach_gap[0] > 0.01, out.reach_gap
 
 
 def test_executor_runs_drawer_placing_to_success(env):
@@ -185,14 +213,11 @@ def test_snapshot_restores_the_start_of_a_step(env):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "known regression, open in issue 5: since the cabinet stands 0.69 m out and grasps come in along "
-    "the approach axis, CEM on grasp_handle from this seed's 29 mm prior ends at 23 mm (48 rollouts): "
-    "a candidate past the handle is stopped by it, and its TCP distance scores like a reached keypoint"))
 def test_cem_on_a_physics_step_moves_a_noisy_prior_onto_the_keypoint(env):
     """grasp_handle with a 3 cm prior, at 48 rollouts (m=8, k=2, T=6; smaller budgets are a coin
     toss, see bench/cem_budget.py): the refined keypoint is much nearer the handle (a few
-    minutes on 2 cores)."""
+    minutes on 2 cores). With the task reward alone (reach_gap_weight=0) this seed ended at 23 mm
+    from a 29 mm prior; the reach gap in the objective fixed that."""
     from roboseek_ms.cem.optimizer import CEMConfig
     from roboseek_ms.cem.step import step_cem
 

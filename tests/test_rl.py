@@ -103,6 +103,43 @@ def test_transformer_shapes_token_order_and_heads_on_the_keypoint_token():
     assert not torch.allclose(m(sw)[0], mean)
 
 
+def test_relative_keypoint_features_are_zero_on_target_and_warm_start_keeps_behaviour(tmp_path):
+    import dataclasses
+
+    from roboseek_ms.policy.actor_critic import relative_keypoint_features
+    from roboseek_ms.policy.checkpoint import load_weights
+
+    x = _inputs(6, 7)
+    tcp = x["keypoint_pose"].clone()
+    assert relative_keypoint_features(x["keypoint_pose"], tcp).abs().max() < 1e-5
+    # 1 cm along the TCP's own x axis reads as +0.1 in the first feature, whatever the frame
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    shifted = x["keypoint_pose"].clone()
+    shifted[:, :3] += 0.01 * quat_to_matrix(tcp[:, 3:7])[..., :, 0]
+    f = relative_keypoint_features(shifted, tcp)
+    assert torch.allclose(f[:, :3], torch.tensor([0.1, 0.0, 0.0]).expand(6, 3), atol=1e-5)
+    assert relative_keypoint_features(shifted + torch.tensor([5.0, 0, 0, 0, 0, 0, 0]), tcp)[:, 0].max() <= 1.0
+
+    torch.manual_seed(0)
+    base = ActorCritic(ActuatorConfig(num_joints=7)).eval()
+    rel = ActorCritic(dataclasses.replace(base.cfg, relative_keypoint=True)).eval()
+    load_weights(rel, base.state_dict(), "base")  # only the new encoder is missing: allowed
+    y = dict(x, tcp_pose=shifted)
+    assert torch.allclose(rel(y)[0], base(x)[0]), "a warm start must keep the checkpoint's behaviour"
+    with pytest.raises(KeyError, match="tcp_pose"):
+        rel(x)
+    # once its encoder has weights, the actor reads the TCP pose
+    with torch.no_grad():
+        rel.relative_encoder[-1].weight.normal_()
+    assert not torch.allclose(rel(y)[0], rel(dict(x, tcp_pose=tcp))[0])
+    # anything else that does not fit is an error naming the source
+    with pytest.raises(ValueError, match="weights do not fit"):
+        load_weights(base, rel.state_dict(), "rel.pt")
+    mlp = ActorCritic(ActuatorConfig(7, arch="mlp", relative_keypoint=True))
+    assert mlp(y)[0].shape == (6, 7)
+
+
 def test_ablations_raw_angles_and_mlp():
     raw = ActorCritic(ActuatorConfig(6, joint_encoding="raw")).eval()
     x = _inputs(4, 6)

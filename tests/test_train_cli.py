@@ -41,6 +41,17 @@ def test_train_on_the_twin_then_resume_then_eval(tmp_path):
         assert key in rep, key
     assert rep["episodes"] == 8 and rep["seed"] == 10001 and len(rep["trials"]) == 8
     assert 0.0 <= rep["success_rate"] <= 1.0
+    # reach and hold by default: every episode runs its full length, judged at its last step
+    assert all(t["steps"] == 100 for t in rep["trials"]), [t["steps"] for t in rep["trials"]]
+    assert all(t["reached"] or not t["success"] for t in rep["trials"])
+    assert rep["reached_rate"] >= rep["success_rate"] and "hold" in rep["judged_at"]
+    r = run(["eval-actuator", "--robot", "piper", "--checkpoint", str(out / "checkpoint.pt"), "--backend", "twin",
+             "--episodes", "8", "--num-envs", "4", "--seed", "10001", "--report", str(report), "--no-progress",
+             "--stop-at-success", "--max-episode-steps", "30"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(report.read_text())
+    assert all(t["steps"] <= 30 for t in rep["trials"]) and rep["judged_at"] == "first success"
+    assert all(t["reached"] or not t["success"] for t in rep["trials"])
 
 
 def test_train_and_eval_in_maniskill_physics(tmp_path):

@@ -8,7 +8,11 @@
 3. Each candidate is rolled out ``n`` times from the restored start state (``n > 1`` adds
    ``rollout_qpos_noise`` to the arm joints, like the env's reset noise): the step's motion to the
    candidate, stopped on the step's success predicate or budget; its return is the step's
-   task-completion reward when the step ends.
+   task-completion reward when the step ends, less ``reach_gap_weight`` times the step's reach
+   gap (m; :class:`roboseek_ms.execute.executor.StepOutcome`): how far the TCP stayed from the
+   candidate. The task reward alone is nearly flat over candidates that still end in a grasp:
+   the closing fingers centre the hand on a handle up to about 2 cm off (it is shoved 15 mm), so
+   CEM ended 17-27 mm from the handle; a candidate the hand cannot stay at now costs its miss.
 4. The prior's and the final mean's rollouts are judged the same way for the report.
 
 With the CPU simulator (one env per process) the m*n rollouts of an iteration run one after the
@@ -57,6 +61,9 @@ class CemCmd:
     """Fine-tune the actuator around the prior first (DAgger on the kinematic twin, uniform over
     the prior's 2-sigma box), this many twin steps; 0: the actuator as it is."""
     rollout_qpos_noise: float = 0.005
+    reach_gap_weight: float = 1.0
+    """Weight of the reach gap (the TCP's closest approach to the candidate, m) in CEM's return;
+    0: the task-completion reward alone."""
     report: Path | None = None
     """JSON report; the history goes beside it (``<report>.history.json`` and ``.png``)."""
     progress: bool = True
@@ -64,6 +71,8 @@ class CemCmd:
     def __post_init__(self):
         if self.prior_noise < 0:
             raise ValueError(f"--prior-noise must be >= 0 metres, got {self.prior_noise}")
+        if self.reach_gap_weight < 0:
+            raise ValueError(f"--reach-gap-weight must be >= 0, got {self.reach_gap_weight}")
         if self.finetune_steps < 0:
             raise ValueError(f"--finetune-steps must be >= 0, got {self.finetune_steps}")
         CEMConfig(m=self.m, n=self.n, k=self.k, max_iters=self.iters, eps=self.eps, noise_std=self.noise_std)
@@ -169,7 +178,8 @@ def run_to_step(env, step_name: str, seed: int, reacher, residuals: dict | None 
 
 
 def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig, reacher,
-             residuals: dict | None = None, rollout_qpos_noise: float = 0.005, progress: bool = True) -> dict:
+             residuals: dict | None = None, rollout_qpos_noise: float = 0.005, progress: bool = True,
+             reach_gap_weight: float = 1.0) -> dict:
     """CEM on ``step_name`` (module docstring). Returns the report (without the history)."""
     from roboseek_ms.execute.executor import run_step
     from roboseek_ms.tasks.steps import step_keypoint_pose
@@ -188,23 +198,25 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
     g = torch.Generator().manual_seed(seed)
     rollouts = {"n": 0}
 
-    def rollout(batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        rewards, succ = [], []
+    def rollout(batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        rewards, succ, gaps = [], [], []
         for row in batch:
             snap.restore(env, rollout_qpos_noise if cfg.n > 1 else 0.0, g)
             out = run_step(env, step, row[None].float(), kp_quat, reacher, previous)
             rewards.append(out.reward[0])
             succ.append(out.success[0])
+            gaps.append(out.reach_gap[0])
             rollouts["n"] += 1
-        return torch.tensor(rewards), torch.tensor(succ)
+        return torch.tensor(rewards), torch.tensor(succ), torch.tensor(gaps)
 
     def evaluate(batch):
-        return rollout(batch)[0]
+        r, _, gap = rollout(batch)
+        return r - reach_gap_weight * gap
 
     res = cross_entropy_method(evaluate, space0, cfg, progress=progress)
     final = res.space.mean
     judge = torch.stack([mu0.float()] * cfg.n + [final.float()] * cfg.n)
-    r, s = rollout(judge)
+    r, s, gap = rollout(judge)
     r0, r1 = r[: cfg.n], r[cfg.n:]
     s0, s1 = s[: cfg.n], s[cfg.n:]
     rot = quat_to_matrix_np(kp_quat[0].numpy())
@@ -218,6 +230,9 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
         "previous_steps_succeeded": prev_ok,
         "reward_prior": float(r0.mean()),
         "reward_final": float(r1.mean()),
+        "reach_gap_prior_m": float(gap[: cfg.n].mean()),
+        "reach_gap_final_m": float(gap[cfg.n:].mean()),
+        "reach_gap_weight": reach_gap_weight,
         "success_prior": float(s0.float().mean()),
         "success_final": float(s1.float().mean()),
         "keypoint_error_prior_m": float(torch.linalg.norm(mu0 - kp_pos[0].double())),
@@ -277,7 +292,8 @@ def run_cem_cmd(cfg: CemCmd) -> dict:
         ccfg = CEMConfig(m=cfg.m, n=cfg.n, k=cfg.k, max_iters=cfg.iters, eps=cfg.eps, noise_std=cfg.noise_std,
                          seed=cfg.seed)
         rep = step_cem(env, cfg.step, cfg.prior_noise, cfg.seed, ccfg, reacher,
-                       rollout_qpos_noise=cfg.rollout_qpos_noise, progress=cfg.progress)
+                       rollout_qpos_noise=cfg.rollout_qpos_noise, progress=cfg.progress,
+                       reach_gap_weight=cfg.reach_gap_weight)
     finally:
         env.close()
     res = rep.pop("_result")

@@ -28,6 +28,10 @@ class EvalActuatorConfig:
     backend: str = "auto"
     """auto / cpu / gpu: ManiSkill physics; twin: the kinematic twin (quick checks only)."""
     max_episode_steps: int = 100
+    stop_at_success: bool = False
+    """End an episode the first time the TCP is within tolerance (errors are then measured there,
+    just inside 1 cm). Off (the default): every episode runs its full length, reach and hold, and
+    success and errors are judged at its last step, as the executor needs the TCP to stay put."""
     report: Path | None = None
     progress: bool = True
 
@@ -53,20 +57,22 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
         from roboseek_ms.rl.twin import KinematicReachEnv
 
         env = KinematicReachEnv(cfg.robot, num_envs, randomization=None, seed=cfg.seed,
-                                max_episode_steps=cfg.max_episode_steps)
+                                max_episode_steps=cfg.max_episode_steps, terminate_on_success=cfg.stop_at_success)
     else:
         from roboseek_ms.rl.vec_env import make_batched_env
 
         extra = {"num_workers": cfg.num_workers} if cfg.num_workers else {}
         env = make_batched_env("RoboSeek-Reach-v1", num_envs, sim_backend=cfg.backend, seed=cfg.seed,
                                robot_uids=cfg.robot, obs_mode="state_dict", control_mode="pd_joint_delta_pos",
-                               max_episode_steps=cfg.max_episode_steps, **extra)
+                               max_episode_steps=cfg.max_episode_steps, terminate_on_success=cfg.stop_at_success,
+                               **extra)
     if policy.cfg.num_joints != n:
         raise ValueError(f"checkpoint {ckpt}: {n} joints, robot {cfg.robot} has another count")
     # a fixed quota of episodes per env, so that quick (successful) episodes are not over-counted
     quota = np.full(num_envs, cfg.episodes // num_envs)
     quota[: cfg.episodes % num_envs] += 1
     done_count = np.zeros(num_envs, dtype=int)
+    reached = torch.zeros(num_envs, dtype=torch.bool)  # within tolerance at some step of the episode
     results: list[dict] = []
     t0 = time.time()
     steps = 0
@@ -80,8 +86,11 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
             obs, _, terminated, truncated, info = env.step(action)
             steps += num_envs
             if "final_info" not in info:
+                reached |= torch.as_tensor(info["success"]).bool().cpu()
                 continue
-            fi, mask = info["final_info"], info["_final_info"].bool()
+            fi, mask = info["final_info"], info["_final_info"].bool().cpu()
+            reached_now = reached | torch.as_tensor(fi["success"]).bool().cpu()
+            reached = reached_now & ~mask  # the envs that ended start a new episode
             for i in torch.nonzero(mask)[:, 0].tolist():
                 if done_count[i] >= quota[i]:
                     continue
@@ -89,6 +98,7 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
                 results.append({
                     "env": i,
                     "success": bool(fi["success"][i]),
+                    "reached": bool(reached_now[i]),
                     "position_error_m": float(fi["position_error"][i]),
                     "orientation_error_rad": float(fi["orientation_error"][i]),
                     "steps": int(fi["elapsed_steps"][i]) if "elapsed_steps" in fi else None,
@@ -111,6 +121,8 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
         "episodes": len(results),
         "seed": cfg.seed,
         "success_rate": float(succ.mean()),
+        "reached_rate": float(np.mean([r["reached"] for r in results])),
+        "judged_at": "first success" if cfg.stop_at_success else f"the last of {cfg.max_episode_steps} steps (reach and hold)",
         "position_error_median_m": float(np.median(pos)),
         "position_error_p90_m": float(np.percentile(pos, 90)),
         "orientation_error_median_rad": float(np.median(rot)),
@@ -126,5 +138,6 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
 
 def summary(r: dict) -> str:
     return (f"{r['episodes']} episodes ({r['world']}, seed {r['seed']}): success {100 * r['success_rate']:.1f}% "
-            f"at 1 cm / 0.1 rad; median position error {1000 * r['position_error_median_m']:.1f} mm, "
+            f"at 1 cm / 0.1 rad judged at {r['judged_at']} (reached at some step: {100 * r['reached_rate']:.1f}%); "
+            f"median position error {1000 * r['position_error_median_m']:.1f} mm, "
             f"median orientation error {r['orientation_error_median_rad']:.3f} rad ({r['wall_time_s']:.0f} s)")

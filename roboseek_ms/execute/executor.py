@@ -287,8 +287,11 @@ class ActuatorReacher:
         q = env.agent.arm_qpos[:, : self.n].cpu().float()
         if self.prev is None or self.prev.shape[0] != q.shape[0]:
             self.prev = torch.zeros(q.shape[0], self.n)
+        tcp = env.agent.tcp_pose
+        tcp_pb, tcp_qb = to_base(env, tcp.p, tcp.q)
         inputs = {"joint_sin": q.sin(), "joint_cos": q.cos(), "joint_pos": q, "prev_action": self.prev,
-                  "keypoint_pose": torch.cat([pos_b, quat_b], -1).cpu().float()}
+                  "keypoint_pose": torch.cat([pos_b, quat_b], -1).cpu().float(),
+                  "tcp_pose": torch.cat([tcp_pb, tcp_qb], -1).cpu().float()}
         a = self.policy.act(inputs, deterministic=True)[0].clamp(-1, 1)
         self.prev = a
         return a
@@ -363,6 +366,12 @@ class StepOutcome:
     keypoint_pos: list[list[float]]
     actuator_fraction: float | None = None
     """With the auto reacher: the share of control steps the learned actuator drove."""
+    reach_gap: list[float] | None = None
+    """Per env, metres: how far the TCP stayed from the step's keypoint. The closest it came
+    during the motion, and for a grasp at least where it ended once the fingers closed. A keypoint
+    inside what is grasped or pushed stops the hand short of it; one off the centre of a handle,
+    along the closing axis, gets the hand shoved (measured: 15 mm for a 2 cm offset) while the
+    grasp still holds. The task reward barely sees either, CEM's objective counts this."""
 
 
 def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor, budget: int,
@@ -471,13 +480,23 @@ def run_step(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor, reacher
         go = free_space_path(u.agent.tcp_pose.p.clone(), u.agent.tcp_pose.q.clone(), motion[0])
         if go:
             run_waypoints(env, go, reacher, active, budget=sum(w.max_steps for w in go), on_step=on_step)
-    r = run_waypoints(env, motion, reacher, active, budget=step.budget, success=step.success, on_step=on_step)
+    target = pos.to(u.device)
+    gap = torch.linalg.norm(u.agent.tcp_pose.p - target, dim=-1).cpu().float()
+
+    def track():
+        gap.copy_(torch.minimum(gap, torch.linalg.norm(u.agent.tcp_pose.p - target, dim=-1).cpu().float()))
+        if on_step is not None:
+            on_step()
+
+    r = run_waypoints(env, motion, reacher, active, budget=step.budget, success=step.success, on_step=track)
+    if step.gripper == "open_then_close":  # where the hand ended, once the fingers closed
+        gap = torch.maximum(gap, torch.linalg.norm(u.agent.tcp_pose.p - target, dim=-1).cpu().float())
     ok = step.success(u).cpu().bool() | r["succeeded"]
     frac = None
     if isinstance(reacher, AutoReacher):
         frac = float(r["actuator_steps"].sum() / r["steps"].sum().clamp(min=1))
     return StepOutcome(step.name, ok.tolist(), r["steps"].tolist(), step.reward(u).cpu().float().tolist(),
-                       pos.cpu().tolist(), frac)
+                       pos.cpu().tolist(), frac, gap.tolist())
 
 
 # ---------------------------------------------------------------------- keypoints

@@ -35,6 +35,12 @@ class ActuatorConfig:
     init_log_std: float = -1.0
     obs_noise_std: float = 0.0
     """Std of the Gaussian noise added to every network input while training (sim2real)."""
+    relative_keypoint: bool = False
+    """Also give the keypoint token the keypoint's pose in the TCP frame (needs ``tcp_pose`` in the
+    inputs). The absolute pose alone makes the network solve IK implicitly to a few milliradians,
+    and the packaged actuators stalled at 6 to 8 mm; in the TCP frame the features are zero at the
+    goal, so holding there is simple to learn. Added to the token by its own encoder, whose last
+    layer starts at zero: a checkpoint trained without it fine-tunes from the same behaviour."""
 
     def __post_init__(self):
         if self.num_joints < 1:
@@ -57,24 +63,42 @@ class ActuatorConfig:
 
 
 KEYPOINT_FEATURE_DIM = 9  # position (3) + the rotation's first two columns (6D, continuous)
+RELATIVE_POS_SCALE = 10.0  # 1 cm -> 0.1; clamped to [-1, 1] (10 cm): far off, the absolute pose leads
+RELATIVE_ROT_SCALE = 3.0
 
 
 def actuator_inputs(obs: dict, num_joints: int) -> dict[str, torch.Tensor]:
     """The actuator's inputs from a Reach observation (``obs_mode="state_dict"``), batched."""
     extra = obs["extra"]
-    return {
+    out = {
         "joint_sin": extra["joint_sin"][:, :num_joints],
         "joint_cos": extra["joint_cos"][:, :num_joints],
         "joint_pos": obs["agent"]["qpos"][:, :num_joints],
         "prev_action": extra["prev_action"][:, :num_joints],
         "keypoint_pose": extra["keypoint_pose"],
     }
+    if "tcp_pose" in extra:
+        out["tcp_pose"] = extra["tcp_pose"]
+    return out
 
 
 def keypoint_features(pose: torch.Tensor) -> torch.Tensor:
     """[B, 7] (p, wxyz) -> [B, 9]."""
     rot = quat_to_matrix(pose[:, 3:7])
     return torch.cat([pose[:, :3], rot[..., :, 0], rot[..., :, 1]], -1)
+
+
+def relative_keypoint_features(keypoint_pose: torch.Tensor, tcp_pose: torch.Tensor) -> torch.Tensor:
+    """[B, 7] keypoint and TCP poses (p, wxyz, same frame) -> [B, 9]: the keypoint's position in the
+    TCP frame (scaled, clamped) and its rotation's first two columns minus the identity's, so that
+    all nine are zero when the TCP is on the keypoint."""
+    r_t = quat_to_matrix(tcp_pose[:, 3:7])
+    r_k = quat_to_matrix(keypoint_pose[:, 3:7])
+    dp = (r_t.transpose(-1, -2) @ (keypoint_pose[:, :3] - tcp_pose[:, :3])[..., None])[..., 0]
+    r_rel = r_t.transpose(-1, -2) @ r_k
+    eye = torch.eye(3, dtype=r_rel.dtype, device=r_rel.device)
+    rot = torch.cat([r_rel[..., :, 0] - eye[:, 0], r_rel[..., :, 1] - eye[:, 1]], -1)
+    return torch.cat([(dp * RELATIVE_POS_SCALE).clamp(-1, 1), rot * RELATIVE_ROT_SCALE], -1)
 
 
 def _mlp(sizes, out_dim, act=nn.ELU, out_gain: float = 1.0) -> nn.Sequential:
@@ -101,9 +125,12 @@ class ActorCritic(nn.Module):
                                                batch_first=True, norm_first=True)
             self.trunk = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
             self.trunk_norm = nn.LayerNorm(d)
+            if cfg.relative_keypoint:
+                self.relative_encoder = _mlp((KEYPOINT_FEATURE_DIM, d), d, out_gain=0.0)
+                nn.init.zeros_(self.relative_encoder[-1].weight)
             head_in = d
         else:
-            in_dim = KEYPOINT_FEATURE_DIM + n * cfg.joint_feature_dim
+            in_dim = KEYPOINT_FEATURE_DIM * (2 if cfg.relative_keypoint else 1) + n * cfg.joint_feature_dim
             self.mlp_trunk = _mlp((in_dim, *cfg.mlp_hidden[:-1]), cfg.mlp_hidden[-1])
             head_in = cfg.mlp_hidden[-1]
         self.actor = _mlp((head_in, *cfg.head_hidden), n, out_gain=0.01)
@@ -120,14 +147,16 @@ class ActorCritic(nn.Module):
         return torch.stack(parts, -1)
 
     def noisy_inputs(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """The inputs with the training noise added (the keypoint quaternion stays unit). PPO
+        """The inputs with the training noise added (the quaternions stay unit). PPO
         stores these, so that a rollout's log-probabilities and the update see the same inputs."""
         s = self.cfg.obs_noise_std
         if s <= 0:
             return inputs
         out = {k: v + torch.randn_like(v) * s for k, v in inputs.items()}
-        kp = out["keypoint_pose"]
-        out["keypoint_pose"] = torch.cat([kp[:, :3], torch.nn.functional.normalize(kp[:, 3:7], dim=-1)], -1)
+        for key in ("keypoint_pose", "tcp_pose"):
+            if key in out:
+                kp = out[key]
+                out[key] = torch.cat([kp[:, :3], torch.nn.functional.normalize(kp[:, 3:7], dim=-1)], -1)
         return out
 
     def _noisy(self, x: torch.Tensor, noise: bool) -> torch.Tensor:
@@ -139,9 +168,20 @@ class ActorCritic(nn.Module):
         """Token outputs [B, 1 + n, d] (transformer) or the trunk features [B, h] (MLP)."""
         key = self._noisy(keypoint_features(inputs["keypoint_pose"].float()), noise)
         joints = self._noisy(self.joint_features(inputs).float(), noise)
+        rel = None
+        if self.cfg.relative_keypoint:
+            if "tcp_pose" not in inputs:
+                raise KeyError("this actuator has relative_keypoint=True: its inputs need 'tcp_pose' (p, wxyz) "
+                               "in the keypoint's frame")
+            rel = self._noisy(relative_keypoint_features(inputs["keypoint_pose"].float(),
+                                                         inputs["tcp_pose"].float()), noise)
         if self.cfg.arch == "mlp":
-            return self.mlp_trunk(torch.cat([key, joints.flatten(1)], -1))
-        tokens = torch.cat([self.keypoint_encoder(key)[:, None], self.joint_encoder(joints)], 1)
+            parts = [key] if rel is None else [key, rel]
+            return self.mlp_trunk(torch.cat([*parts, joints.flatten(1)], -1))
+        key_token = self.keypoint_encoder(key)
+        if rel is not None:
+            key_token = key_token + self.relative_encoder(rel)
+        tokens = torch.cat([key_token[:, None], self.joint_encoder(joints)], 1)
         return self.trunk_norm(self.trunk(tokens + self.token_embedding))
 
     def heads(self, encoded: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

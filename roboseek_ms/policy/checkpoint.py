@@ -19,6 +19,17 @@ def packaged_checkpoint(uid: str) -> Path:
     return path
 
 
+def load_weights(policy: ActorCritic, weights: dict, source) -> None:
+    """Load ``weights`` into ``policy``. Only the TCP-frame keypoint encoder may be missing (a
+    checkpoint trained without ``relative_keypoint`` fine-tuned with it: that encoder starts at
+    zero, so the behaviour is the checkpoint's); anything else that differs is an error."""
+    missing, unexpected = policy.load_state_dict(weights, strict=False)
+    bad = [k for k in missing if not k.startswith("relative_encoder.")]
+    if bad or unexpected:
+        raise ValueError(f"checkpoint {source}: weights do not fit this actuator config "
+                         f"(missing {bad[:4]}, unexpected {list(unexpected)[:4]})")
+
+
 def load_actuator(path: str | Path) -> tuple[ActorCritic, dict]:
     """-> (policy in eval mode, the checkpoint's metadata)."""
     path = Path(path)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from roboseek_ms.policy.actor_critic import ActorCritic, ActuatorConfig, actuator_inputs
+from roboseek_ms.policy.checkpoint import load_weights
 from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.ppo import PPO, PPOConfig
 from roboseek_ms.tasks.rewards import reach_reward
@@ -76,7 +77,7 @@ class OnPolicyRunner:
         np.random.seed(cfg.seed)
         self.policy = ActorCritic(actuator_cfg)
         n = actuator_cfg.num_joints
-        shapes = {"joint_sin": (n,), "joint_cos": (n,), "joint_pos": (n,), "prev_action": (n,), "keypoint_pose": (7,)}
+        shapes = {"joint_sin": (n,), "joint_cos": (n,), "joint_pos": (n,), "prev_action": (n,), "keypoint_pose": (7,), "tcp_pose": (7,)}
         self.ppo = PPO(self.policy, ppo_cfg, env.num_envs, shapes, n, seed=cfg.seed)
         self.iteration = 0
         self.global_step = 0
@@ -124,7 +125,7 @@ class OnPolicyRunner:
                 self.env.load_state_dict(state["env_state"])
                 self._obs = state["obs"]
         else:  # fine-tuning: weights only
-            self.policy.load_state_dict(state["ppo"]["policy"])
+            load_weights(self.policy, state["ppo"]["policy"] if "ppo" in state else state["policy"], path)
 
     # ------------------------------------------------------------------ the loop
     @property

@@ -48,6 +48,9 @@ class TrainConfig:
     ff_dim: int = 96
     obs_noise_std: float = 0.005
     """Gaussian noise on the network inputs while training (sim2real)."""
+    relative_keypoint: bool = False
+    """Also feed the keypoint's pose in the TCP frame (see ActuatorConfig.relative_keypoint); with
+    --finetune-from a checkpoint without it, its encoder starts at zero."""
     num_steps: int = 32
     num_epochs: int = 4
     num_minibatches: int = 4
@@ -140,7 +143,8 @@ def train(cfg: TrainConfig) -> dict:
     n_joints = robot_model(cfg.robot).chain.dof
     actuator = ActuatorConfig(num_joints=n_joints, arch=cfg.arch, joint_encoding=cfg.joint_encoding,
                               embed_dim=cfg.embed_dim, num_layers=cfg.num_layers, num_heads=cfg.num_heads,
-                              ff_dim=cfg.ff_dim, obs_noise_std=cfg.obs_noise_std, init_log_std=cfg.init_log_std)
+                              ff_dim=cfg.ff_dim, obs_noise_std=cfg.obs_noise_std, init_log_std=cfg.init_log_std,
+                              relative_keypoint=cfg.relative_keypoint)
     ppo = PPOConfig(num_steps=cfg.num_steps, num_epochs=cfg.num_epochs, num_minibatches=cfg.num_minibatches,
                     lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma)
     curriculum = RewardCurriculum() if cfg.curriculum else RewardCurriculum.constant()
