@@ -72,6 +72,16 @@ def test_train_and_eval_in_maniskill_physics(tmp_path):
     assert all(t["steps"] == 10 or t["success"] for t in rep["trials"])
 
 
+def test_eval_actuator_judges_the_ik_expert_as_the_reference():
+    from roboseek_ms.eval.actuator import EvalActuatorConfig, evaluate_actuator
+
+    rep = evaluate_actuator(EvalActuatorConfig(robot="piper", backend="twin", episodes=8, num_envs=4, expert=True,
+                                               progress=False))
+    assert rep["checkpoint"] == "IK expert" and rep["episodes"] == 8
+    # the teacher holds the keypoint (measured: all 8, sub-millimetre)
+    assert rep["success_rate"] >= 0.75 and rep["position_error_median_m"] < 0.005, rep["success_rate"]
+
+
 @pytest.mark.parametrize(
     "args,message",
     [

@@ -32,6 +32,9 @@ class EvalActuatorConfig:
     """End an episode the first time the TCP is within tolerance (errors are then measured there,
     just inside 1 cm). Off (the default): every episode runs its full length, reach and hold, and
     success and errors are judged at its last step, as the executor needs the TCP to stay put."""
+    expert: bool = False
+    """Judge the IK expert (damped least squares to the keypoint, then joint steps; the DAgger
+    teacher) instead of a checkpoint: the ceiling a learned actuator is compared with."""
     report: Path | None = None
     progress: bool = True
 
@@ -49,9 +52,19 @@ class EvalActuatorConfig:
 def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
     from tqdm.auto import tqdm
 
-    ckpt = Path(cfg.checkpoint) if cfg.checkpoint is not None else packaged_checkpoint(cfg.robot)
-    policy, meta = load_actuator(ckpt)
-    n = policy.cfg.num_joints
+    from roboseek_ms.agents.model import robot_model
+    from roboseek_ms.rl.imitation import ObsIKExpert
+
+    if cfg.expert:
+        ckpt, policy, meta = None, None, {}
+        n = robot_model(cfg.robot).chain.dof
+    else:
+        ckpt = Path(cfg.checkpoint) if cfg.checkpoint is not None else packaged_checkpoint(cfg.robot)
+        policy, meta = load_actuator(ckpt)
+        n = policy.cfg.num_joints
+    if n != robot_model(cfg.robot).chain.dof:
+        raise ValueError(f"checkpoint {ckpt}: {n} arm joints, robot {cfg.robot} has "
+                         f"{robot_model(cfg.robot).chain.dof}")
     num_envs = min(cfg.num_envs, cfg.episodes)
     if cfg.backend == "twin":
         from roboseek_ms.rl.twin import KinematicReachEnv
@@ -66,8 +79,7 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
                                robot_uids=cfg.robot, obs_mode="state_dict", control_mode="pd_joint_delta_pos",
                                max_episode_steps=cfg.max_episode_steps, terminate_on_success=cfg.stop_at_success,
                                **extra)
-    if policy.cfg.num_joints != n:
-        raise ValueError(f"checkpoint {ckpt}: {n} joints, robot {cfg.robot} has another count")
+    expert = ObsIKExpert(cfg.robot, num_envs) if cfg.expert else None
     # a fixed quota of episodes per env, so that quick (successful) episodes are not over-counted
     quota = np.full(num_envs, cfg.episodes // num_envs)
     quota[: cfg.episodes % num_envs] += 1
@@ -78,10 +90,15 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
     steps = 0
     try:
         obs, _ = env.reset(seed=cfg.seed)
+        if expert is not None:
+            expert.replan(obs, torch.arange(num_envs))
         bar = tqdm(total=cfg.episodes, disable=not cfg.progress, desc="eval", unit="ep")
         while (done_count < quota).any():
             with torch.no_grad():
-                a, _, _ = policy.act(actuator_inputs(obs, n), deterministic=True)
+                if expert is not None:
+                    a = expert.action(obs)
+                else:
+                    a, _, _ = policy.act(actuator_inputs(obs, n), deterministic=True)
             action = torch.cat([a.clamp(-1, 1), torch.ones(a.shape[0], 1)], -1)
             obs, _, terminated, truncated, info = env.step(action)
             steps += num_envs
@@ -89,6 +106,8 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
                 reached |= torch.as_tensor(info["success"]).bool().cpu()
                 continue
             fi, mask = info["final_info"], info["_final_info"].bool().cpu()
+            if expert is not None:
+                expert.replan(obs, torch.nonzero(mask)[:, 0])
             reached_now = reached | torch.as_tensor(fi["success"]).bool().cpu()
             reached = reached_now & ~mask  # the envs that ended start a new episode
             for i in torch.nonzero(mask)[:, 0].tolist():
@@ -114,7 +133,7 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
     report = {
         "command": "eval-actuator",
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
-        "checkpoint": str(ckpt),
+        "checkpoint": str(ckpt) if ckpt is not None else "IK expert",
         "checkpoint_git_revision": meta.get("git_revision"),
         "checkpoint_global_step": meta.get("global_step"),
         "world": "twin" if cfg.backend == "twin" else "maniskill",
