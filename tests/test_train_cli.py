@@ -114,3 +114,30 @@ def test_packaged_actuators_load_and_are_judged_by_default(tmp_path):
              "--max-episode-steps", "20", "--report", str(report), "--no-progress"])
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads(report.read_text())["checkpoint"].endswith(f"actuator_{uid}.pt")
+
+
+def test_packaging_an_actuator_writes_weights_and_a_model_card(tmp_path):
+    import json as _json
+
+    from roboseek_ms.policy.actor_critic import ActorCritic, ActuatorConfig
+    from roboseek_ms.policy.checkpoint import load_actuator
+    from roboseek_ms.policy.package import PackageActuator, package_actuator
+
+    cfg = ActuatorConfig(num_joints=6, embed_dim=12, num_layers=1, ff_dim=24, relative_keypoint=True)
+    ckpt = tmp_path / "ck.pt"
+    torch.save({"actuator_config": cfg.as_dict(), "policy": ActorCritic(cfg).state_dict(), "robot": "piper"}, ckpt)
+    ev = {"world": "maniskill", "checkpoint": str(ckpt), "success_rate": 0.99, "reached_rate": 1.0,
+          "position_error_median_m": 0.002, "position_error_p90_m": 0.004, "orientation_error_median_rad": 0.01,
+          "episodes": 500, "seed": 10000, "config": {"max_episode_steps": 100, "stop_at_success": False}}
+    report = tmp_path / "ev.json"
+    report.write_text(_json.dumps(ev))
+    dest = tmp_path / "pkg"
+    path = package_actuator(PackageActuator(robot="piper", checkpoint=ckpt, eval_report=report, command="x"), dest)
+    policy, meta = load_actuator(path)
+    assert policy.cfg.relative_keypoint and meta["evaluation"]["episodes"] == 500
+    card = (dest / "actuator_piper.md").read_text()
+    assert "reach and hold" in card and "99.0 %" in card and "2.0 mm" in card
+    assert sorted(p.name for p in dest.iterdir()) == ["actuator_piper.md", "actuator_piper.pt"]
+    report.write_text(_json.dumps(dict(ev, world="twin")))
+    with pytest.raises(ValueError, match="field 'world'"):
+        package_actuator(PackageActuator(robot="piper", checkpoint=ckpt, eval_report=report), tmp_path / "pkg2")

@@ -50,6 +50,13 @@ def package_actuator(cfg: PackageActuator, dest_dir: Path = PACKAGED_DIR) -> Pat
     path = dest_dir / f"actuator_{cfg.robot}.pt"
     save_atomic(slim, path)
     pre = (tr.get("pretrain") or {})
+    steps = ev.get("config", {}).get("max_episode_steps", 100)
+    if ev.get("config", {}).get("stop_at_success", True):  # reports before reach-and-hold judging
+        judged = "an episode ends at success, so errors are measured where it stopped"
+        reached = ""
+    else:
+        judged = "every episode runs its full length and is judged at its last step (reach and hold)"
+        reached = f" (within tolerance at some step: {100 * ev['reached_rate']:.1f} %)"
     card = f"""# Packaged actuator: {cfg.robot}
 
 Transformer actor-critic (`roboseek_ms.policy.ActorCritic`), config:
@@ -66,13 +73,15 @@ Transformer actor-critic (`roboseek_ms.policy.ActorCritic`), config:
 - machine: {os.cpu_count()} CPU cores, {platform.machine()}, no GPU, torch {torch.__version__}
 
 ## Evaluation (ManiSkill physics, `roboseek eval-actuator`)
-- {ev['episodes']} held-out keypoints (seed {ev['seed']}), deterministic actions, at most 100 steps at
-  20 Hz; an episode ends at success, so errors are measured where it stopped
-- success (TCP within 1 cm and 0.1 rad): {100 * ev['success_rate']:.1f} %
+- {ev['episodes']} held-out keypoints (seed {ev['seed']}), deterministic actions, {steps} steps at
+  20 Hz; {judged}
+- success (TCP within 1 cm and 0.1 rad): {100 * ev['success_rate']:.1f} %{reached}
 - position error: median {1000 * ev['position_error_median_m']:.1f} mm, 90th percentile {1000 * ev['position_error_p90_m']:.1f} mm
 - orientation error: median {ev['orientation_error_median_rad']:.3f} rad
 
 {cfg.notes}
 """
-    (dest_dir / f"actuator_{cfg.robot}.md").write_text(card)
+    tmp = dest_dir / f".actuator_{cfg.robot}.md.tmp"
+    tmp.write_text(card)
+    os.replace(tmp, dest_dir / f"actuator_{cfg.robot}.md")
     return path
