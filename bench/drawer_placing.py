@@ -40,6 +40,7 @@ def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k:
                 rep.pop("_result")
                 rows.append({k: rep[k] for k in ("step", "seed", "reward_prior", "reward_final", "success_prior",
                                                  "success_final", "keypoint_error_prior_m", "keypoint_error_final_m",
+                                                 "reach_gap_prior_m", "reach_gap_final_m",
                                                  "iterations", "rollouts", "wall_time_s")})
                 r = rows[-1]
                 print(f"  cem {step:13s} seed {s}: reward {r['reward_prior']:.3f} -> {r['reward_final']:.3f}, error "

@@ -48,10 +48,11 @@ class PipelineCmd:
     """Steps to refine with CEM (default: all)."""
     cem_m: int = 8
     cem_k: int = 2
-    cem_iters: int = 4
-    """32 rollouts a step, to keep the demo near 10 minutes. On a model of a grasp step's reward
-    (``bench/cem_budget.py``) this ends within 1 cm in 45 % of runs (3 cm prior); with
-    ``--cem-iters 6`` (48 rollouts) it is 79 %."""
+    cem_iters: int = 6
+    """48 rollouts a step, to keep the demo near 20 minutes. On a model of a grasp step's reward
+    (``bench/cem_budget.py``) this ends within 1 cm in 79 % of runs (3 cm prior; 4 iterations:
+    45 %). ``roboseek cem``'s m=12, k=3, T=6 (72 rollouts) brought grasp_handle within 1 cm on
+    4 of 4 held-out seeds in physics (``bench/drawer_placing.py``)."""
     no_finetune: bool = False
     """Use the packaged actuator as it is."""
     finetune_steps: int = 8192
