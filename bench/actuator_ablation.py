@@ -23,10 +23,12 @@ from roboseek_ms.policy.actor_critic import ActorCritic, ActuatorConfig, actuato
 from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
 from roboseek_ms.rl.twin import KinematicReachEnv
 
-VARIANTS = {
-    "transformer, sin/cos": dict(arch="transformer", joint_encoding="trig"),
-    "transformer, raw angles": dict(arch="transformer", joint_encoding="raw"),
-    "MLP, sin/cos": dict(arch="mlp", joint_encoding="trig"),
+VARIANTS = {  # all with the keypoint also in the TCP frame, as the packaged actuators, but the last
+    "transformer, sin/cos": dict(arch="transformer", joint_encoding="trig", relative_keypoint=True),
+    "transformer, raw angles": dict(arch="transformer", joint_encoding="raw", relative_keypoint=True),
+    "MLP, sin/cos": dict(arch="mlp", joint_encoding="trig", relative_keypoint=True),
+    "transformer, sin/cos, base-frame keypoint only": dict(arch="transformer", joint_encoding="trig",
+                                                           relative_keypoint=False),
 }
 
 
@@ -47,6 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--num-envs", type=int, default=128)
     ap.add_argument("--eval-every", type=int, default=5)
     ap.add_argument("--out", default="bench_out/actuator_ablation.png")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     args = ap.parse_args(argv)
     import matplotlib
 
@@ -55,7 +58,8 @@ def main(argv=None) -> int:
 
     n_joints = {"kinova_gen3": 7, "piper": 6}[args.robot]
     curves = {}
-    for name, kw in VARIANTS.items():
+    for name in args.variants:
+        kw = VARIANTS[name]
         torch.manual_seed(0)
         policy = ActorCritic(ActuatorConfig(n_joints, embed_dim=48, ff_dim=96, **kw))
         points = [(0, 0.0, held_out_success(policy, args.robot))]
@@ -86,8 +90,10 @@ def main(argv=None) -> int:
     os.replace(tmp, out)
     out.with_suffix(".json").write_text(json.dumps(curves, indent=1))
     print(f"wrote {out}")
+    ref = curves.get("transformer, sin/cos")
     for name, pts in curves.items():
-        print(f"{name:26s} final success {pts[-1][2]:.3f} after {pts[-1][0]} steps ({pts[-1][1]:.0f} s)")
+        ratio = f", {pts[-1][2] / max(ref[-1][2], 1e-9):.2f} x the transformer with sin/cos" if ref else ""
+        print(f"{name:26s} final success {pts[-1][2]:.3f} after {pts[-1][0]} steps ({pts[-1][1]:.0f} s){ratio}")
     return 0
 
 
