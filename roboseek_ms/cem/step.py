@@ -62,8 +62,8 @@ class CemCmd:
     the prior's 2-sigma box), this many twin steps; 0: the actuator as it is."""
     rollout_qpos_noise: float = 0.005
     reach_gap_weight: float = 1.0
-    """Weight of the reach gap (the TCP's closest approach to the candidate, m) in CEM's return;
-    0: the task-completion reward alone."""
+    """Weight of the reach gap (how far the TCP stayed from the candidate, m; for a grasp, at least
+    where the hand ended once the fingers closed) in CEM's return; 0: the task reward alone."""
     report: Path | None = None
     """JSON report; the history goes beside it (``<report>.history.json`` and ``.png``)."""
     progress: bool = True
