@@ -55,16 +55,14 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
     from roboseek_ms.agents.model import robot_model
     from roboseek_ms.rl.imitation import ObsIKExpert
 
+    n = robot_model(cfg.robot).chain.dof
     if cfg.expert:
         ckpt, policy, meta = None, None, {}
-        n = robot_model(cfg.robot).chain.dof
     else:
         ckpt = Path(cfg.checkpoint) if cfg.checkpoint is not None else packaged_checkpoint(cfg.robot)
         policy, meta = load_actuator(ckpt)
-        n = policy.cfg.num_joints
-    if n != robot_model(cfg.robot).chain.dof:
-        raise ValueError(f"checkpoint {ckpt}: {n} arm joints, robot {cfg.robot} has "
-                         f"{robot_model(cfg.robot).chain.dof}")
+        if policy.cfg.num_joints != n:
+            raise ValueError(f"checkpoint {ckpt}: {policy.cfg.num_joints} arm joints, robot {cfg.robot} has {n}")
     num_envs = min(cfg.num_envs, cfg.episodes)
     if cfg.backend == "twin":
         from roboseek_ms.rl.twin import KinematicReachEnv

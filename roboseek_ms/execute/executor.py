@@ -481,16 +481,20 @@ def run_step(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor, reacher
         if go:
             run_waypoints(env, go, reacher, active, budget=sum(w.max_steps for w in go), on_step=on_step)
     target = pos.to(u.device)
-    gap = torch.linalg.norm(u.agent.tcp_pose.p - target, dim=-1).cpu().float()
+
+    def miss() -> torch.Tensor:
+        return torch.linalg.norm(u.agent.tcp_pose.p - target, dim=-1).cpu().float()
+
+    gap = miss()
 
     def track():
-        gap.copy_(torch.minimum(gap, torch.linalg.norm(u.agent.tcp_pose.p - target, dim=-1).cpu().float()))
+        torch.minimum(gap, miss(), out=gap)
         if on_step is not None:
             on_step()
 
     r = run_waypoints(env, motion, reacher, active, budget=step.budget, success=step.success, on_step=track)
     if step.gripper == "open_then_close":  # where the hand ended, once the fingers closed
-        gap = torch.maximum(gap, torch.linalg.norm(u.agent.tcp_pose.p - target, dim=-1).cpu().float())
+        gap = torch.maximum(gap, miss())
     ok = step.success(u).cpu().bool() | r["succeeded"]
     frac = None
     if isinstance(reacher, AutoReacher):

@@ -126,8 +126,8 @@ class ActorCritic(nn.Module):
             self.trunk = nn.TransformerEncoder(layer, cfg.num_layers, enable_nested_tensor=False)
             self.trunk_norm = nn.LayerNorm(d)
             if cfg.relative_keypoint:
-                self.relative_encoder = _mlp((KEYPOINT_FEATURE_DIM, d), d, out_gain=0.0)
-                nn.init.zeros_(self.relative_encoder[-1].weight)
+                self.relative_encoder = _mlp((KEYPOINT_FEATURE_DIM, d), d)
+                nn.init.zeros_(self.relative_encoder[-1].weight)  # starts adding nothing (warm starts)
             head_in = d
         else:
             in_dim = KEYPOINT_FEATURE_DIM * (2 if cfg.relative_keypoint else 1) + n * cfg.joint_feature_dim
