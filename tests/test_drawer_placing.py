@@ -298,3 +298,34 @@ def test_scripted_pick_place_and_push_from_an_open_drawer(sim_env):
     info = go(fp - 0.03 * axis, fq, -1.0, 60)  # a little past the closed front: the carcass stops it
     assert float(info["drawer_opening"][0]) < 0.01
     assert bool(info["banana_in_drawer"][0]) and bool(info["success"][0]) and int(info["step_index"][0]) == 5
+
+
+def test_step_memo_reads_one_state_and_nothing_outside_step(sim_env):
+    """Inside ``step`` keypoint poses and grasp checks are memoised (evaluate, the observation and
+    the dense reward read the same state); after it a state set by hand is read anew."""
+    env = sim_env
+    u = env.unwrapped
+    env.reset(seed=5)
+    _, _, _, _, info = env.step(hold(env))
+    assert u._memo is None, "the memo ends with the step"
+    fresh = {s.name: s.success(u).bool() for s in u.task_steps}
+    for name, v in fresh.items():
+        assert torch.equal(info[f"step_success/{name}"], v), name
+    before, _ = u.keypoint_pose("drawer_cabinet", "handle")
+    u.set_drawer_opening(0.12)
+    after, _ = u.keypoint_pose("drawer_cabinet", "handle")
+    assert float(torch.linalg.norm(after - before)) > 0.11, "a teleported drawer is seen at once"
+    # the step's info is that of the state after its physics: the same as asking afterwards
+    _, _, _, _, info = env.step(hold(env))
+    np.testing.assert_allclose(info["drawer_opening"].numpy(), u.drawer_opening.numpy(), atol=1e-7)
+    # inside a step, a caller that changes what it got does not change what the others read
+    u._memo = {}
+    try:
+        p_now, _ = u.keypoint_pose("drawer_cabinet", "handle")
+        p_now += 1.0
+        again, _ = u.keypoint_pose("drawer_cabinet", "handle")
+        assert ("keypoint", "drawer_cabinet", "handle") in u._memo
+    finally:
+        u._memo = None
+    np.testing.assert_allclose(again.numpy(), (p_now - 1.0).numpy(), atol=1e-6)
+    u.set_drawer_opening(0.0)

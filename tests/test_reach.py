@@ -127,6 +127,46 @@ def test_default_attention_space_is_reachable(uid):
 
 
 @pytest.mark.parametrize("uid", ROBOT_UIDS)
+def test_closed_form_kinematics_match_the_link_by_link_pass(uid):
+    """The revolute fast path (fixed joints folded, closed-form Jacobian) against the link-by-link
+    pass and central differences, with a tip offset; a chain with a prismatic joint takes the
+    general path."""
+    from roboseek_ms.agents.facts import JointFact
+    from roboseek_ms.agents.kinematics import KinematicChain, homogeneous
+    from roboseek_ms.agents.model import robot_model
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    model = robot_model(uid)
+    chain = model.chain
+    assert chain._revolute_only
+    g = torch.Generator().manual_seed(3)
+    q = model.lower + (model.upper - model.lower) * torch.rand(32, chain.dof, generator=g, dtype=torch.float64)
+    links = chain.forward(q, all_links=True)
+    torch.testing.assert_close(chain.forward(q), links[chain.tip], atol=1e-12, rtol=0)
+    quat = torch.nn.functional.normalize(torch.randn(1, 4, generator=g, dtype=torch.float64), dim=-1)
+    off = homogeneous(quat_to_matrix(quat)[0], torch.tensor([0.02, -0.01, 0.06], dtype=torch.float64))
+    t, jac = chain.forward_jacobian(q, off)
+    torch.testing.assert_close(t, links[chain.tip] @ off, atol=1e-12, rtol=0)
+    assert jac.shape == (32, 6, chain.dof)
+    torch.testing.assert_close(jac, chain.jacobian_numeric(q, off), atol=1e-7, rtol=0)
+    # a different configuration gives a different Jacobian (the check above can fail)
+    assert float((chain.jacobian(q.flip(0)) - chain.jacobian(q)).abs().max()) > 0.01
+
+    slide = [JointFact("a", "revolute", "base", "l1", (0, 0, 0.1), (0, 0, 0), (0, 0, 1), -3, 3, 1, 1),
+             JointFact("b", "prismatic", "l1", "l2", (0.2, 0, 0), (0.3, 0, 0), (1, 0, 0), 0, 1, 1, 1),
+             JointFact("c", "revolute", "l2", "tip", (0, 0, 0.05), (0, 0, 0), (0, 1, 0), -3, 3, 1, 1)]
+    mixed = KinematicChain(slide, "tip")
+    assert not mixed._revolute_only
+    qm = torch.tensor([[0.3, 0.2, -0.4], [1.0, 0.5, 0.7]], dtype=torch.float64)
+    tm, jm = mixed.forward_jacobian(qm)
+    torch.testing.assert_close(tm, mixed.forward(qm, all_links=True)["tip"], atol=1e-12, rtol=0)
+    # the slide's column: its axis in the world (the frame it slides in), no turn
+    slide_axis = mixed.forward(qm, all_links=True)["l2"][:, :3, 0]
+    torch.testing.assert_close(jm[:, :3, 1], slide_axis, atol=1e-6, rtol=0)
+    torch.testing.assert_close(jm[:, 3:, 1], torch.zeros(2, 3, dtype=torch.float64), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("uid", ROBOT_UIDS)
 def test_scripted_ik_reacher_succeeds_in_physics(uid):
     """Agents, controllers, task and success predicate together: IK + joint steps reach."""
     from roboseek_ms.execute.scripted import IKReachPolicy

@@ -375,10 +375,12 @@ class StepOutcome:
 
 
 def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor, budget: int,
-                  success: Callable | None = None, on_step: Callable | None = None) -> dict:
+                  success: Callable | None = None, on_step: Callable | None = None,
+                  success_key: str | None = None) -> dict:
     """Drive every active env through ``waypoints``; an env stops when ``success(env)`` holds,
-    at its last waypoint, or after ``budget`` control steps. Returns per-env ``steps`` and
-    ``done``."""
+    at its last waypoint, or after ``budget`` control steps. ``success_key``: the key of the
+    step info that holds the same predicate (a task's ``evaluate`` computes every step's), read
+    instead of asking ``success`` anew. Returns per-env ``steps`` and ``done``."""
     u = env.unwrapped
     n = u.num_envs
     dev = u.device
@@ -419,13 +421,14 @@ def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor,
         hold_grip = torch.where(running, grip, hold_grip)
         arm = torch.where(running[:, None], arm, torch.zeros_like(arm))
         action = torch.cat([arm, hold_grip[:, None]], -1)
-        env.step(action.to(dev) if u.gpu_sim_enabled else action)
+        info = env.step(action.to(dev) if u.gpu_sim_enabled else action)[-1]
         steps += running.long()
         in_seg += running.long()
         if on_step is not None:
             on_step()
         if success is not None:
-            succeeded |= success(u).cpu().bool() & running
+            now = info.get(success_key) if success_key is not None and isinstance(info, dict) else None
+            succeeded |= (success(u) if now is None else now).cpu().bool() & running
         tcp = u.agent.tcp_pose
         tcp_p, tcp_q = tcp.p.cpu(), tcp.q.cpu()
         reached = torch.zeros(n, dtype=torch.bool)
@@ -492,7 +495,8 @@ def run_step(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor, reacher
         if on_step is not None:
             on_step()
 
-    r = run_waypoints(env, motion, reacher, active, budget=step.budget, success=step.success, on_step=track)
+    r = run_waypoints(env, motion, reacher, active, budget=step.budget, success=step.success, on_step=track,
+                      success_key=f"step_success/{step.name}")
     if step.gripper == "open_then_close":  # where the hand ended, once the fingers closed
         gap = torch.maximum(gap, miss())
     ok = step.success(u).cpu().bool() | r["succeeded"]

@@ -212,6 +212,7 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
             "physics": {},
         }
         self._pending_action = None
+        self._memo: dict | None = None
         self.task_steps = self._make_steps()
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
@@ -336,6 +337,10 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
         drawer's ``inside`` keypoint moved to the middle of the tray's part out of the carcass at
         the target opening, turned a quarter about the vertical so that a banana held across the
         fingers lies along the drawer's width)."""
+        p, q = self._memoised(("keypoint", obj, name), lambda: self._keypoint_pose(obj, name))
+        return p.clone(), q.clone()
+
+    def _keypoint_pose(self, obj: str, name: str) -> tuple[torch.Tensor, torch.Tensor]:
         valid = self.keypoint_names(obj)
         if name not in valid:
             raise KeyError(f"unknown keypoint {name!r} of {obj!r}; valid keypoints: {valid}")
@@ -395,17 +400,20 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
         return torch.linalg.norm(self.agent.tcp_pose.p - p, dim=-1)
 
     def _handle_grasped(self) -> torch.Tensor:
-        return self.agent.is_grasping(self.drawer_link)
+        return self._memoised("handle_grasped", lambda: self.agent.is_grasping(self.drawer_link)).clone()
 
     def _banana_grasped(self) -> torch.Tensor:
-        return self.agent.is_grasping(self.banana)
+        return self._memoised("banana_grasped", lambda: self.agent.is_grasping(self.banana)).clone()
 
     def _step_success_grasp_handle(self) -> torch.Tensor:
         return (self._dist_tcp("drawer_cabinet", "handle") <= 0.015) & self._handle_grasped()
 
     def _banana_in_tray_frame(self) -> torch.Tensor:
-        p, _ = self.keypoint_pose("banana", "grasp")  # on the banana's centre line
-        return (self.drawer_link.pose.inv() * Pose.create_from_pq(p=p)).p
+        def f():
+            p, _ = self.keypoint_pose("banana", "grasp")  # on the banana's centre line
+            return (self.drawer_link.pose.inv() * Pose.create_from_pq(p=p)).p
+
+        return self._memoised("banana_in_tray", f).clone()
 
     @property
     def banana_in_drawer(self) -> torch.Tensor:
@@ -475,7 +483,32 @@ class DrawerPlacingEnv(StepsMixin, BaseEnv):
         self.world_params["physics"] = {k: v.tolist() for k, v in draw.items()} | {"env_idx": common.to_numpy(env_idx).tolist()}
 
     # ------------------------------------------------------------------ stepping
+    def step(self, action):
+        try:
+            return super().step(action)
+        finally:
+            self._memo = None
+
     def _step_action(self, action):
+        """The action, then a memo of keypoint poses and grasp checks until ``step`` returns:
+        ``evaluate``, the observation and the dense reward read the same state, and asked fresh
+        each step they were most of the executor's time (measured: 11 ms of a 13 ms control
+        step, grasp_handle). Outside ``step`` nothing is memoised, so a state set by
+        hand (``set_state_dict``, ``set_qpos``) is always read anew."""
+        self._memo = None
+        out = self._step_action_delayed(action)
+        self._memo = {}
+        return out
+
+    def _memoised(self, key, fn):
+        memo = self._memo
+        if memo is None:
+            return fn()
+        if key not in memo:
+            memo[key] = fn()
+        return memo[key]
+
+    def _step_action_delayed(self, action):
         """Proxy-real: the action of control step t is applied at step t + 1; on the first step
         after a reset an env holds the joint targets of its reset state."""
         if self.control_delay == 0 or action is None or isinstance(action, dict):
