@@ -72,6 +72,32 @@ def test_train_and_eval_in_maniskill_physics(tmp_path):
     assert all(t["steps"] == 10 or t["success"] for t in rep["trials"])
 
 
+def test_dagger_snapshots_for_learning_curves(tmp_path):
+    """``--snapshot-every`` saves loadable weights at each mark of environment steps, indexed with
+    their steps and wall time; the last one is the final checkpoint's weights."""
+    from roboseek_ms.policy.checkpoint import load_actuator
+    from roboseek_ms.rl.train import TrainConfig, train
+
+    out = tmp_path / "run"
+    rep = train(TrainConfig(robot="piper", backend="twin", num_envs=16, num_steps=8, total_steps=512, arch="mlp",
+                            finetune_method="dagger", snapshot_every=128, pretrain_batch=64, pretrain_updates=2,
+                            out=out, progress=False))
+    assert rep["global_step"] == 512
+    index = json.loads((out / "snapshots" / "snapshots.json").read_text())
+    steps = [s["env_steps"] for s in index["snapshots"]]
+    assert steps == [128, 256, 384, 512], steps
+    walls = [s["wall_time_s"] for s in index["snapshots"]]
+    assert walls == sorted(walls) and walls[0] > 0
+    first, _ = load_actuator(out / "snapshots" / index["snapshots"][0]["path"])
+    last, _ = load_actuator(out / "snapshots" / index["snapshots"][-1]["path"])
+    final, _ = load_actuator(out / "checkpoint.pt")
+    sd_first, sd_last, sd_final = first.state_dict(), last.state_dict(), final.state_dict()
+    assert all(torch.equal(sd_last[k], sd_final[k]) for k in sd_final)
+    assert any(not torch.equal(sd_first[k], sd_last[k]) for k in sd_last), "the weights learned between snapshots"
+    with pytest.raises(ValueError, match="--snapshot-every"):
+        TrainConfig(robot="piper", snapshot_every=128)  # PPO keeps its own checkpoints
+
+
 def test_eval_actuator_judges_the_ik_expert_as_the_reference():
     from roboseek_ms.eval.actuator import EvalActuatorConfig, evaluate_actuator
 

@@ -91,8 +91,9 @@ class TwinIKExpert(ObsIKExpert):
 
 def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: bool = True,
                      generator: torch.Generator | None = None, uid: str | None = None, seed: int | None = None,
-                     evaluate: bool = True) -> list[dict]:
-    """DAgger on ``env``: the twin, or any batched Reach env (then give ``uid``)."""
+                     evaluate: bool = True, on_iteration=None) -> list[dict]:
+    """DAgger on ``env``: the twin, or any batched Reach env (then give ``uid``).
+    ``on_iteration(row)`` is called with each iteration's history row (snapshots)."""
     from tqdm.auto import tqdm
 
     g = generator or torch.Generator().manual_seed(0)
@@ -153,6 +154,8 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
                         "env_steps": (it + 1) * cfg.rollout_steps * env.num_envs,
                         "wall_time_s": time.perf_counter() - t0})
         bar.set_postfix(loss=f"{history[-1]['loss/imitation']:.4f}", success=f"{sr:.2f}", mix=f"{mix:.2f}")
+        if on_iteration is not None:
+            on_iteration(history[-1])
     return history
 
 

@@ -84,6 +84,10 @@ class TrainConfig:
     value_warmup_iters: int = 3
     """PPO iterations that fit only the critic when starting from pre-trained weights."""
     save_every: int = 10
+    snapshot_every: int = 0
+    """With ``--finetune-method dagger``: also save the weights every this many environment
+    steps, as ``snapshots/steps_<N>.pt`` with their steps and wall time in
+    ``snapshots/snapshots.json`` (learning curves: ``bench/actuator_ablation.py``); 0: none."""
     progress: bool = True
     threads: int = 0
     """torch threads (0: leave torch's default)."""
@@ -101,6 +105,9 @@ class TrainConfig:
             raise ValueError(f"--finetune-method: unknown {self.finetune_method!r}; valid: ['ppo', 'dagger']")
         if self.resume and self.finetune_from is not None:
             raise ValueError("--resume and --finetune-from exclude each other")
+        if self.snapshot_every < 0 or (self.snapshot_every and self.finetune_method != "dagger"):
+            raise ValueError(f"--snapshot-every must be >= 0 and needs --finetune-method dagger, got "
+                             f"{self.snapshot_every} with {self.finetune_method!r}")
 
 
 def attention_kwargs(cfg: TrainConfig) -> dict | None:
@@ -220,10 +227,28 @@ def run_dagger_finetune(cfg: TrainConfig, runner: OnPolicyRunner, env) -> dict:
                            batch_size=cfg.pretrain_batch, lr=cfg.lr, expert_mix_until=0.0,
                            buffer_size=max(4096, cfg.total_steps), eval_every=10**9)
     t = time.time()
+    step0, wall0 = runner.global_step, runner.wall_time
+    snapshots: list[dict] = []
+    next_mark = [cfg.snapshot_every]
+
+    def snapshot(row: dict) -> None:
+        if not cfg.snapshot_every or row["env_steps"] < next_mark[0]:
+            return
+        while next_mark[0] <= row["env_steps"]:
+            next_mark[0] += cfg.snapshot_every
+        runner.global_step, runner.wall_time = step0 + row["env_steps"], wall0 + time.time() - t
+        folder = Path(cfg.out) / "snapshots"
+        path = folder / f"steps_{runner.global_step:08d}.pt"
+        runner.save(path)
+        snapshots.append({"env_steps": runner.global_step, "wall_time_s": runner.wall_time, "path": path.name,
+                          "loss/imitation": row["loss/imitation"]})
+        save_atomic({"robot": cfg.robot, "snapshots": snapshots}, folder / "snapshots.json")
+
     history = pretrain_from_ik(runner.policy, env, icfg, progress=cfg.progress, uid=cfg.robot, seed=cfg.seed,
-                               generator=torch.Generator().manual_seed(cfg.seed), evaluate=False)
-    runner.global_step += history[-1]["env_steps"] if history else 0
-    runner.wall_time += time.time() - t
+                               generator=torch.Generator().manual_seed(cfg.seed), evaluate=False,
+                               on_iteration=snapshot)
+    runner.global_step = step0 + (history[-1]["env_steps"] if history else 0)
+    runner.wall_time = wall0 + time.time() - t
     last = {"finetune/" + k: v for k, v in history[-1].items()} if history else {}
     runner.history.append(last)
     return last
