@@ -23,20 +23,26 @@ from pathlib import Path
 
 import numpy as np
 
+from roboseek_ms.utils.io import save_atomic
+
 
 def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k: int = 3, iters: int = 6,
-              steps: tuple[str, ...] = ("grasp_handle", "grasp_banana")) -> dict:
+              steps: tuple[str, ...] = ("grasp_handle", "grasp_banana"), workers: int = -1) -> dict:
     from roboseek_ms.cem.optimizer import CEMConfig
+    from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
     from roboseek_ms.cem.step import load_reacher, make_task_env, step_cem
 
-    env = make_task_env("RoboSeek-DrawerPlacing-v1", "kinova_gen3", "sim")
+    env_id = "RoboSeek-DrawerPlacing-v1"
+    env = make_task_env(env_id, "kinova_gen3", "sim")
     rows = []
+    pool = None
     try:
         reacher = load_reacher(env, reacher_kind, "kinova_gen3")
+        pool = RolloutPool(EnvSpec(env_id, "kinova_gen3", "sim", None, reacher_kind), auto_workers(workers, m))
         for step in steps:
             for s in seeds:
                 cfg = CEMConfig(m=m, n=1, k=k, max_iters=iters, eps=1e-7, noise_std=0.01, seed=s)
-                rep = step_cem(env, step, noise, s, cfg, reacher, progress=False)
+                rep = step_cem(env, step, noise, s, cfg, reacher, progress=False, pool=pool)
                 rep.pop("_result")
                 rows.append({k: rep[k] for k in ("step", "seed", "reward_prior", "reward_final", "success_prior",
                                                  "success_final", "keypoint_error_prior_m", "keypoint_error_final_m",
@@ -47,10 +53,13 @@ def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k:
                       f"{1000 * r['keypoint_error_prior_m']:.1f} -> {1000 * r['keypoint_error_final_m']:.1f} mm, "
                       f"success {r['success_prior']:.0f} -> {r['success_final']:.0f} ({r['wall_time_s']:.0f} s)", flush=True)
     finally:
+        if pool is not None:
+            pool.close()
         env.close()
     e0 = np.array([r["keypoint_error_prior_m"] for r in rows])
     e1 = np.array([r["keypoint_error_final_m"] for r in rows])
     return {"rows": rows, "prior_noise_m": noise, "reacher": reacher_kind, "cem": {"m": m, "k": k, "iters": iters},
+            "rollout_workers": auto_workers(workers, m),
             "keypoint_error_prior_median_m": float(np.median(e0)), "keypoint_error_final_median_m": float(np.median(e1)),
             "error_ratio_final_over_prior": float(np.median(e1) / max(np.median(e0), 1e-9)),
             "within_1cm_final": float((e1 < 0.01).mean()), "within_1cm_prior": float((e0 < 0.01).mean()),
@@ -127,6 +136,7 @@ def main() -> None:
     ap.add_argument("--cem-steps", nargs="+", default=["grasp_handle", "grasp_banana"],
                     help="the grasp steps, whose reward measures the keypoint error")
     ap.add_argument("--reacher", default="ik")
+    ap.add_argument("--rollout-workers", type=int, default=-1, help="CEM rollout processes beside this one (-1: auto)")
     ap.add_argument("--packages-dir", type=Path, default=None)
     ap.add_argument("--pipeline-report", type=Path, default=Path("runs/pipeline/report.json"))
     ap.add_argument("--out", type=Path, default=Path("bench_out/drawer_placing.json"))
@@ -134,13 +144,13 @@ def main() -> None:
     res: dict = {"machine": {"cpu_count": __import__("os").cpu_count()}}
     if "cem" in a.parts:
         res["cem"] = bench_cem(list(range(100, 100 + a.seeds)), a.prior_noise, a.reacher, a.cem_m, a.cem_k, a.cem_iters,
-                               tuple(a.cem_steps))
+                               tuple(a.cem_steps), a.rollout_workers)
     if "success" in a.parts:
         res["success"] = bench_success(a.trials, a.packages_dir, a.reacher)
     if "pipeline" in a.parts:
         res["pipeline"] = bench_pipeline(a.pipeline_report)
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(res, indent=1))
+    save_atomic(res, a.out)
     plot(res, a.out.with_suffix(".png"))
     print("\n== Drawer Placing benchmark ==")
     if "cem" in res:

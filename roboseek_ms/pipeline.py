@@ -20,6 +20,7 @@ atomically; ``report.json`` at the end):
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import time
 from dataclasses import asdict, dataclass
@@ -46,19 +47,21 @@ class PipelineCmd:
     prior_noise: float = 0.03
     cem_steps: tuple[str, ...] = ()
     """Steps to refine with CEM (default: all)."""
-    cem_m: int = 8
-    cem_k: int = 2
+    cem_m: int = 12
+    cem_k: int = 3
     cem_iters: int = 6
-    """48 rollouts a step, to keep the demo near 20 minutes. On a model of a grasp step's reward
-    (``bench/cem_budget.py``) this ends within 1 cm in 79 % of runs (3 cm prior; 4 iterations:
-    45 %). ``roboseek cem``'s m=12, k=3, T=6 (72 rollouts) brought grasp_handle within 1 cm on
-    4 of 4 held-out seeds in physics (``bench/drawer_placing.py``)."""
+    """72 rollouts a step, ``roboseek cem``'s budget: it brought grasp_handle within 1 cm on 4 of
+    4 held-out seeds in physics (``bench/drawer_placing.py``); on a model of a grasp step's reward
+    (``bench/cem_budget.py``, 3 cm prior) 87 % of runs end within 1 cm (m=8, k=2, T=6, 48
+    rollouts: 79 %; T=4: 45 %). A rollout costs 0.1-2.2 s here (``bench/executor_rollout.py``)."""
     no_finetune: bool = False
     """Use the packaged actuator as it is."""
     finetune_steps: int = 8192
     reacher: str = "ik"
     """ik (the default), auto or actuator: see ``roboseek eval --help``. Fine-tuning runs only
     for auto and actuator."""
+    rollout_workers: int = -1
+    """Processes that share CEM's rollouts with this one (``roboseek cem --help``); -1: auto."""
     trials: int = 10
     eval_seed: int = 10_000
     video: bool = True
@@ -133,6 +136,7 @@ def capture_and_reconstruct(cfg: PipelineCmd, report: dict) -> Path:
 
 def run_pipeline(cfg: PipelineCmd) -> dict:
     from roboseek_ms.cem.optimizer import CEMConfig, plot_history, save_history
+    from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
     from roboseek_ms.cem.step import load_reacher, make_task_env, step_cem
     from roboseek_ms.eval.task import EvalCmd, evaluate_task
 
@@ -146,6 +150,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
 
     # 3-5: prior, fine-tuning and CEM per step, in the sim world of the reconstructed packages
     env = make_task_env(env_id, cfg.robot, "sim", pk)
+    stack = contextlib.ExitStack()
     residuals: dict[str, list[float]] = {}
     cem_reports = {}
     try:
@@ -178,8 +183,12 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         t0 = time.time()
         cem_dir = out / "cem"
         cem_dir.mkdir(exist_ok=True)
+        pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher, ckpt, finetuned),
+                           auto_workers(cfg.rollout_workers, cfg.cem_m))
+        stack.callback(pool.close)
         for s in steps:
-            rep = step_cem(env, s, cfg.prior_noise, cfg.seed, ccfg, reacher, residuals, progress=cfg.progress)
+            rep = step_cem(env, s, cfg.prior_noise, cfg.seed, ccfg, reacher, residuals, progress=cfg.progress,
+                           pool=pool)
             res = rep.pop("_result")
             rep["history"] = str(save_history(res, cem_dir / f"{s}.history.json"))
             rep["history_plot"] = str(plot_history(res, cem_dir / f"{s}.history.png"))
@@ -197,8 +206,9 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
             print(f"[pipeline] cem {s}: reward {rep['reward_prior']:.3f} -> {rep['reward_final']:.3f}, keypoint error "
                   f"{1000 * rep['keypoint_error_prior_m']:.0f} -> {1000 * rep['keypoint_error_final_m']:.0f} mm "
                   f"({rep['wall_time_s']:.0f} s)", flush=True)
-        _stage(report, "cem", t0, steps=len(steps))
+        _stage(report, "cem", t0, steps=len(steps), rollout_workers=pool.workers)
     finally:
+        stack.close()
         env.close()
     attention = {"format": "roboseek-attention/1", "env": env_id, "robot": cfg.robot, "packages": str(pk),
                  "prior_noise_m": cfg.prior_noise, "steps": cem_reports}

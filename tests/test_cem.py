@@ -390,3 +390,19 @@ def test_progress_bar_shows_best_and_cov(capsys):
     cross_entropy_method(quadratic, GaussianSpace.diagonal(X_STAR, 0.01), CEMConfig(max_iters=2), progress=True)
     err = capsys.readouterr().err
     assert "CEM" in err and "best=" in err and "cov=" in err
+
+
+def test_rollout_worker_count_is_checked_and_capped(monkeypatch):
+    from roboseek_ms.cem import pool
+    from roboseek_ms.cem.step import CemCmd
+
+    with pytest.raises(ValueError, match="--rollout-workers must be >= -1"):
+        CemCmd(rollout_workers=-2)
+    with pytest.raises(ValueError, match="rollout workers must be >= 0"):
+        pool.RolloutPool(pool.EnvSpec("RoboSeek-DrawerPlacing-v1", "kinova_gen3"), workers=-1)
+    monkeypatch.setattr(pool.os, "cpu_count", lambda: 16)
+    assert pool.auto_workers(-1, 72) == 3, "at most 3 simulators beside this one"
+    assert pool.auto_workers(-1, 2) == 1, "no more workers than rollouts to share"
+    assert pool.auto_workers(5, 2) == 5, "a count given is kept"
+    monkeypatch.setattr(pool.os, "cpu_count", lambda: 1)
+    assert pool.auto_workers(-1, 72) == 0, "one core: all in this process"

@@ -230,6 +230,33 @@ def test_cem_on_a_physics_step_moves_a_noisy_prior_onto_the_keypoint(env):
     assert len(rep["_result"].history) == rep["iterations"]
 
 
+def test_rollout_workers_give_the_same_returns_as_one_process(env):
+    """Two CEM iterations on grasp_handle, once all in this process and once shared with a worker
+    process: the same candidates, and returns and final mean within what restoring a snapshot
+    reproduces (PhysX keeps solver caches outside the state dict: a rollout depends slightly on
+    the one before it in its env; measured 3e-5 in a return); a worker that reached another
+    start state is an error naming the step."""
+    from roboseek_ms.cem.optimizer import CEMConfig
+    from roboseek_ms.cem.pool import EnvSpec, RolloutPool, state_fingerprint
+    from roboseek_ms.cem.step import step_cem
+
+    cfg = CEMConfig(m=3, n=2, k=1, max_iters=2, eps=1e-7, noise_std=0.01, seed=5)
+    reacher = ex.IKReacher(env)
+    alone = step_cem(env, "grasp_handle", 0.03, seed=5, cfg=cfg, reacher=reacher, progress=False)
+    with RolloutPool(EnvSpec(ENV_ID, "kinova_gen3"), workers=1) as pool:
+        shared = step_cem(env, "grasp_handle", 0.03, seed=5, cfg=cfg, reacher=reacher, progress=False, pool=pool)
+        assert pool.workers == 1
+        env.reset(seed=6)
+        with pytest.raises(RuntimeError, match="another start state for step 'grasp_handle'"):
+            pool.prepare("grasp_handle", 5, None, state_fingerprint(env))
+    for a, b in zip(alone["_result"].history, shared["_result"].history):
+        np.testing.assert_allclose(a["candidates"], b["candidates"], atol=1e-5)
+        np.testing.assert_allclose(a["returns"], b["returns"], atol=2e-3)
+    assert alone["mean_final"] == pytest.approx(shared["mean_final"], abs=1e-5)
+    assert alone["reward_final"] == pytest.approx(shared["reward_final"], abs=2e-3)
+    assert shared["rollouts"] == alone["rollouts"] == 3 * 2 * 2 + 2 * 2
+
+
 def test_finetuning_around_a_prior_writes_a_loadable_actuator(tmp_path):
     """A short DAgger run on the twin over the prior's box: the checkpoint loads and the auto
     reacher then counts that box as the actuator's."""

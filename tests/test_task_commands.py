@@ -68,6 +68,9 @@ def test_cem_command_writes_its_report_and_history(tmp_path):
                 "keypoint_error_final_m", "iterations", "rollouts"):
         assert key in rep, key
     assert rep["iterations"] == 1 and rep["rollouts"] == 3 + 2
+    from roboseek_ms.cem.pool import auto_workers
+
+    assert rep["rollout_workers"] == auto_workers(-1, 3)
     assert 0.0 < rep["keypoint_error_prior_m"] < 0.15
     assert (tmp_path / "cem.history.json").exists() and (tmp_path / "cem.history.png").stat().st_size > 1000
     hist = json.loads((tmp_path / "cem.history.json").read_text())
@@ -111,6 +114,9 @@ def test_pipeline_on_a_tiny_budget(tmp_path, capsys):
     assert list(att["steps"]) == ["grasp_handle"] and len(att["steps"]["grasp_handle"]["residual_in_keypoint_frame"]) == 3
     c = rep["cem"]["grasp_handle"]
     assert c["iterations"] == 1 and c["rollouts"] == 2 + 2
+    from roboseek_ms.cem.pool import auto_workers
+
+    assert rep["stages"]["cem"]["rollout_workers"] == auto_workers(-1, 2)  # shared with worker processes
     assert (out / "cem" / "grasp_handle.history.png").exists()
     for world in ("sim", "proxy-real"):
         ev = json.loads((out / f"eval_{world}.json").read_text())

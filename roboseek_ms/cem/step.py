@@ -15,8 +15,11 @@
    CEM ended 17-27 mm from the handle; a candidate the hand cannot stay at now costs its miss.
 4. The prior's and the final mean's rollouts are judged the same way for the report.
 
-With the CPU simulator (one env per process) the m*n rollouts of an iteration run one after the
-other in one env; on the GPU simulator (``num_envs > 1``) they run together, one per sub-scene.
+The CPU simulator holds one env per process, so the m*n rollouts of an iteration are shared
+between this process and ``--rollout-workers`` worker processes, each with its own env at the
+same start state (:mod:`roboseek_ms.cem.pool`); within a process they run one after another.
+Rolling them out together in the GPU simulator's sub-scenes is not built: no GPU was at hand
+to test it on.
 """
 
 from __future__ import annotations
@@ -64,6 +67,9 @@ class CemCmd:
     reach_gap_weight: float = 1.0
     """Weight of the reach gap (how far the TCP stayed from the candidate, m; for a grasp, at least
     where the hand ended once the fingers closed) in CEM's return; 0: the task reward alone."""
+    rollout_workers: int = -1
+    """Worker processes that share each iteration's rollouts with this one (the CPU simulator
+    holds one env per process); -1: one per spare core, at most 3; 0: all in this process."""
     report: Path | None = None
     """JSON report; the history goes beside it (``<report>.history.json`` and ``.png``)."""
     progress: bool = True
@@ -75,6 +81,8 @@ class CemCmd:
             raise ValueError(f"--reach-gap-weight must be >= 0, got {self.reach_gap_weight}")
         if self.finetune_steps < 0:
             raise ValueError(f"--finetune-steps must be >= 0, got {self.finetune_steps}")
+        if self.rollout_workers < -1:
+            raise ValueError(f"--rollout-workers must be >= -1 (-1: auto), got {self.rollout_workers}")
         CEMConfig(m=self.m, n=self.n, k=self.k, max_iters=self.iters, eps=self.eps, noise_std=self.noise_std)
 
 
@@ -177,37 +185,79 @@ def run_to_step(env, step_name: str, seed: int, reacher, residuals: dict | None 
     return execute_task(env, KeypointSource(residuals=dict(residuals or {})), reacher, steps=before)
 
 
+@dataclass
+class StepStart:
+    """A step's start state, saved to restart its rollouts from."""
+
+    step: object
+    previous: object
+    snapshot: EnvSnapshot
+    keypoint_quat: torch.Tensor
+    before: dict
+
+
+def prepare_step_start(env, step_name: str, seed: int, reacher, residuals: dict | None = None) -> StepStart:
+    """Reset with ``seed``, run the steps before ``step_name`` and save the state."""
+    from roboseek_ms.tasks.steps import step_keypoint_pose
+
+    u = env.unwrapped
+    step = u.step_by_name(step_name)  # KeyError with the valid names
+    before = run_to_step(env, step.name, seed, reacher, residuals)
+    previous = u.task_steps[u.step_names.index(step.name) - 1] if before["steps"] else None
+    snap = EnvSnapshot(env)
+    _, kp_quat = (t.cpu().float() for t in step_keypoint_pose(u, step))
+    return StepStart(step, previous, snap, kp_quat, before)
+
+
+def rollout_candidates(env, start: StepStart, reacher, rows: torch.Tensor, ids: list[int], qpos_noise: float,
+                       seed: int) -> list[tuple[float, bool, float]]:
+    """Each row [3] (a keypoint position) rolled out from ``start``: (reward, success, reach gap).
+    Rollout ``ids[i]`` draws its qpos noise from its own stream, wherever it runs."""
+    from roboseek_ms.execute.executor import run_step
+
+    out = []
+    for row, i in zip(rows, ids):
+        g = torch.Generator().manual_seed(seed * 1_000_003 + int(i)) if qpos_noise > 0 else None
+        start.snapshot.restore(env, qpos_noise, g)
+        o = run_step(env, start.step, row[None].float(), start.keypoint_quat, reacher, start.previous)
+        out.append((float(o.reward[0]), bool(o.success[0]), float(o.reach_gap[0])))
+    return out
+
+
 def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig, reacher,
              residuals: dict | None = None, rollout_qpos_noise: float = 0.005, progress: bool = True,
-             reach_gap_weight: float = 1.0) -> dict:
-    """CEM on ``step_name`` (module docstring). Returns the report (without the history)."""
-    from roboseek_ms.execute.executor import run_step
+             reach_gap_weight: float = 1.0, pool=None) -> dict:
+    """CEM on ``step_name`` (module docstring). ``pool``: a :class:`roboseek_ms.cem.pool.RolloutPool`
+    of workers built like ``env`` and ``reacher`` to share each iteration's rollouts with.
+    Returns the report (without the history)."""
+    from roboseek_ms.cem.pool import state_fingerprint
     from roboseek_ms.tasks.steps import step_keypoint_pose
 
     u = env.unwrapped
     step = u.step_by_name(step_name)  # KeyError with the valid names
     t0 = time.time()
-    before = run_to_step(env, step_name, seed, reacher, residuals)
-    prev_ok = all(all(o.success) for o in before["steps"])
-    previous = u.task_steps[u.step_names.index(step.name) - 1] if before["steps"] else None
-    snap = EnvSnapshot(env)
+    start = prepare_step_start(env, step.name, seed, reacher, residuals)
+    prev_ok = all(all(o.success) for o in start.before["steps"])
+    parallel = pool is not None and pool.workers > 0
+    if parallel:
+        pool.prepare(step.name, seed, residuals, state_fingerprint(env))
     kp_pos, kp_quat = (t.cpu().float() for t in step_keypoint_pose(u, step))
     mu0 = step_prior(u, step, prior_noise, seed)
     sigma0 = max(prior_noise, 0.01)
     space0 = GaussianSpace(mu0, torch.eye(3, dtype=torch.float64) * sigma0 ** 2)
-    g = torch.Generator().manual_seed(seed)
+    noise = rollout_qpos_noise if cfg.n > 1 else 0.0
     rollouts = {"n": 0}
 
     def rollout(batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        rewards, succ, gaps = [], [], []
-        for row in batch:
-            snap.restore(env, rollout_qpos_noise if cfg.n > 1 else 0.0, g)
-            out = run_step(env, step, row[None].float(), kp_quat, reacher, previous)
-            rewards.append(out.reward[0])
-            succ.append(out.success[0])
-            gaps.append(out.reach_gap[0])
-            rollouts["n"] += 1
-        return torch.tensor(rewards), torch.tensor(succ), torch.tensor(gaps)
+        ids = list(range(rollouts["n"], rollouts["n"] + len(batch)))
+        rollouts["n"] += len(batch)
+
+        def local(rows, ids_):
+            return rollout_candidates(env, start, reacher, rows, ids_, noise, seed)
+
+        res = pool.map(local, batch, ids, noise, seed) if parallel else local(batch, ids)
+        r, s, gap = zip(*res)
+        return torch.tensor(r), torch.tensor(s), torch.tensor(gap)
 
     def evaluate(batch):
         r, _, gap = rollout(batch)
@@ -291,9 +341,14 @@ def run_cem_cmd(cfg: CemCmd) -> dict:
         reacher = load_reacher(env, cfg.reacher, cfg.robot, ckpt, extra)
         ccfg = CEMConfig(m=cfg.m, n=cfg.n, k=cfg.k, max_iters=cfg.iters, eps=cfg.eps, noise_std=cfg.noise_std,
                          seed=cfg.seed)
-        rep = step_cem(env, cfg.step, cfg.prior_noise, cfg.seed, ccfg, reacher,
-                       rollout_qpos_noise=cfg.rollout_qpos_noise, progress=cfg.progress,
-                       reach_gap_weight=cfg.reach_gap_weight)
+        from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
+
+        spec = EnvSpec(cfg.env, cfg.robot, cfg.world, cfg.packages_dir, cfg.reacher, ckpt, extra)
+        with RolloutPool(spec, auto_workers(cfg.rollout_workers, cfg.m * cfg.n)) as pool:
+            rep = step_cem(env, cfg.step, cfg.prior_noise, cfg.seed, ccfg, reacher,
+                           rollout_qpos_noise=cfg.rollout_qpos_noise, progress=cfg.progress,
+                           reach_gap_weight=cfg.reach_gap_weight, pool=pool)
+            rep["rollout_workers"] = pool.workers
     finally:
         env.close()
     res = rep.pop("_result")

@@ -78,7 +78,7 @@ def decompose(mesh, cfg: CoacdConfig = CoacdConfig(), cache: Path | None = None)
                           mcts_nodes=cfg.mcts_nodes, mcts_iterations=cfg.mcts_iterations,
                           mcts_max_depth=cfg.mcts_max_depth, seed=cfg.seed)
     parts = []
-    for v, f in raw:
+    for v, _f in raw:
         h = _hull_or_none(np.asarray(v, float))
         if h is not None:
             parts.append(h)
