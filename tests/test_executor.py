@@ -230,6 +230,27 @@ def test_cem_on_a_physics_step_moves_a_noisy_prior_onto_the_keypoint(env):
     assert len(rep["_result"].history) == rep["iterations"]
 
 
+def test_a_banana_shoved_into_the_hand_leaves_a_reach_gap(env):
+    """2 cm off the banana along the closing axis the hand gets there and the grasp holds with
+    about the banana's own reward, but the closing fingers shove the banana 2 cm into the hand:
+    the reach gap counts how far the object's keypoint moved (measured: 19.6 mm; at the
+    keypoint itself 2.3 mm)."""
+    from roboseek_ms.cem.step import load_reacher, prepare_step_start
+
+    u = env.unwrapped
+    reacher = load_reacher(env, "ik", "kinova_gen3")
+    start = prepare_step_start(env, "grasp_banana", 100, reacher)
+    pos, quat = ex.KeypointSource()(u, start.step)
+    outs = {}
+    for name, off in (("at", 0.0), ("off", 0.02)):
+        start.snapshot.restore(env)
+        outs[name] = ex.run_step(env, start.step, pos + off * quat_to_matrix(quat)[..., :, 1], quat, reacher,
+                                 start.previous)
+    assert outs["at"].success == [True] and outs["at"].reach_gap[0] < 0.005, outs["at"].reach_gap
+    assert outs["off"].success == [True] and outs["off"].reward[0] > outs["at"].reward[0] - 0.002
+    assert outs["off"].reach_gap[0] > 0.015, outs["off"].reach_gap
+
+
 def test_rollout_workers_give_the_same_returns_as_one_process(env):
     """Two CEM iterations on grasp_handle, once all in this process and once shared with a worker
     process: the same candidates, and returns and final mean within what restoring a snapshot

@@ -368,10 +368,12 @@ class StepOutcome:
     """With the auto reacher: the share of control steps the learned actuator drove."""
     reach_gap: list[float] | None = None
     """Per env, metres: how far the TCP stayed from the step's keypoint. The closest it came
-    during the motion, and for a grasp at least where it ended once the fingers closed. A keypoint
+    during the motion; for a grasp at least where it ended once the fingers closed, and at least
+    how far the object's keypoint moved from where it was when the motion began. A keypoint
     inside what is grasped or pushed stops the hand short of it; one off the centre of a handle,
-    along the closing axis, gets the hand shoved (measured: 15 mm for a 2 cm offset) while the
-    grasp still holds. The task reward barely sees either, CEM's objective counts this."""
+    along the closing axis, gets the hand shoved (measured: 15 mm for a 2 cm offset), and one off
+    a banana gets the banana shoved into the hand (19.6 mm for 2 cm), while the grasp still
+    holds. The task reward barely sees any of these, CEM's objective counts this."""
 
 
 def run_waypoints(env, waypoints: list[Waypoint], reacher, active: torch.Tensor, budget: int,
@@ -489,6 +491,11 @@ def run_step(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor, reacher
         return torch.linalg.norm(u.agent.tcp_pose.p - target, dim=-1).cpu().float()
 
     gap = miss()
+    grasp = step.gripper == "open_then_close"
+    if grasp:  # where the object's keypoint is before the hand gets to it
+        from roboseek_ms.tasks.steps import step_keypoint_pose
+
+        held_from = step_keypoint_pose(u, step)[0].clone()
 
     def track():
         torch.minimum(gap, miss(), out=gap)
@@ -497,8 +504,9 @@ def run_step(env, step: TaskStep, pos: torch.Tensor, quat: torch.Tensor, reacher
 
     r = run_waypoints(env, motion, reacher, active, budget=step.budget, success=step.success, on_step=track,
                       success_key=f"step_success/{step.name}")
-    if step.gripper == "open_then_close":  # where the hand ended, once the fingers closed
-        gap = torch.maximum(gap, miss())
+    if grasp:  # where the hand ended once the fingers closed, and how far they shoved the object
+        shove = torch.linalg.norm(step_keypoint_pose(u, step)[0] - held_from, dim=-1).cpu().float()
+        gap = torch.maximum(torch.maximum(gap, miss()), shove)
     ok = step.success(u).cpu().bool() | r["succeeded"]
     frac = None
     if isinstance(reacher, AutoReacher):
