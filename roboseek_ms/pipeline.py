@@ -134,6 +134,15 @@ def capture_and_reconstruct(cfg: PipelineCmd, report: dict) -> Path:
     return pk
 
 
+def keep_refined(rep: dict, tol: float = 1e-3) -> bool:
+    """Whether a step keeps CEM's refined mean: where it does at least as well as the prior's
+    on the return CEM maximised (the step's reward less the weighted reach gap); otherwise (a
+    budget too small to search) the step keeps perception's keypoint. Judged on the reward
+    alone, a grasp whose reward fell 0.002 while its reach gap fell from 20 to 2.5 mm was thrown
+    away (measured: grasp_handle in the demo)."""
+    return rep["return_final"] >= rep["return_prior"] - tol
+
+
 def run_pipeline(cfg: PipelineCmd) -> dict:
     from roboseek_ms.cem.optimizer import CEMConfig, plot_history, save_history
     from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
@@ -193,12 +202,11 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
             rep["history"] = str(save_history(res, cem_dir / f"{s}.history.json"))
             rep["history_plot"] = str(plot_history(res, cem_dir / f"{s}.history.png"))
             save_atomic(rep, cem_dir / f"{s}.json")
-            # the refined mean is kept where it does at least as well as the prior's; otherwise
-            # (a budget too small to search) the step keeps perception's keypoint
-            accepted = rep["reward_final"] >= rep["reward_prior"] - 1e-3
+            accepted = keep_refined(rep)
             residual = rep["residual_in_keypoint_frame"] if accepted else [0.0, 0.0, 0.0]
             residuals[s] = residual
-            cem_reports[s] = {k: rep[k] for k in ("reward_prior", "reward_final", "success_prior", "success_final",
+            cem_reports[s] = {k: rep[k] for k in ("reward_prior", "reward_final", "return_prior", "return_final",
+                                                  "success_prior", "success_final",
                                                   "keypoint_error_prior_m", "keypoint_error_final_m", "iterations",
                                                   "rollouts", "wall_time_s")}
             cem_reports[s].update(accepted=accepted, cem_residual=rep["residual_in_keypoint_frame"],

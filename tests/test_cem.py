@@ -406,3 +406,15 @@ def test_rollout_worker_count_is_checked_and_capped(monkeypatch):
     assert pool.auto_workers(5, 2) == 5, "a count given is kept"
     monkeypatch.setattr(pool.os, "cpu_count", lambda: 1)
     assert pool.auto_workers(-1, 72) == 0, "one core: all in this process"
+
+
+def test_the_pipeline_keeps_a_refined_keypoint_by_cem_s_own_return():
+    from roboseek_ms.pipeline import keep_refined
+
+    # the demo's grasp_handle: reward 0.4948 -> 0.4929, reach gap 20.3 -> 2.5 mm
+    demo = {"reward_prior": 0.4948, "reward_final": 0.4929, "return_prior": 0.4948 - 0.0203,
+            "return_final": 0.4929 - 0.0025}
+    assert keep_refined(demo)
+    worse = {"reward_prior": 0.49, "reward_final": 0.30, "return_prior": 0.47, "return_final": 0.29}
+    assert not keep_refined(worse)
+    assert keep_refined({"return_prior": 0.2, "return_final": 0.1995}), "within the tolerance"

@@ -255,11 +255,11 @@ def test_rollout_workers_give_the_same_returns_as_one_process(env):
     """Two CEM iterations on grasp_handle, once all in this process and once shared with a worker
     process: the same candidates, and returns and final mean within what restoring a snapshot
     reproduces (PhysX keeps solver caches outside the state dict: a rollout depends slightly on
-    the one before it in its env; measured 3e-5 in a return); a worker that reached another
-    start state is an error naming the step."""
+    the one before it in its env; measured 3e-5 in a return); a worker whose state differs from
+    this process's after taking its snapshot is an error naming the step."""
     from roboseek_ms.cem.optimizer import CEMConfig
     from roboseek_ms.cem.pool import EnvSpec, RolloutPool, state_fingerprint
-    from roboseek_ms.cem.step import step_cem
+    from roboseek_ms.cem.step import prepare_step_start, step_cem
 
     cfg = CEMConfig(m=3, n=2, k=1, max_iters=2, eps=1e-7, noise_std=0.01, seed=5)
     reacher = ex.IKReacher(env)
@@ -267,9 +267,13 @@ def test_rollout_workers_give_the_same_returns_as_one_process(env):
     with RolloutPool(EnvSpec(ENV_ID, "kinova_gen3"), workers=1) as pool:
         shared = step_cem(env, "grasp_handle", 0.03, seed=5, cfg=cfg, reacher=reacher, progress=False, pool=pool)
         assert pool.workers == 1
-        env.reset(seed=6)
-        with pytest.raises(RuntimeError, match="another start state for step 'grasp_handle'"):
-            pool.prepare("grasp_handle", 5, None, state_fingerprint(env))
+        # the start of a later step: the worker takes this process's snapshot (re-running the
+        # grasp had let two processes drift apart) and must then hold the same state
+        start = prepare_step_start(env, "place_banana", 5, reacher)
+        mine = state_fingerprint(env)
+        pool.prepare("place_banana", 5, start.snapshot, start.keypoint_quat, mine)
+        with pytest.raises(RuntimeError, match="another start state for step 'place_banana'"):
+            pool.prepare("place_banana", 5, start.snapshot, start.keypoint_quat, mine + 0.01)
     for a, b in zip(alone["_result"].history, shared["_result"].history):
         np.testing.assert_allclose(a["candidates"], b["candidates"], atol=1e-5)
         np.testing.assert_allclose(a["returns"], b["returns"], atol=2e-3)

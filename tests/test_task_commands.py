@@ -71,6 +71,9 @@ def test_cem_command_writes_its_report_and_history(tmp_path):
     from roboseek_ms.cem.pool import auto_workers
 
     assert rep["rollout_workers"] == auto_workers(-1, 3)
+    w = rep["reach_gap_weight"]
+    assert rep["return_final"] == pytest.approx(rep["reward_final"] - w * rep["reach_gap_final_m"], abs=1e-6)
+    assert rep["return_prior"] == pytest.approx(rep["reward_prior"] - w * rep["reach_gap_prior_m"], abs=1e-6)
     assert 0.0 < rep["keypoint_error_prior_m"] < 0.15
     assert (tmp_path / "cem.history.json").exists() and (tmp_path / "cem.history.png").stat().st_size > 1000
     hist = json.loads((tmp_path / "cem.history.json").read_text())

@@ -2,13 +2,14 @@
 
 The CPU simulator holds one env per process (``physx_cpu``), so the candidates of an iteration
 run together the way gymnasium's AsyncVectorEnv runs envs: each worker process builds the same
-task env and reacher, reaches the step's start state itself (same seed, same earlier steps and
-residuals: the CPU simulator is deterministic), and rolls out its share of the candidates from
-its own snapshot while this process rolls out the rest. A worker whose start state differs from
-this process's is an error, not a silent bias. Candidate ``i`` of the whole run gets its own
-qpos-noise stream (``seed``, ``i``), wherever it runs; a return still differs slightly with what
-its env simulated before (PhysX keeps solver caches outside the state dict that a snapshot
-restores: measured 3e-5 in a grasp_handle return, in one process or several alike).
+task env and reacher, is sent this process's snapshot of the step's start state (it resets with
+the same seed, then restores it), and rolls out its share of the candidates while this process
+rolls out the rest. A worker whose state then differs from this process's is an error, not a
+silent bias. Candidate ``i`` of the whole run gets its own qpos-noise stream (``seed``, ``i``),
+wherever it runs; a return still differs slightly with what its env simulated before (PhysX
+keeps solver caches outside the state dict that a snapshot restores: measured 3e-5 in a
+grasp_handle return). Workers do not re-run the earlier steps themselves: after a grasp two
+processes' physics had drifted far apart.
 
 With ``workers=0`` everything runs in this process, one rollout after another.
 """
@@ -64,7 +65,7 @@ def state_fingerprint(env) -> torch.Tensor:
 
 def _serve(conn, spec: EnvSpec) -> None:
     torch.set_num_threads(1)
-    from roboseek_ms.cem.step import load_reacher, make_task_env, prepare_step_start, rollout_candidates
+    from roboseek_ms.cem.step import load_reacher, make_task_env, restore_step_start, rollout_candidates
 
     env = make_task_env(spec.env, spec.robot, spec.world, spec.packages_dir)
     try:
@@ -77,8 +78,8 @@ def _serve(conn, spec: EnvSpec) -> None:
                 if msg[0] == "close":
                     return
                 if msg[0] == "prepare":
-                    _, step_name, seed, residuals = msg
-                    start = prepare_step_start(env, step_name, seed, reacher, residuals)
+                    _, step_name, seed, snapshot, keypoint_quat = msg
+                    start = restore_step_start(env, step_name, seed, snapshot, keypoint_quat)
                     conn.send(("ok", state_fingerprint(env)))
                 elif msg[0] == "rollout":
                     _, rows, ids, qpos_noise, seed = msg
@@ -126,11 +127,13 @@ class RolloutPool:
             raise RuntimeError(f"CEM rollout worker {i} failed:\n{payload}")
         return payload
 
-    def prepare(self, step_name: str, seed: int, residuals: dict | None, fingerprint: torch.Tensor,
+    def prepare(self, step_name: str, seed: int, snapshot, keypoint_quat: torch.Tensor, fingerprint: torch.Tensor,
                 atol: float = 1e-5) -> None:
-        """Every worker reaches ``step_name``'s start state; each must match ``fingerprint``."""
+        """Every worker takes ``snapshot`` (:class:`roboseek_ms.cem.step.EnvSnapshot`, after a
+        reset with ``seed``) as ``step_name``'s start state; each must then match ``fingerprint``
+        (:func:`state_fingerprint` of this process's env)."""
         for c in self.conns:
-            c.send(("prepare", step_name, seed, dict(residuals or {})))
+            c.send(("prepare", step_name, seed, snapshot, keypoint_quat))
         for i in range(self.workers):
             theirs = self._recv(i)
             same_shape = theirs.shape == fingerprint.shape and theirs.numel() > 0

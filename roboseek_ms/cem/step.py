@@ -196,6 +196,20 @@ class StepStart:
     before: dict
 
 
+def restore_step_start(env, step_name: str, seed: int, snapshot: EnvSnapshot, keypoint_quat: torch.Tensor) -> StepStart:
+    """Another process's :class:`StepStart` in this env (built like that process's): reset with
+    ``seed`` (what a reset sets outside the state, such as proxy-real's physics draw), then the
+    snapshot. Re-running the earlier steps instead would not do: after a grasp the physics of two
+    processes had drifted apart (PhysX's solver caches lie outside the state dict; measured: a
+    state difference of 11.9 at place_banana's start)."""
+    u = env.unwrapped
+    step = u.step_by_name(step_name)
+    i = u.step_names.index(step.name)
+    env.reset(seed=seed)
+    snapshot.restore(env)
+    return StepStart(step, u.task_steps[i - 1] if i else None, snapshot, keypoint_quat, {"steps": []})
+
+
 def prepare_step_start(env, step_name: str, seed: int, reacher, residuals: dict | None = None) -> StepStart:
     """Reset with ``seed``, run the steps before ``step_name`` and save the state."""
     from roboseek_ms.tasks.steps import step_keypoint_pose
@@ -240,7 +254,7 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
     prev_ok = all(all(o.success) for o in start.before["steps"])
     parallel = pool is not None and pool.workers > 0
     if parallel:
-        pool.prepare(step.name, seed, residuals, state_fingerprint(env))
+        pool.prepare(step.name, seed, start.snapshot, start.keypoint_quat, state_fingerprint(env))
     kp_pos, kp_quat = (t.cpu().float() for t in step_keypoint_pose(u, step))
     mu0 = step_prior(u, step, prior_noise, seed)
     sigma0 = max(prior_noise, 0.01)
@@ -283,6 +297,8 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
         "reach_gap_prior_m": float(gap[: cfg.n].mean()),
         "reach_gap_final_m": float(gap[cfg.n:].mean()),
         "reach_gap_weight": reach_gap_weight,
+        "return_prior": float((r0 - reach_gap_weight * gap[: cfg.n]).mean()),
+        "return_final": float((r1 - reach_gap_weight * gap[cfg.n:]).mean()),
         "success_prior": float(s0.float().mean()),
         "success_final": float(s1.float().mean()),
         "keypoint_error_prior_m": float(torch.linalg.norm(mu0 - kp_pos[0].double())),
