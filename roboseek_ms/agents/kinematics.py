@@ -23,11 +23,17 @@ def rpy_to_matrix(rpy: torch.Tensor) -> torch.Tensor:
     return torch.stack([row0, row1, row2], -2)
 
 
+def skew(axis: torch.Tensor) -> torch.Tensor:
+    """The cross-product matrix [3, 3] of the unit vector along ``axis`` [3]."""
+    k = axis / axis.norm()
+    kx = torch.zeros(3, 3, dtype=axis.dtype, device=axis.device)
+    kx[0, 1], kx[0, 2], kx[1, 0], kx[1, 2], kx[2, 0], kx[2, 1] = -k[2], k[1], k[2], -k[0], -k[1], k[0]
+    return kx
+
+
 def axis_angle_to_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rodrigues. axis: [3] unit, angle: [B] -> [B, 3, 3]."""
-    k = axis / axis.norm()
-    kx = torch.zeros(3, 3, dtype=angle.dtype, device=angle.device)
-    kx[0, 1], kx[0, 2], kx[1, 0], kx[1, 2], kx[2, 0], kx[2, 1] = -k[2], k[1], k[2], -k[0], -k[1], k[0]
+    kx = skew(axis.to(angle.dtype))
     eye = torch.eye(3, dtype=angle.dtype, device=angle.device)
     s, c = angle.sin()[:, None, None], angle.cos()[:, None, None]
     return eye + s * kx + (1 - c) * (kx @ kx)
@@ -118,9 +124,7 @@ class KinematicChain:
             r_o, p_o = origin[:3, :3].to(device), origin[:3, 3:].to(device)  # p_o: a column [3, 1]
             kind, terms = "fixed", None
             if joint.type in ("revolute", "continuous"):
-                k = (axis / axis.norm()).to(device)
-                kx = torch.zeros(3, 3, dtype=self.dtype, device=device)
-                kx[0, 1], kx[0, 2], kx[1, 0], kx[1, 2], kx[2, 0], kx[2, 1] = -k[2], k[1], k[2], -k[0], -k[1], k[0]
+                kx = skew(axis.to(device))
                 kind, terms = "revolute", (torch.eye(3, dtype=self.dtype, device=device), kx, kx @ kx)
             elif joint.type == "prismatic":
                 kind, terms = "prismatic", axis.to(device)[:, None]
@@ -208,8 +212,7 @@ class KinematicChain:
             if joint.type == "fixed":
                 continue
             k = axis / axis.norm()
-            kx = torch.zeros(3, 3, dtype=dt)
-            kx[0, 1], kx[0, 2], kx[1, 0], kx[1, 2], kx[2, 0], kx[2, 1] = -k[2], k[1], k[2], -k[0], -k[1], k[0]
+            kx = skew(axis)
             rc.append(acc[:3, :3])
             pc.append(acc[:3, 3:])
             rck.append(acc[:3, :3] @ k[:, None])
