@@ -189,3 +189,42 @@ def test_scripted_ik_reacher_succeeds_in_physics(uid):
         assert wins >= 3, wins
     finally:
         env.close()
+
+
+def _dynamics(env):
+    agent = env.unwrapped.agent
+    joints = [agent.robot.active_joints_map[n]._objs[0] for n in agent.arm_joint_names]
+    masses = {lk.name: lk._objs[0].mass for lk in agent.robot.links}
+    return (np.array([j.stiffness for j in joints]), np.array([j.damping for j in joints]),
+            np.array([j.friction for j in joints]), masses)
+
+
+def test_domain_randomization_draws_dynamics_within_range_every_episode():
+    """PD gains, joint friction and link masses are drawn per episode (CPU simulator) inside the
+    configured ranges around the agent's nominal values; without randomisation they stay nominal."""
+    from roboseek_ms.tasks.reach import ReachRandomization
+
+    r = ReachRandomization()
+    plain, rand = make("piper"), make("piper", domain_randomization=True)
+    try:
+        plain.reset(seed=0)
+        k0, d0, f0, m0 = _dynamics(plain)
+        agent = plain.unwrapped.agent
+        assert np.allclose(k0, agent.arm_stiffness) and np.allclose(d0, agent.arm_damping)
+        draws = []
+        for seed in (1, 2):
+            rand.reset(seed=seed)
+            draws.append(_dynamics(rand))
+        for k, d, f, m in draws:
+            assert np.all(k >= k0 * r.stiffness_scale[0] - 1e-3) and np.all(k <= k0 * r.stiffness_scale[1] + 1e-3)
+            assert np.all(d >= d0 * r.damping_scale[0] - 1e-3) and np.all(d <= d0 * r.damping_scale[1] + 1e-3)
+            assert np.all(f >= r.joint_friction[0]) and np.all(f <= r.joint_friction[1] + 1e-6)
+            scaled = [m[name] / m0[name] for name in m0 if m0[name] > 0]
+            assert min(scaled) >= r.mass_scale[0] - 1e-4 and max(scaled) <= r.mass_scale[1] + 1e-4
+            assert not np.allclose(k, k0) and not np.allclose(scaled, 1.0)
+        assert not np.allclose(draws[0][0], draws[1][0]), "the gains must be drawn anew each episode"
+        plain.reset(seed=3)
+        assert np.allclose(_dynamics(plain)[0], k0)
+    finally:
+        plain.close()
+        rand.close()

@@ -77,6 +77,9 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
                                robot_uids=cfg.robot, obs_mode="state_dict", control_mode="pd_joint_delta_pos",
                                max_episode_steps=cfg.max_episode_steps, terminate_on_success=cfg.stop_at_success,
                                **extra)
+    from roboseek_ms.rl.device import DeviceEnv
+
+    env = DeviceEnv(env, "cpu")  # the GPU vector env's tensors are judged here on the CPU
     expert = ObsIKExpert(cfg.robot, num_envs) if cfg.expert else None
     # a fixed quota of episodes per env, so that quick (successful) episodes are not over-counted
     quota = np.full(num_envs, cfg.episodes // num_envs)

@@ -44,7 +44,8 @@ class ImitationConfig:
 
 class ObsIKExpert:
     """Per-env IK goals, solved from the observation when an episode starts; actions towards them.
-    Works on any env with the Reach observations (the twin, CPU or GPU vector envs)."""
+    Works on any env with the Reach observations (the twin, CPU or GPU vector envs). The IK runs
+    on the CPU in double precision; goals and actions follow the observation's device."""
 
     def __init__(self, uid: str, num_envs: int):
         from roboseek_ms.agents import agent_class
@@ -56,18 +57,26 @@ class ObsIKExpert:
         self.q_goal = torch.zeros(num_envs, self.n)
         self.valid = torch.zeros(num_envs, dtype=torch.bool)
 
+    def _follow(self, device: torch.device) -> None:
+        if self.q_goal.device != device:
+            self.q_goal, self.valid, self.delta = (t.to(device) for t in (self.q_goal, self.valid, self.delta))
+
     def replan(self, obs: dict, idx: torch.Tensor) -> None:
         if len(idx) == 0:
             return
-        kp = obs["extra"]["keypoint_pose"][idx].double()
-        q0 = obs["agent"]["qpos"][idx, : self.n].double()
+        self._follow(obs["agent"]["qpos"].device)
+        idx = torch.as_tensor(idx).cpu()
+        kp = obs["extra"]["keypoint_pose"].cpu()[idx].double()
+        q0 = obs["agent"]["qpos"].cpu()[idx, : self.n].double()
         goal = homogeneous(quat_to_matrix(kp[:, 3:7]), kp[:, :3])
         q, pe, re = solve_ik(self.model.chain, goal, q0, self.model.lower, self.model.upper, iters=80)
-        self.q_goal[idx] = q.float()
-        self.valid[idx] = (pe < 2e-3) & (re < 2e-2)
+        at = idx.to(self.q_goal.device)
+        self.q_goal[at] = q.float().to(self.q_goal.device)
+        self.valid[at] = ((pe < 2e-3) & (re < 2e-2)).to(self.q_goal.device)
 
     def action(self, obs: dict) -> torch.Tensor:
         q = obs["agent"]["qpos"][:, : self.n].float()
+        self._follow(q.device)
         return ((self.q_goal - q) / self.delta).clamp(-1, 1)
 
 
@@ -96,9 +105,13 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
     ``on_iteration(row)`` is called with each iteration's history row (snapshots)."""
     from tqdm.auto import tqdm
 
-    g = generator or torch.Generator().manual_seed(0)
+    from roboseek_ms.rl.device import DeviceEnv
+
+    g = generator or torch.Generator().manual_seed(0)  # a CPU generator: draws are moved to `device`
     uid = uid or env.uid
     n = policy.cfg.num_joints
+    device = next(policy.parameters()).device
+    env = DeviceEnv(env, device)
     expert = ObsIKExpert(uid, env.num_envs)
     obs, _ = env.reset(seed=seed) if seed is not None else env.reset()
     expert.replan(obs, torch.arange(env.num_envs))
@@ -107,7 +120,7 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
     params = [p for name, p in policy.named_parameters() if not name.startswith("critic") and name != "log_std"]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     buf_inputs: dict[str, torch.Tensor] = {}
-    buf_actions = torch.zeros(0, n)
+    buf_actions = torch.zeros(0, n, device=device)
     history: list[dict] = []
     iters = max(1, cfg.steps // (cfg.rollout_steps * env.num_envs))
     bar = tqdm(range(iters), disable=not progress, desc="imitation", unit="it")
@@ -123,12 +136,12 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
             keep = expert.valid.clone()
             with torch.no_grad():
                 a_pol = policy(inputs)[0]
-            use_exp = torch.rand(env.num_envs, generator=g) < mix
+            use_exp = (torch.rand(env.num_envs, generator=g) < mix).to(device)
             a = torch.where(use_exp[:, None], a_exp, a_pol)
-            a = a + torch.randn(a.shape, generator=g) * cfg.exploration_std
+            a = a + torch.randn(a.shape, generator=g).to(device) * cfg.exploration_std
             new_inputs.append({k: v[keep] for k, v in inputs.items()})
             new_actions.append(a_exp[keep])
-            obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(env.num_envs, 1)], -1))
+            obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(env.num_envs, 1, device=device)], -1))
             if "final_info" in info:
                 expert.replan(obs, torch.nonzero(info["_final_info"].bool())[:, 0])
         step_inputs = {k: torch.cat([d[k] for d in new_inputs]) for k in new_inputs[0]}
@@ -137,7 +150,7 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
         policy.train()
         losses = []
         for _ in range(cfg.updates_per_rollout):
-            idx = torch.randint(len(buf_actions), (min(cfg.batch_size, len(buf_actions)),), generator=g)
+            idx = torch.randint(len(buf_actions), (min(cfg.batch_size, len(buf_actions)),), generator=g).to(device)
             mean = policy({k: v[idx] for k, v in buf_inputs.items()}, noise=True)[0]
             loss = ((mean - buf_actions[idx]) ** 2).mean()
             opt.zero_grad()
@@ -162,15 +175,19 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
 @torch.no_grad()
 def held_out_success(policy: ActorCritic, uid: str, attention_space, n: int = 128, steps: int = 100,
                      seed: int = 10_007) -> float:
-    """Deterministic success (ends at success) on ``n`` held-out twin keypoints."""
-    env = KinematicReachEnv(uid, n, attention_space=attention_space, randomization=None, seed=seed,
-                            max_episode_steps=steps + 1)
+    """Deterministic success (ends at success) on ``n`` held-out twin keypoints (the twin runs on
+    the CPU; the policy wherever it lives)."""
+    from roboseek_ms.rl.device import DeviceEnv
+
+    device = next(policy.parameters()).device
+    env = DeviceEnv(KinematicReachEnv(uid, n, attention_space=attention_space, randomization=None, seed=seed,
+                                      max_episode_steps=steps + 1), device)
     obs, _ = env.reset(seed=seed)
-    ok = torch.zeros(n, dtype=torch.bool)
-    alive = torch.ones(n, dtype=torch.bool)
+    ok = torch.zeros(n, dtype=torch.bool, device=device)
+    alive = torch.ones(n, dtype=torch.bool, device=device)
     for _ in range(steps):
         a = policy(actuator_inputs(obs, env.n))[0]
-        obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(n, 1)], -1))
+        obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(n, 1, device=device)], -1))
         if "final_info" in info:
             ended = info["_final_info"] & alive
             ok |= ended & info["final_info"]["success"]

@@ -50,7 +50,8 @@ class PPO:
         self.policy = policy
         self.cfg = cfg
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
-        self.storage = RolloutStorage(cfg.num_steps, num_envs, input_shapes, action_dim)
+        device = next(policy.parameters()).device  # rollouts are stored where the policy computes
+        self.storage = RolloutStorage(cfg.num_steps, num_envs, input_shapes, action_dim, device=device)
         self.generator = torch.Generator().manual_seed(seed)
 
     def act(self, inputs: dict[str, torch.Tensor]):

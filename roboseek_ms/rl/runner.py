@@ -19,6 +19,7 @@ import torch
 
 from roboseek_ms.policy.actor_critic import ActorCritic, ActuatorConfig, actuator_inputs
 from roboseek_ms.policy.checkpoint import load_weights
+from roboseek_ms.rl.device import DeviceEnv, resolve_device, tree_to
 from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.ppo import PPO, PPOConfig
 from roboseek_ms.tasks.rewards import reach_reward
@@ -69,13 +70,17 @@ class RunnerConfig:
 
 
 class OnPolicyRunner:
+    """``device``: where the policy, PPO and the rollouts live ("auto": the env's device, so CUDA
+    with ManiSkill's GPU vector env); the env is wrapped in :class:`DeviceEnv` to match."""
+
     def __init__(self, env, actuator_cfg: ActuatorConfig, ppo_cfg: PPOConfig, curriculum: RewardCurriculum,
-                 cfg: RunnerConfig, writer_factory: Callable | None = None):
-        self.env, self.cfg = env, cfg
+                 cfg: RunnerConfig, writer_factory: Callable | None = None, device: str | torch.device = "auto"):
+        self.device = resolve_device(device, env)
+        self.env, self.cfg = DeviceEnv(env, self.device), cfg
         self.actuator_cfg, self.ppo_cfg, self.curriculum = actuator_cfg, ppo_cfg, curriculum
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
-        self.policy = ActorCritic(actuator_cfg)
+        self.policy = ActorCritic(actuator_cfg).to(self.device)
         n = actuator_cfg.num_joints
         shapes = {"joint_sin": (n,), "joint_cos": (n,), "joint_pos": (n,), "prev_action": (n,), "keypoint_pose": (7,), "tcp_pose": (7,)}
         self.ppo = PPO(self.policy, ppo_cfg, env.num_envs, shapes, n, seed=cfg.seed)
@@ -99,6 +104,7 @@ class OnPolicyRunner:
             "wall_time": self.wall_time,
             "history": self.history,
             "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
             "numpy_rng": np.random.get_state(),
             "git_revision": git_revision(),
             "runner_config": {k: v for k, v in self.cfg.__dict__.items()},
@@ -120,10 +126,12 @@ class OnPolicyRunner:
             self.iteration, self.global_step = state["iteration"], state["global_step"]
             self.wall_time, self.history = state["wall_time"], state["history"]
             torch.set_rng_state(state["torch_rng"])
+            if state.get("cuda_rng") is not None and self.device.type == "cuda":
+                torch.cuda.set_rng_state(state["cuda_rng"], self.device)
             np.random.set_state(state["numpy_rng"])
             if "env_state" in state and hasattr(self.env, "load_state_dict"):
                 self.env.load_state_dict(state["env_state"])
-                self._obs = state["obs"]
+                self._obs = tree_to(state["obs"], self.device)
         else:  # fine-tuning: weights only
             load_weights(self.policy, state["ppo"]["policy"] if "ppo" in state else state["policy"], path)
 
@@ -146,7 +154,8 @@ class OnPolicyRunner:
         for _ in range(self.ppo_cfg.num_steps):
             inputs = self._inputs(self._obs)
             actions = self.ppo.act(inputs)
-            env_actions = torch.cat([actions.clamp(-1, 1), torch.full((actions.shape[0], 1), self.cfg.gripper_action)], -1)
+            gripper = torch.full((actions.shape[0], 1), self.cfg.gripper_action, device=actions.device)
+            env_actions = torch.cat([actions.clamp(-1, 1), gripper], -1)
             obs, _, terminated, truncated, info = self.env.step(env_actions)
             terminated, truncated = torch.as_tensor(terminated).bool(), torch.as_tensor(truncated).bool()
             terms, success = step_terms(info)

@@ -8,18 +8,21 @@ import torch
 
 
 class RolloutStorage:
-    def __init__(self, num_steps: int, num_envs: int, input_shapes: dict[str, tuple[int, ...]], action_dim: int):
+    def __init__(self, num_steps: int, num_envs: int, input_shapes: dict[str, tuple[int, ...]], action_dim: int,
+                 device: str | torch.device = "cpu"):
         self.T, self.N = num_steps, num_envs
-        self.inputs = {k: torch.zeros(num_steps, num_envs, *s) for k, s in input_shapes.items()}
-        self.actions = torch.zeros(num_steps, num_envs, action_dim)
-        self.log_probs = torch.zeros(num_steps, num_envs)
-        self.values = torch.zeros(num_steps, num_envs)
-        self.next_values = torch.zeros(num_steps, num_envs)
-        self.rewards = torch.zeros(num_steps, num_envs)
-        self.terminated = torch.zeros(num_steps, num_envs, dtype=torch.bool)
-        self.truncated = torch.zeros(num_steps, num_envs, dtype=torch.bool)
-        self.advantages = torch.zeros(num_steps, num_envs)
-        self.returns = torch.zeros(num_steps, num_envs)
+        self.device = torch.device(device)
+        kw = {"device": self.device}
+        self.inputs = {k: torch.zeros(num_steps, num_envs, *s, **kw) for k, s in input_shapes.items()}
+        self.actions = torch.zeros(num_steps, num_envs, action_dim, **kw)
+        self.log_probs = torch.zeros(num_steps, num_envs, **kw)
+        self.values = torch.zeros(num_steps, num_envs, **kw)
+        self.next_values = torch.zeros(num_steps, num_envs, **kw)
+        self.rewards = torch.zeros(num_steps, num_envs, **kw)
+        self.terminated = torch.zeros(num_steps, num_envs, dtype=torch.bool, **kw)
+        self.truncated = torch.zeros(num_steps, num_envs, dtype=torch.bool, **kw)
+        self.advantages = torch.zeros(num_steps, num_envs, **kw)
+        self.returns = torch.zeros(num_steps, num_envs, **kw)
         self.step = 0
 
     def add(self, inputs, actions, log_probs, values, rewards, terminated, truncated):
@@ -47,7 +50,7 @@ class RolloutStorage:
         if total % num_minibatches:
             raise ValueError(f"{total} samples do not split into {num_minibatches} minibatches")
         size = total // num_minibatches
-        perm = torch.randperm(total, generator=generator)
+        perm = torch.randperm(total, generator=generator).to(self.device)  # the generator is the CPU's
         flat = {
             "inputs": {k: v.reshape(total, *v.shape[2:]) for k, v in self.inputs.items()},
             "actions": self.actions.reshape(total, -1),

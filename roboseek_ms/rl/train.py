@@ -33,6 +33,9 @@ class TrainConfig:
     """0: per backend (twin 1024, cpu 4, gpu 2048)."""
     num_workers: int = 0
     """CPU vector env processes (0: one per core)."""
+    device: str = "auto"
+    """Where the policy, PPO and the rollouts compute: auto (the env's device: CUDA with the GPU
+    vector env, else the CPU), cpu, cuda, cuda:N."""
     seed: int = 0
     out: Path = Path("runs/actuator")
     """Run folder: config.json, checkpoint.pt, TensorBoard events, report."""
@@ -169,7 +172,7 @@ def train(cfg: TrainConfig) -> dict:
                                          value_warmup_iters=(cfg.value_warmup_iters
                                                              if (cfg.pretrain_steps or cfg.finetune_from) else 0),
                                          extra_config={"train": resolved, "robot": cfg.robot}),
-                            writer_factory=writer)
+                            writer_factory=writer, device=cfg.device)
     if cfg.resume:
         runner.load(ckpt, resume=True)
     elif cfg.finetune_from is not None:
@@ -184,7 +187,7 @@ def train(cfg: TrainConfig) -> dict:
             with torch.no_grad():
                 runner.policy.log_std.fill_(cfg.finetune_log_std)
         if cfg.finetune_method == "dagger" and cfg.total_steps > 0:
-            last = run_dagger_finetune(cfg, runner, env)
+            last = run_dagger_finetune(cfg, runner, runner.env)
             runner.save(ckpt)
         else:
             last = runner.learn(ckpt)
@@ -194,6 +197,7 @@ def train(cfg: TrainConfig) -> dict:
         env.close()
     report = {
         "command": "train", "config": resolved, "robot": cfg.robot, "backend": cfg.backend,
+        "device": str(runner.device),
         "num_envs": env.num_envs, "iterations": runner.iteration, "global_step": runner.global_step,
         "wall_time_s": runner.wall_time, "session_wall_s": time.time() - t0, "checkpoint": str(ckpt),
         "last": last,

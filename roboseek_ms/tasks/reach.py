@@ -47,8 +47,10 @@ RENDER_VIEWS = {
 
 @dataclass(frozen=True)
 class ReachRandomization:
-    """Domain randomisation of the robot's dynamics and initial state (per episode on the CPU
-    simulator; per sub-scene, once at load, on the GPU simulator)."""
+    """Domain randomisation of the robot's dynamics and initial state. The initial velocities are
+    drawn every episode. The dynamics are drawn every episode on the CPU simulator; on the GPU
+    simulator once per sub-scene when the scene is built, before the GPU simulation starts (link
+    masses cannot change after that; ManiSkill's domain randomisation guide)."""
 
     init_qvel_std: float = 0.05
     """rad/s, Gaussian, on the arm joints."""
@@ -160,6 +162,8 @@ class ReachEnv(BaseEnv):
         build_tabletop(self.scene)
         self.keypoint = build_keypoint_marker(self.scene)
         self._init_action_buffers(self.agent.single_action_space.shape[0])
+        if self.randomization is not None and self.gpu_sim_enabled:
+            self._randomize_dynamics()  # each sub-scene's robot its own, before the GPU sim starts
 
     def _init_action_buffers(self, act_dim: int):
         self._last_action = torch.zeros(self.num_envs, act_dim, device=self.device)
@@ -189,7 +193,8 @@ class ReachEnv(BaseEnv):
             self._prev_action[env_idx] = 0
 
     def _randomize_dynamics(self):
-        """New PD gains, joint friction and link masses for every sub-scene."""
+        """New PD gains, joint friction and link masses for every sub-scene (a draw per joint or
+        link of each sub-scene's robot, scaled from the agent's nominal values)."""
         r, agent = self.randomization, self.agent
         if not hasattr(self, "_nominal_masses"):
             self._nominal_masses = {lk.name: [o.mass for o in lk._objs] for lk in agent.robot.links}
@@ -205,11 +210,6 @@ class ReachEnv(BaseEnv):
             for o, m0 in zip(lk._objs, self._nominal_masses[lk.name]):
                 if m0 > 0:
                     o.set_mass(m0 * float(_uniform(r.mass_scale, 1)))
-
-    def _after_reconfigure(self, options: dict):
-        super()._after_reconfigure(options)
-        if self.randomization is not None and self.gpu_sim_enabled:
-            self._randomize_dynamics()
 
     # ------------------------------------------------------------------ stepping
     def _step_action(self, action):
