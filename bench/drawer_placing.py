@@ -27,7 +27,9 @@ from roboseek_ms.utils.io import save_atomic
 
 
 def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k: int = 3, iters: int = 6,
-              steps: tuple[str, ...] = ("grasp_handle", "grasp_banana"), workers: int = -1) -> dict:
+              steps: tuple[str, ...] = ("grasp_handle", "grasp_banana"), workers: int = -1,
+              extra: tuple[float, float, int] = (0.02, 0.7, 1)) -> dict:
+    """``extra``: noisy CEM's (noise_std, noise_decay) and keep_elites (roboseek cem's defaults)."""
     from roboseek_ms.cem.optimizer import CEMConfig
     from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
     from roboseek_ms.cem.step import load_reacher, make_task_env, step_cem
@@ -41,7 +43,8 @@ def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k:
         pool = RolloutPool(EnvSpec(env_id, "kinova_gen3", "sim", None, reacher_kind), auto_workers(workers, m))
         for step in steps:
             for s in seeds:
-                cfg = CEMConfig(m=m, n=1, k=k, max_iters=iters, eps=1e-7, noise_std=0.01, seed=s)
+                cfg = CEMConfig(m=m, n=1, k=k, max_iters=iters, eps=1e-7, noise_std=extra[0], noise_decay=extra[1],
+                                keep_elites=extra[2], seed=s)
                 rep = step_cem(env, step, noise, s, cfg, reacher, progress=False, pool=pool)
                 rep.pop("_result")
                 rows.append({k: rep[k] for k in ("step", "seed", "reward_prior", "reward_final", "success_prior",
@@ -58,7 +61,9 @@ def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k:
         env.close()
     e0 = np.array([r["keypoint_error_prior_m"] for r in rows])
     e1 = np.array([r["keypoint_error_final_m"] for r in rows])
-    return {"rows": rows, "prior_noise_m": noise, "reacher": reacher_kind, "cem": {"m": m, "k": k, "iters": iters},
+    return {"rows": rows, "prior_noise_m": noise, "reacher": reacher_kind,
+            "cem": {"m": m, "k": k, "iters": iters, "noise_std": extra[0], "noise_decay": extra[1],
+                    "keep_elites": extra[2]},
             "rollout_workers": auto_workers(workers, m),
             "keypoint_error_prior_median_m": float(np.median(e0)), "keypoint_error_final_median_m": float(np.median(e1)),
             "error_ratio_final_over_prior": float(np.median(e1) / max(np.median(e0), 1e-9)),
@@ -100,25 +105,29 @@ def plot(res: dict, png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    panels = [p for p in ("cem", "success") if p in res]
+    if not panels:
+        return
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
+    axes = {p: ax for p, ax in zip(panels, axes[0])}
     if "cem" in res:
         rows = res["cem"]["rows"]
         for step, c in (("grasp_handle", "C0"), ("grasp_banana", "C1")):
             r = [x for x in rows if x["step"] == step]
-            axes[0].scatter([1000 * x["keypoint_error_prior_m"] for x in r], [1000 * x["keypoint_error_final_m"] for x in r],
+            axes["cem"].scatter([1000 * x["keypoint_error_prior_m"] for x in r], [1000 * x["keypoint_error_final_m"] for x in r],
                             c=c, label=step)
         lim = max([1000 * x["keypoint_error_prior_m"] for x in rows] + [10]) * 1.1
-        axes[0].plot([0, lim], [0, lim], "k--", lw=0.8)
-        axes[0].axhline(10, color="gray", lw=0.8, ls=":")
-        axes[0].set(xlabel="prior keypoint error (mm)", ylabel="after CEM (mm)", title="CEM, 3 cm prior noise")
-        axes[0].legend()
+        axes["cem"].plot([0, lim], [0, lim], "k--", lw=0.8)
+        axes["cem"].axhline(10, color="gray", lw=0.8, ls=":")
+        axes["cem"].set(xlabel="prior keypoint error (mm)", ylabel="after CEM (mm)", title="CEM, 3 cm prior noise")
+        axes["cem"].legend()
     if "success" in res:
         worlds = list(res["success"])
-        axes[1].bar(worlds, [100 * res["success"][w]["success_rate"] for w in worlds], color=["C2", "C3"])
-        axes[1].axhline(80, color="k", ls="--", lw=0.8, label="paper, real robot (80%)")
-        axes[1].axhline(90, color="gray", ls=":", lw=0.8, label="goal, proxy-real (90%)")
-        axes[1].set(ylim=(0, 105), ylabel="success (%)", title="Drawer Placing")
-        axes[1].legend(loc="lower right")
+        axes["success"].bar(worlds, [100 * res["success"][w]["success_rate"] for w in worlds], color=["C2", "C3"])
+        axes["success"].axhline(80, color="k", ls="--", lw=0.8, label="paper, real robot (80%)")
+        axes["success"].axhline(90, color="gray", ls=":", lw=0.8, label="goal, proxy-real (90%)")
+        axes["success"].set(ylim=(0, 105), ylabel="success (%)", title="Drawer Placing")
+        axes["success"].legend(loc="lower right")
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
@@ -135,6 +144,9 @@ def main() -> None:
     ap.add_argument("--cem-iters", type=int, default=6)
     ap.add_argument("--cem-steps", nargs="+", default=["grasp_handle", "grasp_banana"],
                     help="the grasp steps, whose reward measures the keypoint error")
+    ap.add_argument("--noise-std", type=float, default=0.02, help="noisy CEM's extra std (m; roboseek cem's default)")
+    ap.add_argument("--noise-decay", type=float, default=0.7)
+    ap.add_argument("--keep-elites", type=int, default=1)
     ap.add_argument("--reacher", default="ik")
     ap.add_argument("--rollout-workers", type=int, default=-1, help="CEM rollout processes beside this one (-1: auto)")
     ap.add_argument("--packages-dir", type=Path, default=None)
@@ -144,7 +156,7 @@ def main() -> None:
     res: dict = {"machine": {"cpu_count": __import__("os").cpu_count()}}
     if "cem" in a.parts:
         res["cem"] = bench_cem(list(range(100, 100 + a.seeds)), a.prior_noise, a.reacher, a.cem_m, a.cem_k, a.cem_iters,
-                               tuple(a.cem_steps), a.rollout_workers)
+                               tuple(a.cem_steps), a.rollout_workers, (a.noise_std, a.noise_decay, a.keep_elites))
     if "success" in a.parts:
         res["success"] = bench_success(a.trials, a.packages_dir, a.reacher)
     if "pipeline" in a.parts:

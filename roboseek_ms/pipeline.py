@@ -50,6 +50,11 @@ class PipelineCmd:
     cem_m: int = 12
     cem_k: int = 3
     cem_iters: int = 6
+    cem_noise_std: float = 0.02
+    """Noisy CEM's extra std (m) and its decay per iteration (see ``roboseek cem --help``)."""
+    cem_noise_decay: float = 0.7
+    cem_keep_elites: int = 1
+    """Elites carried, with their returns, into the next iteration's selection."""
     """72 rollouts a step, ``roboseek cem``'s budget: it brought grasp_handle within 1 cm on 4 of
     4 held-out seeds in physics (``bench/drawer_placing.py``); on a model of a grasp step's reward
     (``bench/cem_budget.py``, 3 cm prior) 87 % of runs end within 1 cm (m=8, k=2, T=6, 48
@@ -167,7 +172,8 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         steps = list(cfg.cem_steps) or u.step_names
         for s in steps:
             u.step_by_name(s)  # unknown names fail before any work
-        ccfg = CEMConfig(m=cfg.cem_m, n=1, k=cfg.cem_k, max_iters=cfg.cem_iters, eps=1e-6, noise_std=0.01,
+        ccfg = CEMConfig(m=cfg.cem_m, n=1, k=cfg.cem_k, max_iters=cfg.cem_iters, eps=1e-6, noise_std=cfg.cem_noise_std,
+                         noise_decay=cfg.cem_noise_decay, keep_elites=cfg.cem_keep_elites,
                          seed=cfg.seed)
         t0 = time.time()
         finetuned = []

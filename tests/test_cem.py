@@ -186,6 +186,50 @@ def test_evaluate_once_per_iteration_and_row_layout():
     assert res.rollouts == 3 * cfg.m * cfg.n
 
 
+@never_eps
+def test_kept_elites_compete_with_the_next_iteration_and_are_not_rolled_out_again():
+    """With keep_elites=1 the best candidate of iteration 1 (here the only good one: returns fall
+    after the first call) is an elite of iteration 2 with its stored return; without, it is lost."""
+    calls = []
+
+    def evaluate(batch):
+        calls.append(batch.clone())
+        r = quadratic(batch)
+        return r if len(calls) == 1 else r - 100.0  # later candidates are all worse
+
+    space0 = GaussianSpace.diagonal([0.1, 0.0, 0.0], 0.05)
+    kept = cross_entropy_method(evaluate, space0, CEMConfig(m=6, n=2, k=2, max_iters=2, eps=NEVER, keep_elites=1),
+                                progress=False)
+    first, second = kept.history
+    best1 = torch.tensor(first["candidates"][first["elite_indices"][0]], dtype=torch.float64)
+    assert first["carried"] == [] and len(second["carried"]) == 1
+    assert torch.allclose(torch.tensor(second["carried"][0], dtype=torch.float64), best1)
+    assert second["carried_returns"] == [pytest.approx(max(first["returns"]))]
+    assert second["elite_indices"][0] == 6, "the carried elite (index m) ranks first"
+    assert all(b.shape[0] == 12 for b in calls), "kept elites are not rolled out again"
+    elites = torch.cat([torch.tensor(second["candidates"], dtype=torch.float64),
+                        torch.tensor(second["carried"], dtype=torch.float64)])[second["elite_indices"]]
+    assert torch.allclose(torch.tensor(second["new_mean"], dtype=torch.float64), elites.mean(0))
+    calls.clear()
+    plain = cross_entropy_method(evaluate, space0, CEMConfig(m=6, n=2, k=2, max_iters=2, eps=NEVER), progress=False)
+    assert max(plain.history[1]["elite_indices"]) < 6 and plain.history[1]["carried"] == []
+
+
+def test_kept_elites_and_extra_noise_reach_a_far_prior_more_often():
+    """The budget model of a grasp step (bench/cem_budget.py): 72 rollouts from a 3 cm prior.
+    The command's defaults (noise 0.02 m decaying by 0.7, one kept elite) end within 1 cm more
+    often than noise 0.01/0.8 without elitism."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("cem_budget", Path(__file__).parents[1] / "bench" / "cem_budget.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    old = mod.run(12, 3, 6, 0.01, 0.8, trials=120)
+    new = mod.run(12, 3, 6, 0.02, 0.7, trials=120, keep=1)
+    assert (new < 0.01).mean() > (old < 0.01).mean() + 0.04, ((new < 0.01).mean(), (old < 0.01).mean())
+
+
 def test_evaluate_wrong_shape_and_nan_are_errors():
     space0 = GaussianSpace.diagonal([0.0, 0.0, 0.0], 0.1)
     cfg = CEMConfig(m=4, n=2, k=2)
@@ -231,6 +275,8 @@ def test_seed_makes_runs_reproducible():
         (dict(min_std=-1e-3), "min_std=-0.001"),
         (dict(noise_std=-0.1), "noise_std=-0.1"),
         (dict(noise_decay=1.5), "noise_decay=1.5"),
+        (dict(k=2, keep_elites=3), "keep_elites=3 must be in"),
+        (dict(keep_elites=-1), "keep_elites=-1"),
     ],
 )
 def test_config_errors_name_field_and_value(kwargs, message):

@@ -25,7 +25,10 @@ Conventions
 A known limit of the method (not of this code): with the paper's update the mean travels only about
 2-3 prior standard deviations in total before Sigma collapses, so the prior's Sigma must cover the
 prior's error. ``noise_std``/``noise_decay`` (off by default) add the decaying extra noise of "noisy
-CEM" (Szita and Lorincz, 2006) for priors that are far off.
+CEM" (Szita and Lorincz, 2006) for priors that are far off, and ``keep_elites`` (off by default)
+carries the best candidates of an iteration, with their returns, into the next one's elite
+selection (elitism, as in iCEM: Pinneri et al., 2020), so that a good candidate is not lost to an
+unlucky draw.
 """
 
 from __future__ import annotations
@@ -73,9 +76,13 @@ class CEMConfig:
     diagonal, ``(noise_std * noise_decay**t)**2 * I`` after iteration t (0-based)."""
     noise_decay: float = 0.8
     """Per-iteration factor of ``noise_std``; in (0, 1]."""
+    keep_elites: int = 0
+    """Extension, off by default: the best ``keep_elites`` elites of an iteration (with their
+    returns, not rolled out again) compete with the next iteration's ``m`` candidates for its
+    ``k`` elites; at most ``k``."""
 
     def __post_init__(self):
-        for name in ("m", "n", "k", "max_iters", "seed"):
+        for name in ("m", "n", "k", "max_iters", "seed", "keep_elites"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise TypeError(f"CEM config: {name}={v!r} must be an integer")
@@ -93,6 +100,8 @@ class CEMConfig:
             raise ValueError(f"CEM config: noise_decay={self.noise_decay} must be in (0, 1]")
         if self.k > self.m:
             raise ValueError(f"CEM config: k={self.k} elites > m={self.m} candidates")
+        if not 0 <= self.keep_elites <= self.k:
+            raise ValueError(f"CEM config: keep_elites={self.keep_elites} must be in [0, k={self.k}]")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -330,7 +339,9 @@ def cross_entropy_method(evaluate: Evaluate, space0: GaussianSpace, cfg: CEMConf
     the candidates were drawn from), ``candidates`` [m][D], ``returns`` [m] (mean per candidate),
     ``returns_std`` [m] (over its n rollouts), ``elite_indices`` [k] (best first), ``mean_return``
     (over candidates), ``elite_return`` (mean over elites), ``best_return`` (this iteration's best
-    candidate), ``new_mean``/``new_cov`` (the refit), ``cov_norm`` (||new_cov||_F), ``noise_std``.
+    candidate), ``new_mean``/``new_cov`` (the refit), ``cov_norm`` (||new_cov||_F), ``noise_std``,
+    and ``carried``/``carried_returns``: the elites kept from the previous iteration
+    (``keep_elites``); ``elite_indices`` count the ``m`` candidates first, then the carried ones.
     """
     from tqdm.auto import tqdm
 
@@ -346,6 +357,8 @@ def cross_entropy_method(evaluate: Evaluate, space0: GaussianSpace, cfg: CEMConf
     space = space0
     history: list[dict] = []
     best, best_return = space0.mean.clone(), -math.inf
+    carried = torch.zeros(0, d, dtype=torch.float64)
+    carried_ret = torch.zeros(0, dtype=torch.float64)
     stopped_by = "max_iters"
 
     bar = tqdm(total=cfg.max_iters, disable=not progress, desc="CEM", unit="it")
@@ -364,8 +377,9 @@ def cross_entropy_method(evaluate: Evaluate, space0: GaussianSpace, cfg: CEMConf
                 raise ValueError(f"CEM: evaluate returned non-finite returns in rows {bad[:10]}"
                                  f"{' ...' if len(bad) > 10 else ''} (iteration {t + 1})")
             returns = ret.mean(1)  # [m]
-            elite_idx = returns.topk(k).indices  # best first
-            elites = cands[elite_idx]
+            pool, pool_ret = torch.cat([cands, carried]), torch.cat([returns, carried_ret])
+            elite_idx = pool_ret.topk(k).indices  # best first; >= m: carried from the last iteration
+            elites = pool[elite_idx]
             new_mean = elites.mean(0)
             dev = elites - new_mean
             new_cov = dev.T @ dev / k  # maximum likelihood
@@ -374,7 +388,7 @@ def cross_entropy_method(evaluate: Evaluate, space0: GaussianSpace, cfg: CEMConf
             new_space = GaussianSpace(new_mean, new_cov)
             norm = new_space.cov_norm()
 
-            i_best = int(elite_idx[0])
+            i_best = int(returns.argmax())
             if returns[i_best].item() > best_return:
                 best, best_return = cands[i_best].clone(), returns[i_best].item()
             record = {
@@ -386,13 +400,17 @@ def cross_entropy_method(evaluate: Evaluate, space0: GaussianSpace, cfg: CEMConf
                 "returns_std": (ret.std(1, unbiased=False)).tolist(),
                 "elite_indices": elite_idx.tolist(),
                 "mean_return": returns.mean().item(),
-                "elite_return": returns[elite_idx].mean().item(),
+                "elite_return": pool_ret[elite_idx].mean().item(),
                 "best_return": returns[i_best].item(),
                 "new_mean": new_mean.tolist(),
                 "new_cov": new_space.cov.tolist(),
                 "cov_norm": norm,
                 "noise_std": noise,
+                "carried": carried.tolist(),
+                "carried_returns": carried_ret.tolist(),
             }
+            carried = elites[: cfg.keep_elites].clone()
+            carried_ret = pool_ret[elite_idx][: cfg.keep_elites].clone()
             history.append(record)
             space = new_space
             bar.update(1)

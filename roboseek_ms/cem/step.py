@@ -53,8 +53,14 @@ class CemCmd:
     k: int = 3
     iters: int = 6
     eps: float = 1e-6
-    noise_std: float = 0.01
-    """Noisy CEM's extra std (m), decaying by 0.8 per iteration; 0 gives the paper's update."""
+    noise_std: float = 0.02
+    """Noisy CEM's extra std (m), decaying by --noise-decay per iteration; 0 (with
+    --keep-elites 0) gives the paper's update."""
+    noise_decay: float = 0.7
+    keep_elites: int = 1
+    """Elites carried, with their returns, into the next iteration's selection (0: none). The
+    defaults (0.02 m, 0.7, 1) bring a 3 cm prior within 1 cm in 95 % of ``bench/cem_budget.py``'s
+    runs at 72 rollouts, against 84 % with 0.01 m, 0.8 and none."""
     reacher: str = "ik"
     """ik (scripted IK; the default, see ``roboseek eval --help``), auto (the actuator inside its
     training spaces, IK elsewhere) or actuator."""
@@ -83,7 +89,11 @@ class CemCmd:
             raise ValueError(f"--finetune-steps must be >= 0, got {self.finetune_steps}")
         if self.rollout_workers < -1:
             raise ValueError(f"--rollout-workers must be >= -1 (-1: auto), got {self.rollout_workers}")
-        CEMConfig(m=self.m, n=self.n, k=self.k, max_iters=self.iters, eps=self.eps, noise_std=self.noise_std)
+        self.cem_config()
+
+    def cem_config(self) -> CEMConfig:
+        return CEMConfig(m=self.m, n=self.n, k=self.k, max_iters=self.iters, eps=self.eps, noise_std=self.noise_std,
+                         noise_decay=self.noise_decay, keep_elites=self.keep_elites, seed=self.seed)
 
 
 class EnvSnapshot:
@@ -355,8 +365,7 @@ def run_cem_cmd(cfg: CemCmd) -> dict:
                                       checkpoint=ckpt, progress=cfg.progress)
             ckpt, extra = ft["checkpoint"], [ft["space"]]
         reacher = load_reacher(env, cfg.reacher, cfg.robot, ckpt, extra)
-        ccfg = CEMConfig(m=cfg.m, n=cfg.n, k=cfg.k, max_iters=cfg.iters, eps=cfg.eps, noise_std=cfg.noise_std,
-                         seed=cfg.seed)
+        ccfg = cfg.cem_config()
         from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
 
         spec = EnvSpec(cfg.env, cfg.robot, cfg.world, cfg.packages_dir, cfg.reacher, ckpt, extra)
