@@ -106,23 +106,29 @@ def test_reset_option_sets_the_keypoint_and_success_follows_the_tolerances():
 
 @pytest.mark.parametrize("uid", ROBOT_UIDS)
 def test_default_attention_space_is_reachable(uid):
-    """IK (three starts) finds 97 % of 200 default keypoints to 1 mm / 0.01 rad."""
+    """IK (three starts) reaches 99.5 % of 1000 default keypoints within the success tolerances
+    (1 cm / 0.1 rad), and 97 % to 1 mm / 0.01 rad: the actuator is judged on keypoints that a
+    joint configuration can reach."""
     from roboseek_ms.agents import KinovaGen3, Piper
     from roboseek_ms.agents.kinematics import homogeneous, solve_ik
     from roboseek_ms.agents.model import robot_model
     from roboseek_ms.utils.geometry import quat_to_matrix
 
     model = robot_model(uid)
-    pos, quat = DEFAULT_ATTENTION_SPACES[uid].sample(200, torch.Generator().manual_seed(7))
+    n = 1000
+    pos, quat = DEFAULT_ATTENTION_SPACES[uid].sample(n, torch.Generator().manual_seed(7))
     goal = homogeneous(quat_to_matrix(quat.double()), pos.double())
     rest = torch.tensor({"kinova_gen3": KinovaGen3, "piper": Piper}[uid].keyframes["rest"].qpos[: model.chain.dof])
     g = torch.Generator().manual_seed(0)
-    ok = torch.zeros(200, dtype=torch.bool)
+    ok = torch.zeros(n, dtype=torch.bool)
+    within = torch.zeros(n, dtype=torch.bool)
     for k in range(3):
         q0 = rest.double() + (0.4 * k) * torch.randn(model.chain.dof, generator=g, dtype=torch.float64)
         q0 = torch.minimum(torch.maximum(q0, model.lower), model.upper)
-        _, pe, re = solve_ik(model.chain, goal, q0.expand(200, -1), model.lower, model.upper)
+        _, pe, re = solve_ik(model.chain, goal, q0.expand(n, -1), model.lower, model.upper, iters=100)
         ok |= (pe < 1e-3) & (re < 1e-2)
+        within |= (pe < 0.01) & (re < 0.1)
+    assert float(within.float().mean()) >= 0.995, float(within.float().mean())
     assert float(ok.float().mean()) >= 0.97, float(ok.float().mean())
 
 

@@ -25,15 +25,20 @@ from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop, reset
 # Reachable tabletop regions in front of each robot, TCP pointing down (checked by IK in
 # tests/test_reach.py::test_default_attention_space_is_reachable).
 DEFAULT_ATTENTION_SPACES = {
+    # x up to 0.56 m: out to 0.60 m (the space until December 2026, which the packaged actuator
+    # was trained on) 1.1 % of keypoints were out of reach to 1 cm / 0.1 rad, the tilted ones far
+    # out, with the wrist (joint_6) at its 2.09 rad limit; to 0.56 m, 0.2 %.
     "kinova_gen3": AttentionSpace(
-        center_pos=(0.47, 0.0, 0.18), center_quat=(0.0, 1.0, 0.0, 0.0),
-        half_extents=(0.13, 0.25, 0.1), cone_half_angle=0.5, twist_half_range=math.pi / 4,
+        center_pos=(0.45, 0.0, 0.18), center_quat=(0.0, 1.0, 0.0, 0.0),
+        half_extents=(0.11, 0.25, 0.1), cone_half_angle=0.5, twist_half_range=math.pi / 4,
     ),
     # The Piper's wrist pitch stops at +-1.22 rad: straight down it reaches only low and near, so
-    # its approach axis is tilted 0.5 rad forward from vertical (its natural tabletop pose).
+    # its approach axis is tilted 0.5 rad forward from vertical (its natural tabletop pose). Twist
+    # +-0.6 rad: with +-pi/4 (until December 2026) 0.8 % of keypoints, in the near corners, needed
+    # more than the wrist roll's +-2.09 rad; with 0.6, 0.4 %.
     "piper": AttentionSpace(
         center_pos=(0.24, 0.0, 0.1), center_quat=(0.2474, 0.0, 0.9689, 0.0),
-        half_extents=(0.06, 0.1, 0.04), cone_half_angle=0.3, twist_half_range=math.pi / 4,
+        half_extents=(0.06, 0.1, 0.04), cone_half_angle=0.3, twist_half_range=0.6,
     ),
 }
 
