@@ -91,7 +91,7 @@ def test_device_env_on_one_device_passes_objects_through():
     env.step(a)
     assert inner.seen_actions is a
     with pytest.raises(AttributeError):
-        env.no_such_attribute
+        _ = env.no_such_attribute
 
 
 def test_resolve_device():
