@@ -55,6 +55,9 @@ class PipelineCmd:
     cem_noise_decay: float = 0.7
     cem_keep_elites: int = 1
     """Elites carried, with their returns, into the next iteration's selection."""
+    residual_min_gain: float = 0.01
+    """A step keeps CEM's refinement (a residual on perception's keypoint) only where CEM's mean
+    beats the keypoint itself by this much on CEM's return (see ``keep_refined``)."""
     """72 rollouts a step, ``roboseek cem``'s budget: it brought grasp_handle within 1 cm on 4 of
     4 held-out seeds in physics (``bench/drawer_placing.py``); on a model of a grasp step's reward
     (``bench/cem_budget.py``, 3 cm prior) 87 % of runs end within 1 cm (m=8, k=2, T=6, 48
@@ -139,13 +142,19 @@ def capture_and_reconstruct(cfg: PipelineCmd, report: dict) -> Path:
     return pk
 
 
-def keep_refined(rep: dict, tol: float = 1e-3) -> bool:
-    """Whether a step keeps CEM's refined mean: where it does at least as well as the prior's
-    on the return CEM maximised (the step's reward less the weighted reach gap); otherwise (a
-    budget too small to search) the step keeps perception's keypoint. Judged on the reward
-    alone, a grasp whose reward fell 0.002 while its reach gap fell from 20 to 2.5 mm was thrown
-    away (measured: grasp_handle in the demo)."""
-    return rep["return_final"] >= rep["return_prior"] - tol
+def keep_refined(rep: dict, min_gain: float = 0.01) -> bool:
+    """Whether a step keeps CEM's refinement, as a residual on perception's keypoint: where CEM's
+    mean beats the keypoint itself (residual 0, what execution does without one) by ``min_gain``
+    on the return CEM maximised (the step's reward less the weighted reach gap), in the scene
+    CEM ran in. Otherwise the step keeps perception's keypoint.
+
+    Why against the keypoint and not the prior: the residual is applied to perception's keypoint
+    in every later scene, so what it carries is CEM's offset from that keypoint. Where the reward
+    is flat around it (a release over a tray, a push that shuts the drawer either way) the offset
+    is wherever CEM stopped, and it does not carry over: in the demo, place_banana's residual
+    (74 mm, beating its noisy prior by 0.06) and close_drawer's (45 mm) cost 2 of 10 sim trials;
+    without them 10 of 10."""
+    return rep["return_final"] >= rep["return_keypoint"] + min_gain
 
 
 def run_pipeline(cfg: PipelineCmd) -> dict:
@@ -208,11 +217,12 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
             rep["history"] = str(save_history(res, cem_dir / f"{s}.history.json"))
             rep["history_plot"] = str(plot_history(res, cem_dir / f"{s}.history.png"))
             save_atomic(rep, cem_dir / f"{s}.json")
-            accepted = keep_refined(rep)
+            accepted = keep_refined(rep, cfg.residual_min_gain)
             residual = rep["residual_in_keypoint_frame"] if accepted else [0.0, 0.0, 0.0]
             residuals[s] = residual
-            cem_reports[s] = {k: rep[k] for k in ("reward_prior", "reward_final", "return_prior", "return_final",
-                                                  "success_prior", "success_final",
+            cem_reports[s] = {k: rep[k] for k in ("reward_prior", "reward_final", "reward_keypoint", "return_prior",
+                                                  "return_final", "return_keypoint",
+                                                  "success_prior", "success_final", "success_keypoint",
                                                   "keypoint_error_prior_m", "keypoint_error_final_m", "iterations",
                                                   "rollouts", "wall_time_s")}
             cem_reports[s].update(accepted=accepted, cem_residual=rep["residual_in_keypoint_frame"],
@@ -251,7 +261,7 @@ def summary(rep: dict) -> str:
     for s, c in rep.get("cem", {}).items():
         lines.append(f"  cem {s:14s} reward {c['reward_prior']:7.3f} -> {c['reward_final']:7.3f}   keypoint error "
                      f"{1000 * c['keypoint_error_prior_m']:5.1f} -> {1000 * c['keypoint_error_final_m']:5.1f} mm"
-                     + ("" if c.get("accepted", True) else "   (not better: perception's keypoint kept)"))
+                     + ("" if c.get("accepted", True) else "   (no better than the keypoint itself: kept that)"))
     for w, e in rep.get("eval", {}).items():
         steps = ", ".join(f"{k} {100 * v:.0f}%" for k, v in e["step_success"].items())
         lines.append(f"  eval {w:10s} success {100 * e['success_rate']:3.0f}%  ({steps})")

@@ -454,13 +454,15 @@ def test_rollout_worker_count_is_checked_and_capped(monkeypatch):
     assert pool.auto_workers(-1, 72) == 0, "one core: all in this process"
 
 
-def test_the_pipeline_keeps_a_refined_keypoint_by_cem_s_own_return():
+def test_the_pipeline_keeps_a_refinement_only_where_it_beats_the_keypoint_itself():
+    """A residual is kept where CEM's mean beats perception's keypoint (residual 0) by the
+    margin on CEM's return, not where it merely beats a noisy prior."""
     from roboseek_ms.pipeline import keep_refined
 
-    # the demo's grasp_handle: reward 0.4948 -> 0.4929, reach gap 20.3 -> 2.5 mm
-    demo = {"reward_prior": 0.4948, "reward_final": 0.4929, "return_prior": 0.4948 - 0.0203,
-            "return_final": 0.4929 - 0.0025}
-    assert keep_refined(demo)
-    worse = {"reward_prior": 0.49, "reward_final": 0.30, "return_prior": 0.47, "return_final": 0.29}
-    assert not keep_refined(worse)
-    assert keep_refined({"return_prior": 0.2, "return_final": 0.1995}), "within the tolerance"
+    # a keypoint that is a poor grasp point: CEM finds one 0.03 better
+    assert keep_refined({"return_prior": 0.30, "return_final": 0.49, "return_keypoint": 0.46})
+    # the demo's place_banana: far better than its prior (99 mm off), no better than the keypoint
+    flat = {"return_prior": 0.383, "return_final": 0.446, "return_keypoint": 0.443}
+    assert not keep_refined(flat)
+    assert keep_refined(flat, min_gain=0.0)
+    assert not keep_refined({"return_prior": 0.47, "return_final": 0.29, "return_keypoint": 0.49})

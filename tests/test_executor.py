@@ -226,7 +226,8 @@ def test_cem_on_a_physics_step_moves_a_noisy_prior_onto_the_keypoint(env):
     assert rep["keypoint_error_prior_m"] > 0.02
     assert rep["keypoint_error_final_m"] < 0.6 * rep["keypoint_error_prior_m"]
     assert rep["reward_final"] > rep["reward_prior"]
-    assert rep["rollouts"] == 8 * rep["iterations"] + 2
+    assert rep["rollouts"] == 8 * rep["iterations"] + 3  # + the prior's mean, CEM's and the keypoint
+    assert rep["reward_keypoint"] > rep["reward_prior"] and rep["success_keypoint"] == 1.0
     assert len(rep["_result"].history) == rep["iterations"]
 
 
@@ -279,7 +280,7 @@ def test_rollout_workers_give_the_same_returns_as_one_process(env):
         np.testing.assert_allclose(a["returns"], b["returns"], atol=2e-3)
     assert alone["mean_final"] == pytest.approx(shared["mean_final"], abs=1e-5)
     assert alone["reward_final"] == pytest.approx(shared["reward_final"], abs=2e-3)
-    assert shared["rollouts"] == alone["rollouts"] == 3 * 2 * 2 + 2 * 2
+    assert shared["rollouts"] == alone["rollouts"] == 3 * 2 * 2 + 3 * 2
 
 
 def test_finetuning_around_a_prior_writes_a_loadable_actuator(tmp_path):

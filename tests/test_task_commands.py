@@ -67,13 +67,14 @@ def test_cem_command_writes_its_report_and_history(tmp_path):
     for key in ("reward_prior", "reward_final", "success_prior", "success_final", "keypoint_error_prior_m",
                 "keypoint_error_final_m", "iterations", "rollouts"):
         assert key in rep, key
-    assert rep["iterations"] == 1 and rep["rollouts"] == 3 + 2
+    assert rep["iterations"] == 1 and rep["rollouts"] == 3 + 3
     from roboseek_ms.cem.pool import auto_workers
 
     assert rep["rollout_workers"] == auto_workers(-1, 3)
     w = rep["reach_gap_weight"]
     assert rep["return_final"] == pytest.approx(rep["reward_final"] - w * rep["reach_gap_final_m"], abs=1e-6)
     assert rep["return_prior"] == pytest.approx(rep["reward_prior"] - w * rep["reach_gap_prior_m"], abs=1e-6)
+    assert rep["return_keypoint"] == pytest.approx(rep["reward_keypoint"] - w * rep["reach_gap_keypoint_m"], abs=1e-6)
     assert 0.0 < rep["keypoint_error_prior_m"] < 0.15
     assert (tmp_path / "cem.history.json").exists() and (tmp_path / "cem.history.png").stat().st_size > 1000
     hist = json.loads((tmp_path / "cem.history.json").read_text())
@@ -116,7 +117,8 @@ def test_pipeline_on_a_tiny_budget(tmp_path, capsys):
     att = json.loads((out / "attention.json").read_text())
     assert list(att["steps"]) == ["grasp_handle"] and len(att["steps"]["grasp_handle"]["residual_in_keypoint_frame"]) == 3
     c = rep["cem"]["grasp_handle"]
-    assert c["iterations"] == 1 and c["rollouts"] == 2 + 2
+    assert c["iterations"] == 1 and c["rollouts"] == 2 + 3
+    assert c["accepted"] == (c["return_final"] >= c["return_keypoint"] + 0.01)
     from roboseek_ms.cem.pool import auto_workers
 
     assert rep["stages"]["cem"]["rollout_workers"] == auto_workers(-1, 2)  # shared with worker processes

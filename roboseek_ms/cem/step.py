@@ -289,10 +289,14 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
 
     res = cross_entropy_method(evaluate, space0, cfg, progress=progress)
     final = res.space.mean
-    judge = torch.stack([mu0.float()] * cfg.n + [final.float()] * cfg.n)
+    # judged: the prior's mean, CEM's, and the step's own keypoint (residual 0: what an executor
+    # that trusts perception does), n rollouts each
+    n = cfg.n
+    judge = torch.stack([mu0.float()] * n + [final.float()] * n + [kp_pos[0].float()] * n)
     r, s, gap = rollout(judge)
-    r0, r1 = r[: cfg.n], r[cfg.n:]
-    s0, s1 = s[: cfg.n], s[cfg.n:]
+    r0, r1, rk = r[:n], r[n:2 * n], r[2 * n:]
+    s0, s1, sk = s[:n], s[n:2 * n], s[2 * n:]
+    g0, g1, gk = gap[:n], gap[n:2 * n], gap[2 * n:]
     rot = quat_to_matrix_np(kp_quat[0].numpy())
     residual = rot.T @ (final.numpy() - kp_pos[0].double().numpy())
     return {
@@ -304,13 +308,17 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
         "previous_steps_succeeded": prev_ok,
         "reward_prior": float(r0.mean()),
         "reward_final": float(r1.mean()),
-        "reach_gap_prior_m": float(gap[: cfg.n].mean()),
-        "reach_gap_final_m": float(gap[cfg.n:].mean()),
+        "reward_keypoint": float(rk.mean()),
+        "reach_gap_prior_m": float(g0.mean()),
+        "reach_gap_final_m": float(g1.mean()),
+        "reach_gap_keypoint_m": float(gk.mean()),
         "reach_gap_weight": reach_gap_weight,
-        "return_prior": float((r0 - reach_gap_weight * gap[: cfg.n]).mean()),
-        "return_final": float((r1 - reach_gap_weight * gap[cfg.n:]).mean()),
+        "return_prior": float((r0 - reach_gap_weight * g0).mean()),
+        "return_final": float((r1 - reach_gap_weight * g1).mean()),
+        "return_keypoint": float((rk - reach_gap_weight * gk).mean()),
         "success_prior": float(s0.float().mean()),
         "success_final": float(s1.float().mean()),
+        "success_keypoint": float(sk.float().mean()),
         "keypoint_error_prior_m": float(torch.linalg.norm(mu0 - kp_pos[0].double())),
         "keypoint_error_final_m": float(torch.linalg.norm(final - kp_pos[0].double())),
         "keypoint_true": kp_pos[0].tolist(),
