@@ -81,6 +81,21 @@ def test_cem_command_writes_its_report_and_history(tmp_path):
     assert len(hist["history"]) == 1
 
 
+def test_cem_on_a_pull_step_uses_the_task_reward_alone(tmp_path):
+    """The reach gap counts on grasp steps only: on open_drawer (closed throughout) CEM's return
+    is the step's reward, for the candidates and for the judged points."""
+    report = tmp_path / "cem.json"
+    rc = main(["cem", "--step", "open_drawer", "--prior-noise", "0.02", "--seed", "2", "--m", "2", "--k", "1",
+               "--iters", "1", "--reacher", "ik", "--report", str(report), "--no-progress"])
+    assert rc == 0
+    rep = json.loads(report.read_text())
+    assert rep["reach_gap_weight"] == 0.0
+    for who in ("prior", "final", "keypoint"):
+        assert rep[f"return_{who}"] == pytest.approx(rep[f"reward_{who}"], abs=1e-9), who
+    hist = json.loads((tmp_path / "cem.history.json").read_text())["history"][0]
+    assert rep["return_prior"] != pytest.approx(0.0) and len(hist["returns"]) == 2
+
+
 @pytest.mark.render
 def test_eval_command_reports_trials_and_renders_a_video(tmp_path):
     report = tmp_path / "eval.json"

@@ -13,7 +13,13 @@
    candidate. The task reward alone is nearly flat over candidates that still end in a grasp:
    the closing fingers centre the hand on a handle up to about 2 cm off (it is shoved 15 mm), so
    CEM ended 17-27 mm from the handle; a candidate the hand cannot stay at now costs its miss.
-4. The prior's and the final mean's rollouts are judged the same way for the report.
+   Grasp steps only (gripper ``open_then_close``): the other steps' rewards measure their outcome
+   (the drawer's opening, the banana in the tray), and for a push the gap counts against the
+   keypoint itself, which lies on the surface the fingers stop at (measured: close_drawer's
+   keypoint 38 mm; CEM then aimed 45 mm out, which shut the drawer in CEM's scene and left it
+   2-3 cm open in 4 of 10 others).
+4. The prior's and the final mean's rollouts, and the step's own keypoint's, are judged the same
+   way for the report.
 
 The CPU simulator holds one env per process, so the m*n rollouts of an iteration are shared
 between this process and ``--rollout-workers`` worker processes, each with its own env at the
@@ -72,7 +78,8 @@ class CemCmd:
     rollout_qpos_noise: float = 0.005
     reach_gap_weight: float = 1.0
     """Weight of the reach gap (how far the TCP stayed from the candidate, m; for a grasp, at least
-    where the hand ended once the fingers closed) in CEM's return; 0: the task reward alone."""
+    where the hand ended once the fingers closed) in CEM's return on grasp steps; 0: the task
+    reward alone. The other steps always use their task reward alone."""
     rollout_workers: int = -1
     """Worker processes that share each iteration's rollouts with this one (the CPU simulator
     holds one env per process); -1: one per spare core, at most 3; 0: all in this process."""
@@ -259,6 +266,8 @@ def step_cem(env, step_name: str, prior_noise: float, seed: int, cfg: CEMConfig,
 
     u = env.unwrapped
     step = u.step_by_name(step_name)  # KeyError with the valid names
+    if step.gripper != "open_then_close":
+        reach_gap_weight = 0.0  # see the module docstring, 3.
     t0 = time.time()
     start = prepare_step_start(env, step.name, seed, reacher, residuals)
     prev_ok = all(all(o.success) for o in start.before["steps"])
