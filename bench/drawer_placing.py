@@ -28,9 +28,12 @@ from roboseek_ms.utils.io import save_atomic
 
 def bench_cem(seeds: list[int], noise: float, reacher_kind: str, m: int = 12, k: int = 3, iters: int = 6,
               steps: tuple[str, ...] = ("grasp_handle", "grasp_banana"), workers: int = -1,
-              extra: tuple[float, float, int] = (0.02, 0.7, 1)) -> dict:
-    """``extra``: noisy CEM's (noise_std, noise_decay) and keep_elites (roboseek cem's defaults)."""
+              extra: tuple[float, float, int] | None = None) -> dict:
+    """``extra``: noisy CEM's (noise_std, noise_decay) and keep_elites (None: roboseek cem's)."""
     from roboseek_ms.cem.optimizer import CEMConfig
+    from roboseek_ms.cem.step import CemCmd
+
+    extra = extra or (CemCmd.noise_std, CemCmd.noise_decay, CemCmd.keep_elites)
     from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
     from roboseek_ms.cem.step import load_reacher, make_task_env, step_cem
 
@@ -133,6 +136,14 @@ def plot(res: dict, png: Path) -> None:
     fig.savefig(png, dpi=110)
 
 
+def cem_extra(a) -> tuple[float, float, int]:
+    """The command line's (noise_std, noise_decay, keep_elites), roboseek cem's where not given."""
+    from roboseek_ms.cem.step import CemCmd
+
+    given = (a.noise_std, a.noise_decay, a.keep_elites)
+    return tuple(d if g is None else g for g, d in zip(given, (CemCmd.noise_std, CemCmd.noise_decay, CemCmd.keep_elites)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--parts", nargs="+", default=["cem", "success", "pipeline"])
@@ -144,9 +155,9 @@ def main() -> None:
     ap.add_argument("--cem-iters", type=int, default=6)
     ap.add_argument("--cem-steps", nargs="+", default=["grasp_handle", "grasp_banana"],
                     help="the grasp steps, whose reward measures the keypoint error")
-    ap.add_argument("--noise-std", type=float, default=0.02, help="noisy CEM's extra std (m; roboseek cem's default)")
-    ap.add_argument("--noise-decay", type=float, default=0.7)
-    ap.add_argument("--keep-elites", type=int, default=1)
+    ap.add_argument("--noise-std", type=float, default=None, help="noisy CEM's extra std (m; default roboseek cem's)")
+    ap.add_argument("--noise-decay", type=float, default=None)
+    ap.add_argument("--keep-elites", type=int, default=None)
     ap.add_argument("--reacher", default="ik")
     ap.add_argument("--rollout-workers", type=int, default=-1, help="CEM rollout processes beside this one (-1: auto)")
     ap.add_argument("--packages-dir", type=Path, default=None)
@@ -156,7 +167,7 @@ def main() -> None:
     res: dict = {"machine": {"cpu_count": __import__("os").cpu_count()}}
     if "cem" in a.parts:
         res["cem"] = bench_cem(list(range(100, 100 + a.seeds)), a.prior_noise, a.reacher, a.cem_m, a.cem_k, a.cem_iters,
-                               tuple(a.cem_steps), a.rollout_workers, (a.noise_std, a.noise_decay, a.keep_elites))
+                               tuple(a.cem_steps), a.rollout_workers, cem_extra(a))
     if "success" in a.parts:
         res["success"] = bench_success(a.trials, a.packages_dir, a.reacher)
     if "pipeline" in a.parts:

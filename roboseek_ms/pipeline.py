@@ -26,6 +26,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from roboseek_ms.cem.step import CemCmd
 from roboseek_ms.utils.io import save_atomic
 
 TASKS = {"DrawerPlacing": ("RoboSeek-DrawerPlacing-v1", ("kinova_gen3",))}
@@ -50,18 +51,19 @@ class PipelineCmd:
     cem_m: int = 12
     cem_k: int = 3
     cem_iters: int = 6
-    cem_noise_std: float = 0.02
-    """Noisy CEM's extra std (m) and its decay per iteration (see ``roboseek cem --help``)."""
-    cem_noise_decay: float = 0.7
-    cem_keep_elites: int = 1
+    """72 rollouts a step, ``roboseek cem``'s budget: with the noise and kept elite below it
+    brought grasp_handle and grasp_banana within 1 cm on 4 of 4 held-out seeds each in physics
+    (``bench/drawer_placing.py``); on a model of a grasp step's reward (``bench/cem_budget.py``,
+    3 cm prior) 95 % of runs end within 1 cm. A rollout costs 0.1-2.2 s here
+    (``bench/executor_rollout.py``)."""
+    cem_noise_std: float = CemCmd.noise_std
+    """Noisy CEM's extra std (m) and its decay per iteration (``roboseek cem``'s defaults)."""
+    cem_noise_decay: float = CemCmd.noise_decay
+    cem_keep_elites: int = CemCmd.keep_elites
     """Elites carried, with their returns, into the next iteration's selection."""
     residual_min_gain: float = 0.01
     """A step keeps CEM's refinement (a residual on perception's keypoint) only where CEM's mean
     beats the keypoint itself by this much on CEM's return (see ``keep_refined``)."""
-    """72 rollouts a step, ``roboseek cem``'s budget: it brought grasp_handle within 1 cm on 4 of
-    4 held-out seeds in physics (``bench/drawer_placing.py``); on a model of a grasp step's reward
-    (``bench/cem_budget.py``, 3 cm prior) 87 % of runs end within 1 cm (m=8, k=2, T=6, 48
-    rollouts: 79 %; T=4: 45 %). A rollout costs 0.1-2.2 s here (``bench/executor_rollout.py``)."""
     no_finetune: bool = False
     """Use the packaged actuator as it is."""
     finetune_steps: int = 8192
