@@ -109,7 +109,7 @@ def run_package(cfg) -> int:
 
 
 def run_cem(cfg) -> int:
-    from roboseek_ms.cem.step import run_cem_cmd, summary
+    from roboseek_ms.loop.commands import run_cem_cmd, summary
 
     print(summary(run_cem_cmd(cfg)))
     return 0
@@ -123,7 +123,7 @@ def run_eval(cfg) -> int:
 
 
 def run_pipeline(cfg) -> int:
-    from roboseek_ms.pipeline import run_pipeline, summary
+    from roboseek_ms.eval.pipeline import run_pipeline, summary
 
     print(summary(run_pipeline(cfg)))
     return 0
@@ -147,9 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.policy.package import PackageActuator
     from roboseek_ms.rl.train import TrainConfig
 
-    from roboseek_ms.cem.step import CemCmd
+    from roboseek_ms.loop.commands import CemCmd
     from roboseek_ms.eval.task import EvalCmd
-    from roboseek_ms.pipeline import PipelineCmd
+    from roboseek_ms.eval.pipeline import PipelineCmd
     from roboseek_ms.reconstruct.commands import COMMANDS as REAL2SIM
 
     cmd = tyro.extras.subcommand_cli_from_dict(

@@ -3,7 +3,9 @@ import pytest
 
 import roboseek_ms
 from roboseek_ms.agents import ROBOT_UIDS
-from roboseek_ms.tasks import ENV_IDS
+from roboseek_ms.tasks.registry import env_ids
+
+ENV_IDS = tuple(env_ids())
 
 
 def test_every_env_id_is_registered_with_gymnasium_and_maniskill():

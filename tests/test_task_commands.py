@@ -1,14 +1,15 @@
-"""``roboseek cem``, ``roboseek eval`` and ``roboseek pipeline``: reports, videos, bad input."""
+"""``roboseek cem``, ``roboseek eval`` and ``roboseek pipeline``: configs, files, reports."""
 
 import json
 
 import pytest
 
 import roboseek_ms  # noqa: F401
-from roboseek_ms.cem.step import CemCmd
 from roboseek_ms.cli import main
-from roboseek_ms.eval.task import EvalCmd, load_attention
-from roboseek_ms.pipeline import PipelineCmd
+from roboseek_ms.eval.pipeline import PipelineCmd
+from roboseek_ms.eval.task import EvalCmd
+from roboseek_ms.keypoints.attention_file import read_attention
+from roboseek_ms.loop.commands import CemCmd
 
 STEPS = ["grasp_handle", "open_drawer", "grasp_banana", "place_banana", "close_drawer"]
 
@@ -16,10 +17,12 @@ STEPS = ["grasp_handle", "open_drawer", "grasp_banana", "place_banana", "close_d
 def test_bad_configs_fail_before_any_work():
     with pytest.raises(ValueError, match=r"k=5 elites > m=3"):
         CemCmd(m=3, k=5)
-    with pytest.raises(ValueError, match=r"--prior-noise must be >= 0"):
-        CemCmd(prior_noise=-0.01)
-    with pytest.raises(ValueError, match=r"unknown method 'rekep'.*roboseek"):
+    with pytest.raises(ValueError, match=r"--pixel-noise must be >= 0"):
+        CemCmd(pixel_noise=-1.0)
+    with pytest.raises(ValueError, match=r"unknown method 'rekep'.*planner.*roboseek"):
         EvalCmd(method="rekep")
+    with pytest.raises(ValueError, match=r"unknown world 'real'"):
+        EvalCmd(world="real")
     with pytest.raises(ValueError, match=r"--trials must be >= 1"):
         EvalCmd(trials=0)
     with pytest.raises(ValueError, match=r"unknown task 'Oven'.*DrawerPlacing"):
@@ -30,28 +33,41 @@ def test_bad_configs_fail_before_any_work():
 
 def test_attention_files_are_checked(tmp_path):
     good = tmp_path / "a.json"
-    good.write_text(json.dumps({"steps": {"grasp_handle": {"residual_in_keypoint_frame": [0.0, 0.01, 0.0]}}}))
-    assert load_attention(good, STEPS) == {"grasp_handle": [0.0, 0.01, 0.0]}
-    report = tmp_path / "cem.json"
-    report.write_text(json.dumps({"step": "open_drawer", "residual_in_keypoint_frame": [0, 0, 0.002]}))
-    assert load_attention(report, STEPS) == {"open_drawer": [0.0, 0.0, 0.002]}
+    good.write_text(json.dumps({"steps": {"grasp_handle": {"residual_in_keypoint_frame": [0.0, 0.01, 0.0]},
+                                          "open_drawer": {"offset": {"position": [0, 0, -0.14], "quat": [1, 0, 0, 0]}}}}))
+    res, off = read_attention(good, STEPS)
+    assert res == {"grasp_handle": [0.0, 0.01, 0.0]}
+    assert off == {"open_drawer": ([0.0, 0.0, -0.14], [1.0, 0.0, 0.0, 0.0])}
+    v1 = tmp_path / "v1.json"  # the first stage's format: residuals only
+    v1.write_text(json.dumps({"format": "roboseek-attention/1", "steps": {"open_drawer": {"residual_in_keypoint_frame": [0, 0, 0.002]}}}))
+    assert read_attention(v1, STEPS) == ({"open_drawer": [0.0, 0.0, 0.002]}, {})
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"steps": {"open_oven": {"residual_in_keypoint_frame": [0, 0, 0]}}}))
     with pytest.raises(KeyError, match=r"bad.json: field 'steps.open_oven': unknown step.*grasp_handle"):
-        load_attention(bad, STEPS)
+        read_attention(bad, STEPS)
     bad.write_text(json.dumps({"steps": {"grasp_handle": {"residual_in_keypoint_frame": [0, "x"]}}}))
     with pytest.raises(ValueError, match=r"steps.grasp_handle.residual_in_keypoint_frame' must be 3 finite"):
-        load_attention(bad, STEPS)
+        read_attention(bad, STEPS)
+    bad.write_text(json.dumps({"steps": {"open_drawer": {"offset": {"position": [0, 0]}}}}))
+    with pytest.raises(ValueError, match=r"steps.open_drawer.offset' must hold"):
+        read_attention(bad, STEPS)
     bad.write_text("{}")
     with pytest.raises(ValueError, match=r"neither an attention file"):
-        load_attention(bad, STEPS)
+        read_attention(bad, STEPS)
     with pytest.raises(ValueError, match=r"missing"):
-        load_attention(tmp_path / "none.json", STEPS)
+        read_attention(tmp_path / "none.json", STEPS)
+
+
+def test_the_sim_world_without_packages_is_an_error_naming_them(capsys):
+    rc = main(["cem", "--step", "grasp_handle", "--world", "sim", "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "the sim world is built from reconstructed packages" in err and "'drawer_cabinet'" in err and "library" in err
 
 
 def test_cem_command_rejects_an_unknown_step_and_writes_nothing(tmp_path, capsys):
     report = tmp_path / "r.json"
-    rc = main(["cem", "--step", "open_oven", "--report", str(report)])
+    rc = main(["cem", "--step", "open_oven", "--world", "library", "--report", str(report)])
     assert rc == 2
     err = capsys.readouterr().err
     assert "unknown step 'open_oven'" in err and "grasp_handle" in err
@@ -60,55 +76,54 @@ def test_cem_command_rejects_an_unknown_step_and_writes_nothing(tmp_path, capsys
 
 def test_cem_command_writes_its_report_and_history(tmp_path):
     report = tmp_path / "cem.json"
-    rc = main(["cem", "--step", "grasp_handle", "--prior-noise", "0.02", "--seed", "1", "--m", "3", "--k", "1",
+    rc = main(["cem", "--step", "grasp_handle", "--world", "library", "--seed", "1", "--m", "3", "--k", "1",
                "--iters", "1", "--reacher", "ik", "--report", str(report), "--no-progress"])
     assert rc == 0
     rep = json.loads(report.read_text())
-    for key in ("reward_prior", "reward_final", "success_prior", "success_final", "keypoint_error_prior_m",
-                "keypoint_error_final_m", "iterations", "rollouts"):
-        assert key in rep, key
-    assert rep["iterations"] == 1 and rep["rollouts"] == 3 + 3
+    assert rep["source"] == "perceived" and rep["iterations"] == 1 and rep["rollouts"] == 3 + 3
     from roboseek_ms.cem.pool import auto_workers
 
     assert rep["rollout_workers"] == auto_workers(-1, 3)
     w = rep["reach_gap_weight"]
-    assert rep["return_final"] == pytest.approx(rep["reward_final"] - w * rep["reach_gap_final_m"], abs=1e-6)
-    assert rep["return_prior"] == pytest.approx(rep["reward_prior"] - w * rep["reach_gap_prior_m"], abs=1e-6)
-    assert rep["return_keypoint"] == pytest.approx(rep["reward_keypoint"] - w * rep["reach_gap_keypoint_m"], abs=1e-6)
-    assert 0.0 < rep["keypoint_error_prior_m"] < 0.15
+    for who in ("prior", "final", "basis"):
+        assert rep[f"return_{who}"] == pytest.approx(rep[f"reward_{who}"] - w * rep[f"reach_gap_{who}_m"], abs=1e-6)
+    assert rep["accepted"] == (rep["return_final"] >= rep["return_basis"] + 0.01)
+    assert len(rep["residual_in_keypoint_frame"]) == 3
     assert (tmp_path / "cem.history.json").exists() and (tmp_path / "cem.history.png").stat().st_size > 1000
-    hist = json.loads((tmp_path / "cem.history.json").read_text())
-    assert len(hist["history"]) == 1
 
 
-def test_cem_on_a_pull_step_uses_the_task_reward_alone(tmp_path):
-    """The reach gap counts on grasp steps only: on open_drawer (closed throughout) CEM's return
-    is the step's reward, for the candidates and for the judged points."""
+def test_cem_on_a_derived_pull_step_refines_its_offset(tmp_path):
+    """open_drawer is derived (a pull in the handle grasp's frame): CEM's mean starts at the
+    task's nominal offset and its return is the task reward alone (no reach gap)."""
     report = tmp_path / "cem.json"
-    rc = main(["cem", "--step", "open_drawer", "--prior-noise", "0.02", "--seed", "2", "--m", "2", "--k", "1",
+    rc = main(["cem", "--step", "open_drawer", "--world", "library", "--seed", "2", "--m", "2", "--k", "1",
                "--iters", "1", "--reacher", "ik", "--report", str(report), "--no-progress"])
     assert rc == 0
     rep = json.loads(report.read_text())
-    assert rep["reach_gap_weight"] == 0.0
-    for who in ("prior", "final", "keypoint"):
+    assert rep["reach_gap_weight"] == 0.0 and rep["source"] == "derived"
+    for who in ("prior", "final"):
         assert rep[f"return_{who}"] == pytest.approx(rep[f"reward_{who}"], abs=1e-9), who
-    hist = json.loads((tmp_path / "cem.history.json").read_text())["history"][0]
-    assert rep["return_prior"] != pytest.approx(0.0) and len(hist["returns"]) == 2
+    # the nominal pull opens the drawer (its reward is the opening, m): not a number near 0
+    assert rep["reward_prior"] > 0.1
+    assert len(rep["offset"]["position"]) == 3
 
 
 @pytest.mark.render
-def test_eval_command_reports_trials_and_renders_a_video(tmp_path):
+def test_eval_command_reports_trials_keypoint_errors_and_renders_a_video(tmp_path):
     report = tmp_path / "eval.json"
-    rc = main(["eval", "--world", "proxy-real", "--trials", "1", "--seed", "10000", "--reacher", "ik",
+    rc = main(["eval", "--world", "proxy-real", "--method", "planner", "--trials", "1", "--seed", "10000",
                "--report", str(report), "--video", str(tmp_path / "videos"), "--no-progress"])
     assert rc == 0
     rep = json.loads(report.read_text())
-    assert rep["world"] == "proxy-real" and rep["method"] == "roboseek" and rep["trials_run"] == 1
-    assert set(rep["step_success"]) == set(STEPS) and 0.0 <= rep["success_rate"] <= 1.0
-    assert rep["perception_noise_m"] == pytest.approx(0.002)
+    assert rep["world"] == "proxy-real" and rep["method"] == "planner" and rep["trials_run"] == 1
+    # measured: the planner under the boundary succeeds on seed 10000 (all five steps in order)
+    assert rep["success_rate"] == 1.0 and rep["step_success"]["close_drawer"] == 1.0
+    assert set(rep["keypoint_error_m"]) == set(STEPS)
+    assert all(v["median"] < 0.08 for v in rep["keypoint_error_m"].values()), rep["keypoint_error_m"]
     t = rep["trials"][0]
-    assert t["seed"] == 10000 and t["control_steps"] > 100 and isinstance(t["success"], bool)
-    video = tmp_path / "videos" / "proxy-real_trial_000.mp4"
+    assert t["seed"] == 10000 and t["control_steps"] > 100 and t["world_draw"]["physics"]["latency_steps"][0] in (1, 2, 3)
+    assert set(t["perceived"]) == {"grasp_handle", "grasp_banana"}
+    video = tmp_path / "videos" / "planner_proxy-real_trial_000.mp4"
     assert video.exists() and video.stat().st_size > 10_000
     assert [p.name for p in (tmp_path / "videos").iterdir()] == [video.name], "no temporary files left"
 
@@ -116,31 +131,28 @@ def test_eval_command_reports_trials_and_renders_a_video(tmp_path):
 @pytest.mark.slow
 @pytest.mark.render
 def test_pipeline_on_a_tiny_budget(tmp_path, capsys):
-    """Captures, reconstruction, CEM on one step, one trial per world with videos (~3 min)."""
+    """Captures, reconstruction, CEM on one step, one trial per world with videos (~4 min)."""
     out = tmp_path / "run"
-    rc = main(["pipeline", "--out", str(out), "--no-finetune", "--views", "8", "--capture-size", "320", "240",
+    rc = main(["pipeline", "--out", str(out), "--views", "8", "--capture-size", "320", "240",
                "--cem-steps", "grasp_handle", "--cem-m", "2", "--cem-k", "1", "--cem-iters", "1", "--trials", "1",
                "--no-progress"])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "RoboSeek pipeline: DrawerPlacing with kinova_gen3" in printed and "eval proxy-real" in printed
     rep = json.loads((out / "report.json").read_text())
-    assert set(rep["stages"]) >= {"capture", "reconstruct", "finetune", "cem", "eval_sim", "eval_proxy-real"}
-    assert rep["stages"]["reconstruct"]["drawer_joint"] == "prismatic"
+    assert set(rep["stages"]) >= {"capture", "reconstruct", "cem", "eval_sim", "eval_proxy-real"}
+    assert rep["stages"]["reconstruct"]["drawer_cabinet_joint"] == "prismatic"
     for obj in ("drawer_cabinet", "banana"):
         assert (out / "packages" / obj / "asset.json").exists()
     att = json.loads((out / "attention.json").read_text())
-    assert list(att["steps"]) == ["grasp_handle"] and len(att["steps"]["grasp_handle"]["residual_in_keypoint_frame"]) == 3
+    assert att["format"] == "roboseek-attention/2" and list(att["steps"]) == ["grasp_handle"]
+    assert len(att["steps"]["grasp_handle"]["residual_in_keypoint_frame"]) == 3
     c = rep["cem"]["grasp_handle"]
     assert c["iterations"] == 1 and c["rollouts"] == 2 + 3
-    assert c["accepted"] == (c["return_final"] >= c["return_keypoint"] + 0.01)
-    from roboseek_ms.cem.pool import auto_workers
-
-    assert rep["stages"]["cem"]["rollout_workers"] == auto_workers(-1, 2)  # shared with worker processes
-    assert (out / "cem" / "grasp_handle.history.png").exists()
+    assert c["accepted"] == (c["return_final"] >= c["return_basis"] + 0.01)
     for world in ("sim", "proxy-real"):
         ev = json.loads((out / f"eval_{world}.json").read_text())
         assert ev["world"] == world and ev["trials_run"] == 1 and set(ev["step_success"]) == set(STEPS)
-        assert (out / "videos" / f"{world}_trial_000.mp4").stat().st_size > 10_000
+        assert (out / "videos" / f"roboseek_{world}_trial_000.mp4").stat().st_size > 10_000
     sim = json.loads((out / "eval_sim.json").read_text())
     assert sim["world_params"]["packages"]["banana"] == str(out / "packages" / "banana"), "sim uses the reconstruction"

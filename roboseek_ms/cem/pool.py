@@ -24,6 +24,11 @@ from pathlib import Path
 
 import torch
 
+from roboseek_ms.cem.objective import StepStart, restore_step_start, rollout_candidates
+from roboseek_ms.execute.reachers import load_reacher
+from roboseek_ms.execute.robot import robot_view
+from roboseek_ms.tasks.registry import make_task_env
+
 
 def auto_workers(requested: int, rollouts_per_iteration: int) -> int:
     """``requested`` >= 0 as given; -1: one worker per spare core, at most 3 (each holds a
@@ -65,11 +70,9 @@ def state_fingerprint(env) -> torch.Tensor:
 
 def _serve(conn, spec: EnvSpec) -> None:
     torch.set_num_threads(1)
-    from roboseek_ms.cem.step import load_reacher, make_task_env, restore_step_start, rollout_candidates
-
     env = make_task_env(spec.env, spec.robot, spec.world, spec.packages_dir)
     try:
-        reacher = load_reacher(env, spec.reacher, spec.robot, spec.checkpoint, spec.extra_spaces)
+        reacher = load_reacher(robot_view(env).facts, spec.reacher, spec.checkpoint, spec.extra_spaces)
         conn.send(("ok", None))
         start = None
         while True:
@@ -78,8 +81,8 @@ def _serve(conn, spec: EnvSpec) -> None:
                 if msg[0] == "close":
                     return
                 if msg[0] == "prepare":
-                    _, step_name, seed, snapshot, keypoint_quat = msg
-                    start = restore_step_start(env, step_name, seed, snapshot, keypoint_quat)
+                    start = msg[1]
+                    restore_step_start(env, start)
                     conn.send(("ok", state_fingerprint(env)))
                 elif msg[0] == "rollout":
                     _, rows, ids, qpos_noise, seed = msg
@@ -91,7 +94,7 @@ def _serve(conn, spec: EnvSpec) -> None:
 
 
 class RolloutPool:
-    """Worker processes for :func:`roboseek_ms.cem.step.step_cem`'s rollouts (module docstring).
+    """Worker processes for :func:`roboseek_ms.cem.refine.refine_step`'s rollouts (module docstring).
     Use as a context manager, or call :meth:`close`."""
 
     def __init__(self, spec: EnvSpec, workers: int):
@@ -127,13 +130,12 @@ class RolloutPool:
             raise RuntimeError(f"CEM rollout worker {i} failed:\n{payload}")
         return payload
 
-    def prepare(self, step_name: str, seed: int, snapshot, keypoint_quat: torch.Tensor, fingerprint: torch.Tensor,
-                atol: float = 1e-5) -> None:
-        """Every worker takes ``snapshot`` (:class:`roboseek_ms.cem.step.EnvSnapshot`, after a
-        reset with ``seed``) as ``step_name``'s start state; each must then match ``fingerprint``
-        (:func:`state_fingerprint` of this process's env)."""
+    def prepare(self, start: StepStart, fingerprint: torch.Tensor, atol: float = 1e-5) -> None:
+        """Every worker takes ``start`` as its step's start state; each must then match
+        ``fingerprint`` (:func:`state_fingerprint` of this process's env)."""
+        step_name, seed = start.step_name, start.seed
         for c in self.conns:
-            c.send(("prepare", step_name, seed, snapshot, keypoint_quat))
+            c.send(("prepare", start))
         for i in range(self.workers):
             theirs = self._recv(i)
             same_shape = theirs.shape == fingerprint.shape and theirs.numel() > 0

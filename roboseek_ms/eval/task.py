@@ -1,19 +1,16 @@
-"""``roboseek eval``: a method on a long-horizon task over N trials, in either world.
+"""``roboseek eval``: a method on a long-horizon task over N trials in one world, under the boundary.
 
-``--method roboseek``: the executor (:mod:`roboseek_ms.execute.executor`) runs the task's steps
-with each step's keypoint = what perception gives of the trial's scene (the env's keypoint plus
-Gaussian noise of ``--perception-noise`` metres per axis; by default none in sim and the world's
-observation noise in proxy-real) moved by the step's CEM residual from ``--attention`` (an
-attention file written by ``roboseek pipeline``, or one ``roboseek cem`` report). Trial i uses
-seed ``seed + i`` (placements, robot noise and, in proxy-real, physics). ``--video DIR`` renders
-the first ``--video-trials`` trials offscreen into ``DIR/<world>_trial_<i>.mp4``.
+The harness (this module) owns the env and the judge; the method (:mod:`roboseek_ms.eval.methods`)
+gets the robot's view only. Trial i uses seed ``seed + i`` (placements, robot noise, and in
+proxy-real the physics and the robot-side gap draw). The pointing prior is the VLM stand-in on the
+trial's true image (``--pixel-noise``, ``--wrong-part-prob``) or answers from ``--prior-file``.
+Per step the judge records the step's predicate when it ends and the keypoint error: the distance
+from the keypoint the method acted at to the step's ground-truth keypoint when the step began.
+``--video DIR`` renders the first ``--video-trials`` trials offscreen.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -21,19 +18,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from roboseek_ms.eval.methods import TrialHooks, load_method, method_names
+from roboseek_ms.eval.video import write_video
+from roboseek_ms.execute.robot import robot_view, true_camera
+from roboseek_ms.perception.pointing import FilePointer, OraclePointer
+from roboseek_ms.tasks.registry import check_env_id, make_task_env
+from roboseek_ms.tasks.steps import step_keypoint_pose
+from roboseek_ms.tasks.world import check_world
 from roboseek_ms.utils.io import save_atomic
-
-METHODS = ("roboseek",)
 
 
 @dataclass(frozen=True)
 class EvalCmd:
-    """Evaluate a method on a task over N trials in the sim or proxy-real world; write a JSON report."""
+    """Evaluate a method on a task over N trials in one world; write a JSON report."""
 
     env: str = "RoboSeek-DrawerPlacing-v1"
     robot: str = "kinova_gen3"
     method: str = "roboseek"
-    world: str = "sim"
+    """roboseek, planner, or any method plugged in through the roboseek_ms.methods entry points."""
+    world: str = "proxy-real"
     trials: int = 20
     seed: int = 10_000
     report: Path | None = None
@@ -41,72 +44,51 @@ class EvalCmd:
     """Folder for mp4s of the first --video-trials trials."""
     video_trials: int = 1
     attention: Path | None = None
-    """Attention file (per-step CEM residuals); without it the keypoints are perception's."""
+    """Attention file (``roboseek pipeline``'s): per-step residuals and derived offsets (roboseek)."""
     packages_dir: Path | None = None
-    """Reconstructed packages for the sim world (``drawer_cabinet/``, ``banana/``)."""
+    """Reconstructed packages for the sim world."""
     reacher: str = "ik"
-    """ik (scripted IK), auto (the actuator inside the spaces it was trained on, IK elsewhere) or
-    actuator. ik is the default: the packaged actuator's training space misses most of this
-    task's keypoints, and auto succeeded less often (25 % against 60 % in sim, 20 trials)."""
+    """ik (scripted IK), auto (the actuator inside its training spaces, IK elsewhere) or actuator."""
     checkpoint: Path | None = None
-    perception_noise: float | None = None
+    prior_file: Path | None = None
+    """Pointing answers per step (Embodied-R1's ``<point>[[x, y]]</point>``) instead of the VLM stand-in."""
+    pixel_noise: float = 4.0
+    """The VLM stand-in's pixel noise, px per image axis (an assumption: see perception.pointing)."""
+    wrong_part_prob: float = 0.1
+    """The VLM stand-in's chance of pointing at another part of the object."""
+    robot_gap: bool = True
+    """Proxy-real's robot-side reality gap (tasks.world.RobotGap); --no-robot-gap turns it off."""
     progress: bool = True
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"--method: unknown method {self.method!r}; valid: {list(METHODS)}")
+        if self.method not in method_names():
+            raise ValueError(f"--method: unknown method {self.method!r}; valid: {method_names()}")
+        check_world(self.world)
         if self.trials < 1:
             raise ValueError(f"--trials must be >= 1, got {self.trials}")
-        if self.perception_noise is not None and self.perception_noise < 0:
-            raise ValueError(f"--perception-noise must be >= 0 metres, got {self.perception_noise}")
+        if self.pixel_noise < 0 or not 0 <= self.wrong_part_prob <= 1:
+            raise ValueError(f"--pixel-noise must be >= 0 and --wrong-part-prob in [0, 1], got {self.pixel_noise}, "
+                             f"{self.wrong_part_prob}")
         if self.report is not None and Path(self.report).suffix != ".json":
             raise ValueError(f"--report must name a .json file, got {str(self.report)!r}")
 
 
-def load_attention(path: Path | None, step_names: list[str]) -> dict[str, list[float]]:
-    """Per-step residuals from an attention file or a ``roboseek cem`` report."""
-    if path is None:
-        return {}
-    from roboseek_ms.utils.io import read_json
+def _distractors(env):
+    """Other parts of each step's object, world frame: its other keypoints (the wrong parts a VLM
+    points at)."""
+    u = env.unwrapped
 
-    d = read_json(Path(path))
-    if "steps" in d and isinstance(d["steps"], dict):
-        items = d["steps"]
-    elif "step" in d and "residual_in_keypoint_frame" in d:
-        items = {d["step"]: d}
-    else:
-        raise ValueError(f"{path}: neither an attention file (field 'steps') nor a cem report (field 'step')")
-    out = {}
-    for name, entry in items.items():
-        if name not in step_names:
-            raise KeyError(f"{path}: field 'steps.{name}': unknown step {name!r}; valid steps: {step_names}")
-        r = entry.get("residual_in_keypoint_frame") if isinstance(entry, dict) else None
-        if r is None or len(r) != 3 or not all(np.isfinite(float(x)) for x in r):
-            raise ValueError(f"{path}: field 'steps.{name}.residual_in_keypoint_frame' must be 3 finite numbers, got {r!r}")
-        out[name] = [float(x) for x in r]
-    return out
+    def f(step, e):
+        names = [n for n in u.keypoint_names(step.object) if n != step.keypoint and n not in u.DERIVED_KEYPOINTS.get(step.object, ())]
+        p0 = step_keypoint_pose(u, step)[0][e]
+        pts = [u.keypoint_pose(step.object, n)[0][e] for n in names]
+        return [p.cpu().numpy() for p in pts if float(torch.linalg.norm(p - p0)) >= 0.02]
 
-
-def write_video(frames: list[np.ndarray], out: Path, fps: int = 20) -> Path:
-    """mp4 from RGB frames, written beside ``out`` and moved into place."""
-    from mani_skill.utils.visualization.misc import images_to_video
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".video-", dir=out.parent))
-    try:
-        images_to_video(frames, str(tmp), "video", fps=fps, verbose=False)
-        os.replace(tmp / "video.mp4", out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return out
+    return f
 
 
 def evaluate_task(cfg: EvalCmd) -> dict:
     from tqdm.auto import tqdm
-
-    from roboseek_ms.cem.step import load_reacher, make_task_env
-    from roboseek_ms.eval.video import check_env_id
-    from roboseek_ms.execute.executor import KeypointSource, execute_task
 
     check_env_id(cfg.env)
     render = cfg.video is not None and cfg.video_trials > 0
@@ -114,15 +96,16 @@ def evaluate_task(cfg: EvalCmd) -> dict:
         from roboseek_ms.utils.render_device import require_render_device
 
         require_render_device()
-    env = make_task_env(cfg.env, cfg.robot, cfg.world, cfg.packages_dir if cfg.world == "sim" else None, render=render)
+    kw = {} if cfg.world != "proxy-real" else {"robot_gap": cfg.robot_gap}
+    env = make_task_env(cfg.env, cfg.robot, cfg.world, cfg.packages_dir if cfg.world == "sim" else None, render=render, **kw)
     t0 = time.time()
     trials, videos = [], []
     try:
         u = env.unwrapped
-        residuals = load_attention(cfg.attention, u.step_names)
-        reacher = load_reacher(env, cfg.reacher, cfg.robot, cfg.checkpoint)
-        noise = cfg.perception_noise if cfg.perception_noise is not None else float(getattr(u, "obs_noise_std", 0.0))
-        bar = tqdm(range(cfg.trials), disable=not cfg.progress, desc=f"eval {cfg.world}", unit="trial")
+        method = load_method(cfg.method, attention=cfg.attention, reacher=cfg.reacher, checkpoint=cfg.checkpoint)
+        prepared = method.prepare(cfg.env, cfg.robot, u.step_names)
+        file_pointer = FilePointer(cfg.prior_file, u.step_names) if cfg.prior_file is not None else None
+        bar = tqdm(range(cfg.trials), disable=not cfg.progress, desc=f"eval {cfg.method} {cfg.world}", unit="trial")
         for i in bar:
             seed = cfg.seed + i
             env.reset(seed=seed)
@@ -131,32 +114,47 @@ def evaluate_task(cfg: EvalCmd) -> dict:
             if render and i < cfg.video_trials:
                 frames.append(_frame(env))
                 on_step = lambda fr=frames: fr.append(_frame(env))  # noqa: E731
-            ks = KeypointSource(residuals, noise, torch.Generator().manual_seed(seed))
-            r = execute_task(env, ks, reacher, on_step=on_step)
-            trial = {"seed": seed, "success": bool(r["success"][0]),
-                     "step_success": {k: bool(v[0]) for k, v in r["step_success"].items()},
-                     "step_steps": {o.name: int(o.steps[0]) for o in r["steps"]},
-                     "actuator_fraction": {o.name: o.actuator_fraction for o in r["steps"]},
-                     "control_steps": r["elapsed_steps"], "drawer_opening_m": float(u.drawer_opening[0])
-                     if hasattr(u, "drawer_opening") else None}
+            robot = robot_view(env, seed, on_step=on_step)
+            pointer = file_pointer or OraclePointer(
+                lambda st, e: step_keypoint_pose(u, st)[0][e].cpu().numpy(), lambda: true_camera(env),
+                cfg.pixel_noise, cfg.wrong_part_prob, _distractors(env), seed=seed)
+            truth, judged = {}, {}
+
+            def before(step):
+                truth[step.name] = step_keypoint_pose(u, step)[0][0].cpu()
+
+            def after(step, outcome):
+                err = float(torch.linalg.norm(torch.tensor(outcome.keypoint_pos[0]) - truth[step.name]))
+                judged[step.name] = {"success": bool(step.success(u)[0]), "keypoint_error_m": err,
+                                     "control_steps": int(outcome.steps[0]), "held": bool(outcome.held[0]),
+                                     "actuator_fraction": outcome.actuator_fraction}
+
+            out = method.run_trial(robot, u.task_steps, pointer, TrialHooks(before, after))
+            info = u.get_info()
+            trial = {"seed": seed, "success": bool(info["success"][0]),
+                     "step_success": {k: v["success"] for k, v in judged.items()}, "steps": judged,
+                     "perceived": out.get("perceived", {}), "control_steps": int(u.elapsed_steps.max()),
+                     "world_draw": {k: u.world_params[k] for k in ("physics", "robot")}}
             if frames:
-                path = write_video(frames, Path(cfg.video) / f"{cfg.world}_trial_{i:03d}.mp4")
+                path = write_video(frames, Path(cfg.video) / f"{cfg.method}_{cfg.world}_trial_{i:03d}.mp4")
                 trial["video"] = str(path)
                 videos.append(str(path))
             trials.append(trial)
             bar.set_postfix(success=f"{np.mean([t['success'] for t in trials]):.2f}")
-        world_params = {k: v for k, v in getattr(u, "world_params", {}).items() if k != "physics"}
+        world_params = {k: v for k, v in u.world_params.items() if k not in ("physics", "robot")}
+        prior = file_pointer.error_model() if file_pointer else {"kind": "oracle", "pixel_noise_px": cfg.pixel_noise,
+                                                                  "wrong_part_prob": cfg.wrong_part_prob}
     finally:
         env.close()
-    names = list(trials[0]["step_success"])
+    names = list(u.step_names)
+    errs = {n: [t["steps"][n]["keypoint_error_m"] for t in trials if n in t["steps"]] for n in names}
     return {
-        "command": "eval",
-        "env": cfg.env, "robot": cfg.robot, "method": cfg.method, "world": cfg.world,
+        "command": "eval", "env": cfg.env, "robot": cfg.robot, "method": cfg.method, "world": cfg.world,
         "trials_run": len(trials), "seed": cfg.seed,
         "success_rate": float(np.mean([t["success"] for t in trials])),
-        "step_success": {n: float(np.mean([t["step_success"][n] for t in trials])) for n in names},
-        "residuals": residuals, "perception_noise_m": noise, "reacher": cfg.reacher,
-        "world_params": world_params, "videos": videos,
+        "step_success": {n: float(np.mean([t["step_success"].get(n, False) for t in trials])) for n in names},
+        "keypoint_error_m": {n: {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))} for n, v in errs.items() if v},
+        "prior": prior, "method_prepared": prepared, "world_params": world_params, "videos": videos,
         "wall_time_s": time.time() - t0,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
         "trials": trials,
@@ -171,8 +169,10 @@ def _frame(env) -> np.ndarray:
 
 def summary(rep: dict) -> str:
     steps = ", ".join(f"{k} {100 * v:.0f}%" for k, v in rep["step_success"].items())
+    errs = ", ".join(f"{k} {1000 * v['median']:.0f}" for k, v in rep.get("keypoint_error_m", {}).items())
     return (f"{rep['method']} on {rep['env']} ({rep['world']}, {rep['trials_run']} trials from seed {rep['seed']}): "
-            f"success {100 * rep['success_rate']:.0f}%; steps: {steps} ({rep['wall_time_s']:.0f} s)")
+            f"success {100 * rep['success_rate']:.0f}%; steps: {steps}; median keypoint error (mm): {errs} "
+            f"({rep['wall_time_s']:.0f} s)")
 
 
 def run_eval_cmd(cfg: EvalCmd) -> dict:
@@ -182,4 +182,4 @@ def run_eval_cmd(cfg: EvalCmd) -> dict:
     return rep
 
 
-__all__ = ["EvalCmd", "evaluate_task", "load_attention", "run_eval_cmd", "summary", "write_video"]
+__all__ = ["EvalCmd", "evaluate_task", "run_eval_cmd", "summary"]

@@ -12,7 +12,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from roboseek_ms.agents import ROBOT_UIDS
+from roboseek_ms.tasks.registry import env_ids as roboseek_env_ids  # noqa: F401  (the old name)
+from roboseek_ms.tasks.registry import make_env
 from roboseek_ms.utils.render_device import require_render_device
 
 POLICIES = ("actuator", "ik", "random", "zero")
@@ -28,42 +29,18 @@ class EpisodeSummary:
     orientation_error_rad: float | None
 
 
-def roboseek_env_ids() -> list[str]:
-    import roboseek_ms  # noqa: F401
+def write_video(frames: list[np.ndarray], out: Path, fps: int = 20) -> Path:
+    """mp4 from RGB frames, written beside ``out`` and moved into place (the one mp4 writer)."""
+    from mani_skill.utils.visualization.misc import images_to_video
 
-    return sorted(k for k in gym.registry if k.startswith("RoboSeek-") or k.startswith("roboseek_ms:"))
-
-
-def check_env_id(env_id: str) -> str:
-    import roboseek_ms  # noqa: F401
-
-    bare = env_id.split(":", 1)[1] if env_id.startswith("roboseek_ms:") else env_id
-    if bare not in gym.registry:
-        raise ValueError(f"unknown env id {env_id!r}; valid: {roboseek_env_ids()}")
-    return bare
-
-
-def check_robot_uid(uid: str) -> str:
-    if uid not in ROBOT_UIDS:
-        raise ValueError(f"unknown robot uid {uid!r}; valid: {list(ROBOT_UIDS)}")
-    return uid
-
-
-def make_env(env_id: str, robot: str, control_mode: str = "pd_joint_delta_pos", **kwargs):
-    """gym.make with clear errors for unknown ids, uids and controllers."""
-    bare = check_env_id(env_id)
-    check_robot_uid(robot)
-    from mani_skill.agents.registration import REGISTERED_AGENTS
-
-    agent_cls = REGISTERED_AGENTS[robot].agent_cls
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".video-", dir=out.parent))
     try:
-        env = gym.make(bare, robot_uids=robot, control_mode=control_mode, **kwargs)
-    except AssertionError as e:
-        if "not in supported modes" in str(e) or control_mode not in str(e):
-            modes = sorted(agent_cls._controller_configs.fget(agent_cls.__new__(agent_cls)).keys())
-            raise ValueError(f"unknown controller {control_mode!r} for {robot}; valid: {modes}") from e
-        raise
-    return env
+        images_to_video(frames, str(tmp), "video", fps=fps, verbose=False)
+        os.replace(tmp / "video.mp4", out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
 
 
 def record_episode(

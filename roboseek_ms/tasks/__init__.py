@@ -1,8 +1,8 @@
-"""ManiSkill tasks of RoboSeek (registered on import)."""
+"""ManiSkill tasks of RoboSeek (registered on import): Reach, and one module per long-horizon task
+under ``kinova_gen3/`` and ``piper/`` on the task base (:mod:`roboseek_ms.tasks.base`)."""
 
-from roboseek_ms.tasks.drawer_placing import DrawerPlacingEnv
+from roboseek_ms.tasks import kinova_gen3, piper  # noqa: F401
+from roboseek_ms.tasks.kinova_gen3.drawer_placing import DrawerPlacingEnv
 from roboseek_ms.tasks.reach import ReachEnv
 
-ENV_IDS = ("RoboSeek-Reach-v1", "RoboSeek-DrawerPlacing-v1")
-
-__all__ = ["ReachEnv", "DrawerPlacingEnv", "ENV_IDS"]
+__all__ = ["ReachEnv", "DrawerPlacingEnv"]

@@ -81,3 +81,17 @@ def reach_reward(terms: dict[str, torch.Tensor], w: ReachRewardWeights) -> torch
     r_ori = -w.w_ori * terms["ori_err"]
     r_act = -w.w_l2 * terms["action_l2"] - w.w_rate * terms["action_rate"] - w.w_vel * terms["joint_vel"]
     return r_dist + r_ori + r_act
+
+
+# ---------------------------------------------------------------------- long-horizon step terms
+def distance_to_points(pos: torch.Tensor, frame: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """pos [N, 3] (world), frame [N, 4, 4] (an object's pose), points [P, 3] (its surface, in its
+    frame) -> [N] m from each pos to the nearest surface point: a shaped term toward what is to be
+    grasped that knows nothing of any keypoint."""
+    world = points[None] @ frame[:, :3, :3].transpose(1, 2) + frame[:, None, :3, 3]  # [N, P, 3]
+    return torch.linalg.norm(world - pos[:, None], dim=-1).amin(-1)
+
+
+def distance_to_box(p: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """p [N, 3] in a box's frame, its corners lo, hi [3] -> [N] m from p to the box (0 inside)."""
+    return torch.linalg.norm(torch.maximum(lo - p, torch.zeros_like(p)) + torch.maximum(p - hi, torch.zeros_like(p)), dim=-1)

@@ -1,13 +1,21 @@
 """Task steps: the unit a long-horizon task is made of (DESIGN.md, "Task step").
 
-A step names the asset it acts on, the semantic keypoint of that asset's package (or a target
-derived from it, such as "where the handle is when the drawer is open"), a gripper mode, a
-task-completion reward and a success predicate over batched tensors, and a budget of control
-steps. CEM centres its prior on :func:`step_keypoint_pose`; the executor drives the TCP there.
+A step names the asset it acts on and the semantic keypoint of that asset's package, a gripper
+mode, a task-completion reward and a success predicate over batched tensors (both read the
+simulator's state: the reward serves CEM and training in the sim world, the predicate the judge),
+and a budget of control steps.
 
-Envs that expose steps implement ``task_steps`` (a tuple of :class:`TaskStep`) and
-``keypoint_pose(object, keypoint) -> (pos [N, 3], quat [N, 4])``; :class:`StepsMixin` gives
-``step_by_name`` and ``step_names``.
+Where the step's keypoint comes from when a method runs it:
+
+- ``frame is None``: *perceived* on the task camera's image (a prior's 2-D point lifted with
+  depth), with its orientation from the local geometry of the point cloud (``orient``);
+- ``frame = "<earlier step>"``: *derived* from what the robot did: a pose offset in the frame of
+  the TCP pose where that earlier step ended (by the robot's own forward kinematics). Where the
+  handle ended up after the pull, say, is where the robot's hand ended up, not a reading of the
+  drawer's joint. The offset is the method's to find (CEM refines it in the sim world).
+
+The env's own pose of the step's keypoint (:func:`step_keypoint_pose`) is ground truth: the judge,
+the VLM stand-in's answers and the sim world's rewards may read it, a method in proxy-real may not.
 """
 
 from __future__ import annotations
@@ -18,6 +26,11 @@ from typing import Callable
 import torch
 
 GRIPPER_MODES = ("open_then_close", "closed", "release")
+ORIENT_RULES = ("front", "top_down_across", "down")
+"""How a perceived keypoint's orientation follows from the point cloud around it
+(:mod:`roboseek_ms.perception.geometry`): ``front`` (approach against the surface normal, the TCP's
+y up: a handle on a front), ``top_down_across`` (the TCP pointing down, the fingers closing across
+the object's long axis), ``down`` (pointing down, no yaw)."""
 
 
 @dataclass(frozen=True)
@@ -31,20 +44,37 @@ class TaskStep:
     """``open_then_close``: open until the keypoint is reached, then close; ``closed``: closed
     throughout (pushing, or carrying what is already held); ``release``: open at the end."""
     reward: Callable[[object], torch.Tensor]
-    """env -> [num_envs] float, a pure task-completion reward."""
+    """env -> [num_envs] float, a task-completion reward over the simulator's state (never a
+    distance to a keypoint the env knows)."""
     success: Callable[[object], torch.Tensor]
-    """env -> [num_envs] bool."""
+    """env -> [num_envs] bool: the judge's predicate. It never ends a step."""
     budget: int = 60
     """Control steps (20 Hz) the step may take."""
     motion: Callable | None = None
-    """``(env, pos [N, 3], quat [N, 4]) -> [Waypoint]``: how the TCP moves to act at the keypoint,
-    when the gripper mode's default (:func:`roboseek_ms.execute.executor.step_motion`) does not fit."""
+    """``(pos [N, 3], quat [N, 4], memory) -> [Waypoint]``: how the TCP moves to act at the keypoint,
+    when the gripper mode's default (:func:`roboseek_ms.tasks.motion.step_motion`) does not fit.
+    ``memory`` holds the episode's earlier steps' records (the robot's own)."""
+    frame: str | None = None
+    """None: the keypoint is perceived; else the earlier step in whose end TCP frame it is derived."""
+    orient: str = "down"
+    """For a perceived keypoint: how its orientation follows from the point cloud (ORIENT_RULES)."""
+    offset: tuple | None = None
+    """For a derived keypoint: the task's nominal ((x, y, z) m, (w, x, y, z)) in ``frame``'s end TCP
+    frame, what a method starts from (the task designer's plan: "pull 15 cm back")."""
 
     def __post_init__(self):
         if self.gripper not in GRIPPER_MODES:
             raise ValueError(f"step {self.name!r}: gripper {self.gripper!r}; valid: {list(GRIPPER_MODES)}")
         if self.budget <= 0:
             raise ValueError(f"step {self.name!r}: budget must be > 0, got {self.budget}")
+        if self.frame is not None and self.offset is None:
+            raise ValueError(f"step {self.name!r}: a derived step (frame {self.frame!r}) needs a nominal offset")
+        if self.orient not in ORIENT_RULES:
+            raise ValueError(f"step {self.name!r}: orient {self.orient!r}; valid: {list(ORIENT_RULES)}")
+
+    @property
+    def perceived(self) -> bool:
+        return self.frame is None
 
 
 class StepsMixin:
@@ -64,7 +94,8 @@ class StepsMixin:
 
 
 def step_keypoint_pose(env, step: TaskStep | str) -> tuple[torch.Tensor, torch.Tensor]:
-    """The current world pose of ``step``'s keypoint: (pos [N, 3], quat [N, 4] wxyz)."""
+    """The ground-truth world pose of ``step``'s keypoint now: (pos [N, 3], quat [N, 4] wxyz).
+    For the judge, the VLM stand-in and the sim world; never handed to a method in proxy-real."""
     env = getattr(env, "unwrapped", env)
     if isinstance(step, str):
         step = env.step_by_name(step)

@@ -96,3 +96,9 @@ def quat_slerp(a: torch.Tensor, b: torch.Tensor, t: float) -> torch.Tensor:
     wb = torch.where(small, torch.full_like(s, t), torch.sin(t * theta) / torch.where(small, torch.ones_like(s), s))
     q = wa * a + wb * b
     return q / q.norm(dim=-1, keepdim=True)
+
+
+def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
+    """Rotations about the world z axis by ``yaw`` [N] (rad) -> quaternions [N, 4] (wxyz)."""
+    z = torch.zeros_like(yaw)
+    return torch.stack([torch.cos(yaw / 2), z, z, torch.sin(yaw / 2)], -1)

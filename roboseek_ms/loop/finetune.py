@@ -1,5 +1,5 @@
 """Fine-tuning the actuator around a step's prior (RoboSeek trains the actuator on keypoints
-drawn uniformly around the prior's mean mu0).
+drawn uniformly around the step's prior mean mu0).
 
 A short DAgger run on the kinematic twin (:mod:`roboseek_ms.rl.imitation`), starting from the
 given (default: packaged) actuator, with Reach keypoints uniform over a box of half-side
@@ -17,6 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
+from roboseek_ms.rl.imitation import ImitationConfig, held_out_success, pretrain_from_ik
+from roboseek_ms.rl.twin import KinematicReachEnv
 from roboseek_ms.tasks.attention import AttentionSpace
 from roboseek_ms.utils.io import save_atomic
 
@@ -26,10 +29,6 @@ def finetune_actuator(robot: str, space: AttentionSpace, steps: int, checkpoint:
     """DAgger on the twin over ``space`` for ``steps`` twin steps. Returns ``checkpoint`` (the
     fine-tuned weights, written atomically to ``out`` or a temporary file), ``space``, the
     held-out twin success before and after, and the wall time."""
-    from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
-    from roboseek_ms.rl.imitation import ImitationConfig, held_out_success, pretrain_from_ik
-    from roboseek_ms.rl.twin import KinematicReachEnv
-
     if steps <= 0:
         raise ValueError(f"fine-tuning needs steps > 0, got {steps}")
     src = Path(checkpoint) if checkpoint is not None else packaged_checkpoint(robot)
@@ -57,26 +56,3 @@ def prior_space(pos, quat, prior_noise: float) -> AttentionSpace:
     q = np.asarray(quat, dtype=float)
     return AttentionSpace(center_pos=tuple(map(float, pos)), center_quat=tuple(map(float, q / np.linalg.norm(q))),
                           half_extents=(half, half, half), cone_half_angle=0.15, twist_half_range=0.15)
-
-
-def finetune_around_step(env, step_name: str, robot: str, prior_noise: float, seed: int, steps: int,
-                         checkpoint: Path | None = None, progress: bool = True, reacher=None) -> dict:
-    """Fine-tune around the prior of ``step_name`` as :func:`roboseek_ms.cem.step.step_cem` draws
-    it for ``seed`` (the same oracle and seed, from the same start state)."""
-    from roboseek_ms.cem.step import run_to_step, step_prior
-    from roboseek_ms.execute.executor import IKReacher, to_base
-    from roboseek_ms.tasks.steps import step_keypoint_pose
-
-    u = env.unwrapped
-    step = u.step_by_name(step_name)
-    run_to_step(env, step_name, seed, reacher or IKReacher(env))
-    p, q = step_keypoint_pose(u, step)
-    mu0 = step_prior(u, step, prior_noise, seed).float()
-    pb, qb = to_base(u, mu0[None].to(p.device), q)
-    space = prior_space(pb[0].cpu().numpy(), qb[0].cpu().numpy(), prior_noise)
-    rep = finetune_actuator(robot, space, steps, checkpoint, seed=seed, progress=progress)
-    rep["step"] = step_name
-    return rep
-
-
-__all__ = ["finetune_actuator", "finetune_around_step", "prior_space"]

@@ -1,0 +1,1 @@
+"""The paper's "Embodied-R1 + motion planner" baseline."""

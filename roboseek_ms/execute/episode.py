@@ -1,0 +1,98 @@
+"""A whole episode: a task's steps in order, each step's keypoint asked when it starts.
+
+:class:`KeypointSource` is the method side of the boundary: it sees the robot's view only. A
+perceived step's keypoint is the pointing prior's pixel on this trial's task camera image, lifted
+with the robot's own (noisy) depth and (slightly wrong) calibration, its orientation from the
+point cloud around it, moved by the step's residual (learned by CEM, in the keypoint's frame). A
+derived step's keypoint is an offset in the frame where an earlier step's TCP ended
+(:mod:`roboseek_ms.tasks.steps`).
+
+:func:`execute_task` runs the steps; ``after_step(step, outcome)`` lets the harness judge each
+step as it ends (it reads the env; the executor never does).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from roboseek_ms.execute.robot import RobotView
+from roboseek_ms.execute.runner import StepOutcome, run_step
+from roboseek_ms.perception.geometry import orientation
+from roboseek_ms.perception.priors import lift
+from roboseek_ms.tasks.steps import TaskStep
+from roboseek_ms.utils.geometry import quat_mul, quat_to_matrix
+
+
+@dataclass
+class KeypointSource:
+    """Keypoints from what the robot sees and did (module docstring). ``pointer``: the pointing
+    prior (:mod:`roboseek_ms.perception.pointing`); ``residuals[step]``: position offsets [3] in the
+    perceived keypoint's frame; ``offsets[step]``: (position [3], quat [4]) in the frame step's
+    end TCP frame, for derived steps."""
+
+    pointer: object | None = None
+    residuals: dict[str, Sequence[float]] = field(default_factory=dict)
+    offsets: dict[str, tuple[Sequence[float], Sequence[float]]] = field(default_factory=dict)
+    perceived: dict[str, list] = field(default_factory=dict)
+    """Filled as the steps run: the pixel and the lifted point of each perceived step, per env."""
+
+    def __call__(self, robot: RobotView, step: TaskStep, memory: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        if step.perceived:
+            return self._perceive(robot, step)
+        if step.frame not in memory:
+            raise KeyError(f"step {step.name!r} is derived in the frame of {step.frame!r}, which has not run")
+        if step.name not in self.offsets:
+            raise KeyError(f"step {step.name!r}: no offset in {step.frame!r}'s frame (the attention file's "
+                           f"'offset' of the step, or the task's nominal one)")
+        rec = memory[step.frame]
+        off_p, off_q = self.offsets[step.name]
+        off_p = torch.as_tensor(off_p, dtype=torch.float32).reshape(1, 3, 1)
+        off_q = torch.as_tensor(off_q, dtype=torch.float32).reshape(1, 4).expand(rec.tcp_quat.shape[0], 4)
+        pos = rec.tcp_pos + (quat_to_matrix(rec.tcp_quat) @ off_p)[..., 0]
+        return pos, quat_mul(rec.tcp_quat, off_q)
+
+    def _perceive(self, robot: RobotView, step: TaskStep) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.pointer is None:
+            raise ValueError(f"step {step.name!r} is perceived and the keypoint source has no pointing prior")
+        views = robot.camera()
+        base = robot.facts.base_pos.numpy().astype(float)
+        ps, qs, rows = [], [], []
+        for e, view in enumerate(views):
+            uv = self.pointer.pixel(step, view, e)
+            p = lift(uv, view)
+            q = orientation(step.orient, view, p, base)
+            ps.append(p)
+            qs.append(q)
+            rows.append({"uv": np.asarray(uv).tolist(), "point": np.asarray(p).tolist(), "quat": np.asarray(q).tolist(),
+                         "wrong_part": bool(getattr(self.pointer, "last_wrong", False))})
+        self.perceived[step.name] = rows
+        pos = torch.as_tensor(np.stack(ps), dtype=torch.float32)
+        quat = torch.as_tensor(np.stack(qs), dtype=torch.float32)
+        if step.name in self.residuals:
+            d = torch.as_tensor(self.residuals[step.name], dtype=torch.float32).reshape(1, 3, 1)
+            pos = pos + (quat_to_matrix(quat) @ d)[..., 0]
+        return pos, quat
+
+
+def execute_task(robot: RobotView, steps: Sequence[TaskStep], keypoints: Callable, reacher,
+                 previous: TaskStep | None = None, memory: dict | None = None,
+                 after_step: Callable | None = None, before_step: Callable | None = None) -> dict:
+    """Run ``steps`` in order from where the robot is. ``keypoints(robot, step, memory) -> (pos
+    [N, 3], quat [N, 4])`` is asked when each step starts; ``previous``: the step that ran just
+    before the first (for the transition). Returns per-step outcomes and the episode memory."""
+    memory = {} if memory is None else memory
+    outcomes: list[StepOutcome] = []
+    for step in steps:
+        if before_step is not None:
+            before_step(step)
+        pos, quat = keypoints(robot, step, memory)
+        outcome, _ = run_step(robot, step, pos, quat, reacher, previous, memory)
+        outcomes.append(outcome)
+        if after_step is not None:
+            after_step(step, outcome)
+        previous = step
+    return {"steps": outcomes, "memory": memory}

@@ -1,0 +1,227 @@
+"""Reachers: what drives the TCP to a waypoint, from the robot's own sensors (:class:`RobotView`).
+
+:class:`ActuatorReacher` (the learned transformer actuator), :class:`IKReacher` (the scripted
+reference) and :class:`AutoReacher` (the actuator where the waypoint lies in the attention spaces
+it was trained on, IK elsewhere; the runner reports what each step used). :func:`load_reacher`
+builds one by name, reading an actuator's training space from its checkpoint.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal, Sequence
+
+import torch
+
+from roboseek_ms.agents.kinematics import homogeneous, solve_ik
+from roboseek_ms.execute.robot import RobotFacts, RobotView, to_base
+from roboseek_ms.execute.scripted import IKReachPolicy
+from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
+from roboseek_ms.tasks.attention import AttentionSpace
+from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
+from roboseek_ms.utils.geometry import matrix_to_quat, quat_slerp, quat_to_matrix
+
+ReacherKind = Literal["ik", "auto", "actuator"]
+REACHERS = ("ik", "auto", "actuator")
+
+
+class IKReacher:
+    """The scripted reference: IK to the waypoint, then joint steps towards the solution."""
+
+    name = "ik"
+    JUMP = 0.5
+    """rad: a plain IK solution that moves any joint further than this is checked against the
+    solutions continued along the line and from other starts, and the nearest valid one wins."""
+    VIA_JUMP = 1.5
+    """rad: a via point whose solution moves a joint further than this is dropped (a turn of the
+    hand by 15 degrees near the Gen3's elbow limit takes up to about 1.4 rad)."""
+
+    def __init__(self, facts: RobotFacts, gain: float = 0.7):
+        # a gain below 1 keeps the loop stable under proxy-real's control latency
+        self.policy = IKReachPolicy(facts.uid, facts.arm_delta_limit, gain=gain)
+        rest = facts.rest_qpos.double()[: self.policy.model.chain.dof]
+        model = self.policy.model
+        lower, upper = model.lower, model.upper
+        full_turn = (upper - lower) >= 2 * torch.pi - 1e-6
+
+        def path_dip(qpos, q):
+            """[B, K]: how far (m) any link dips, on the joint-space line qpos -> q, below the lower
+            of its heights at the two ends, or below the table top (z = 0)."""
+            b, k, dof = q.shape
+            ts = torch.linspace(0.0, 1.0, 9, dtype=torch.float64)
+            path = qpos[:, None, None] + (q[:, :, None] - qpos[:, None, None]) * ts[None, None, :, None]
+            links = model.chain.forward(path.reshape(-1, dof), all_links=True)
+            z = torch.stack([t[:, 2, 3] for name, t in links.items() if name != model.chain.root], -1)
+            z = z.reshape(b, k, len(ts), -1)
+            floor = torch.minimum(torch.minimum(z[:, :, :1], z[:, :, -1:]), torch.zeros(()) + 1.0).clamp(min=0.0)
+            return (floor - z).clamp(min=0).amax((-1, -2))
+
+        def solve_clear(qpos, key_pos, key_quat):
+            # several IK solutions (continued along the line from where the TCP is, so that it
+            # stays on the arm's branch; from the rest pose; from perturbed starts), then the
+            # valid one whose joint-space path keeps every link out of the table and out of a
+            # dip below its two ends (a flipped wrist sweeps the hand down through the table),
+            # nearest to where the arm is
+            qpos = qpos.double()
+            b, dof = qpos.shape
+            goal = homogeneous(quat_to_matrix(key_quat.double()), key_pos.double())
+            # first the plain solve from where the arm is; kept where it is valid and its path clear
+            q1, pe1, re1 = solve_ik(model.chain, goal, qpos, lower, upper, iters=100)
+            d = q1 - qpos
+            q1 = torch.where(full_turn, (qpos + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), q1)
+            # ... and where it stays near: a solve that jumps far in joint space for a short move
+            # has flipped to another branch, and the flip sweeps the hand through the scene
+            keep = ((pe1 < 0.003) & (re1 < 0.03) & (path_dip(qpos, q1[:, None])[:, 0] < 0.01)
+                    & ((q1 - qpos).abs().amax(-1) <= self.JUMP))
+            if keep.all():
+                self.policy.ik_position_error, self.policy.ik_rotation_error = pe1, re1
+                return q1
+            tcp = model.chain.forward(qpos)
+            p0, q0w = tcp[:, :3, 3], matrix_to_quat(tcp[:, :3, :3])
+            q = qpos
+            for t in (0.2, 0.4, 0.6, 0.8):
+                g = homogeneous(quat_to_matrix(quat_slerp(q0w, key_quat.double(), t)), p0 + (key_pos.double() - p0) * t)
+                q, _, _ = solve_ik(model.chain, g, q, lower, upper, iters=40)
+            gen = torch.Generator().manual_seed(0)  # the same perturbations every solve: a trial
+            # does not depend on what the reacher solved before it
+            starts = [q, rest.expand(b, dof)] + [
+                (base + torch.randn(b, dof, generator=gen, dtype=torch.float64) * 0.5).clamp(lower, upper)
+                for base in (qpos, rest) for _ in range(3)]
+            k = len(starts)
+            qs, pes, res = solve_ik(model.chain, goal.repeat_interleave(k, 0), torch.stack(starts, 1).reshape(b * k, dof),
+                                    lower, upper, iters=100)
+            qs, pes, res = qs.reshape(b, k, dof), pes.reshape(b, k), res.reshape(b, k)
+            d = qs - qpos[:, None]
+            qs = torch.where(full_turn, (qpos[:, None] + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), qs)
+            qs, pes, res = torch.cat([q1[:, None], qs], 1), torch.cat([pe1[:, None], pes], 1), torch.cat([re1[:, None], res], 1)
+            ok = (pes < 0.003) & (res < 0.03)
+            dip = path_dip(qpos, qs)
+            score = torch.where(ok, (qs - qpos[:, None]).abs().sum(-1) + 100.0 * dip, 1e3 + pes * 1e3 + res * 1e2)
+            best = torch.where(keep, torch.zeros_like(score[:, 0], dtype=torch.long), score.argmin(1))
+            sel = torch.arange(b)
+            pe, re, q = pes[sel, best], res[sel, best], qs[sel, best]
+            # a via point is local: one the arm reaches only far away in joint space (another
+            # branch: the flip sweeps the hand through the scene) or not at all is dropped, and
+            # the arm stays where it is
+            via = self._via if self._via is not None and self._via.shape[0] == b else torch.zeros(b, dtype=torch.bool)
+            drop = via & ((pe >= 0.003) | (re >= 0.03) | ((q - qpos).abs().amax(-1) > self.VIA_JUMP))
+            self.policy.ik_position_error = torch.where(drop, torch.full_like(pe, float("inf")), pe)
+            self.policy.ik_rotation_error = re
+            return torch.where(drop[:, None], qpos, q)
+
+        self.policy.solve = solve_clear
+        self._via: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        self.policy._key = None
+
+    def set_via(self, via: torch.Tensor | None) -> None:
+        """[N] bool: which envs' current targets are via points (see :class:`Waypoint`)."""
+        self._via = None if via is None else via.cpu().bool()
+
+    @property
+    def unreachable(self) -> torch.Tensor | None:
+        """[N] bool: the last target's IK solution misses it (by 5 mm or 0.05 rad)."""
+        pe, re = self.policy.ik_position_error, self.policy.ik_rotation_error
+        return None if pe is None else (pe > 0.005) | (re > 0.05)
+
+    def arm_action(self, robot: RobotView, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+        pos_b, quat_b = to_base(robot.facts, pos.cpu(), quat.cpu())
+        return self.policy(robot.joint_positions().cpu(), pos_b, quat_b)[:, :-1]
+
+    def covers(self, pos, quat) -> torch.Tensor:
+        return torch.ones(pos.shape[0], dtype=torch.bool)
+
+
+class ActuatorReacher:
+    """The learned actuator: its inputs built from the arm's joints, the last action and the
+    waypoint in the robot base frame. ``spaces``: the attention spaces it was trained on (for
+    :class:`AutoReacher`)."""
+
+    name = "actuator"
+
+    def __init__(self, policy, spaces: Sequence[AttentionSpace] = ()):
+        self.policy = policy
+        self.n = policy.cfg.num_joints
+        self.spaces = list(spaces)
+        self.prev: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        self.prev = None
+
+    @torch.no_grad()
+    def arm_action(self, robot: RobotView, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+        pos_b, quat_b = to_base(robot.facts, pos.cpu().float(), quat.cpu().float())
+        q = robot.joint_positions()[:, : self.n].cpu().float()
+        if self.prev is None or self.prev.shape[0] != q.shape[0]:
+            self.prev = torch.zeros(q.shape[0], self.n)
+        tcp_p, tcp_q = robot.tcp_pose()
+        tcp_pb, tcp_qb = to_base(robot.facts, tcp_p, tcp_q)
+        inputs = {"joint_sin": q.sin(), "joint_cos": q.cos(), "joint_pos": q, "prev_action": self.prev,
+                  "keypoint_pose": torch.cat([pos_b, quat_b], -1).cpu().float(),
+                  "tcp_pose": torch.cat([tcp_pb, tcp_qb], -1).cpu().float()}
+        a = self.policy.act(inputs, deterministic=True)[0].clamp(-1, 1)
+        self.prev = a
+        return a
+
+    def covers(self, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+        if not self.spaces:
+            return torch.zeros(pos.shape[0], dtype=torch.bool)
+        pos, quat = pos.cpu().float(), quat.cpu().float()
+        return torch.stack([s.contains(pos, quat) for s in self.spaces]).any(0)
+
+
+class AutoReacher:
+    """The actuator for waypoints inside its training spaces, IK for the others (per env)."""
+
+    name = "auto"
+
+    def __init__(self, actuator: ActuatorReacher, ik: IKReacher):
+        self.actuator, self.ik = actuator, ik
+        self.last_used: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        self.actuator.reset()
+        self.ik.reset()
+
+    @property
+    def unreachable(self):
+        return self.ik.unreachable
+
+    def set_via(self, via: torch.Tensor | None) -> None:
+        self.ik.set_via(via)
+
+    def arm_action(self, robot: RobotView, pos, quat) -> torch.Tensor:
+        pb, qb = to_base(robot.facts, pos.cpu().float(), quat.cpu().float())
+        use = self.actuator.covers(pb, qb)
+        a_act = self.actuator.arm_action(robot, pos, quat)
+        a_ik = self.ik.arm_action(robot, pos, quat)
+        self.last_used = use
+        return torch.where(use[:, None], a_act, a_ik)
+
+    def covers(self, pos, quat) -> torch.Tensor:
+        return torch.ones(pos.shape[0], dtype=torch.bool)
+
+
+def make_reacher(facts: RobotFacts, kind: str = "auto", policy=None, spaces: Sequence[AttentionSpace] = ()):
+    """``ik``, ``actuator`` (``policy`` required) or ``auto``."""
+    if kind == "ik":
+        return IKReacher(facts)
+    if kind not in ("actuator", "auto"):
+        raise ValueError(f"unknown reacher {kind!r}; valid: {list(REACHERS)}")
+    if policy is None:
+        raise ValueError(f"reacher {kind!r} needs an actuator policy")
+    act = ActuatorReacher(policy, spaces)
+    return act if kind == "actuator" else AutoReacher(act, IKReacher(facts))
+
+
+def load_reacher(facts: RobotFacts, kind: str, checkpoint: Path | None = None, extra_spaces=()):
+    """The executor's reacher by name; an actuator's training spaces are its robot's default
+    Reach attention space plus ``extra_spaces`` (where it was fine-tuned)."""
+    if kind == "ik":
+        return make_reacher(facts, "ik")
+    if kind not in REACHERS:
+        raise ValueError(f"unknown reacher {kind!r}; valid: {list(REACHERS)}")
+    policy, meta = load_actuator(checkpoint or packaged_checkpoint(facts.uid))
+    spaces = [DEFAULT_ATTENTION_SPACES[facts.uid]] + list(extra_spaces)
+    return make_reacher(facts, kind, policy, spaces)

@@ -1,0 +1,1 @@
+"""The paper's keypoint vocabulary without a simulator: the attention-file format."""

@@ -1,0 +1,91 @@
+"""Refine every step of a task in order with CEM, in the sim world (RoboSeek's Algorithm 1 per step).
+
+For each step, from where the refined earlier steps leave the scene (``seed``'s episode):
+
+- a *perceived* step: the prior is the pointing prior's answer on the sim world's task camera (the
+  VLM stand-in's error model), lifted with depth; N(mu0, Sigma0) around it, Sigma0 = sigma0^2 I.
+  The basis, what the executor would use unrefined, is the same lifted point from a noise-free
+  pointer; the residual kept is the refined mean in the basis's frame (it carries the systematic
+  part of the perception's error into later scenes, not this scene's noise);
+- a *derived* step: mu0 is the task's nominal offset in its frame step's end TCP frame, and the
+  refined mean is kept as the new offset.
+A step keeps its refinement only where CEM's mean beats the basis by ``min_gain`` on CEM's return
+(a residual from a flat landscape does not carry over to other scenes).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from roboseek_ms.cem.objective import prepare_step_start
+from roboseek_ms.cem.optimizer import CEMConfig, GaussianSpace
+from roboseek_ms.cem.refine import StepRefinement, refine_step
+from roboseek_ms.execute.episode import KeypointSource
+from roboseek_ms.execute.robot import robot_view, true_camera
+from roboseek_ms.perception.pointing import OraclePointer
+from roboseek_ms.tasks.steps import step_keypoint_pose
+
+
+def sim_pointer(env, pixel_noise: float = 4.0, wrong_part_prob: float = 0.0, seed: int = 0) -> OraclePointer:
+    """The VLM stand-in on the sim world's task camera (the sim's own keypoints: the reconstruction's)."""
+    u = env.unwrapped
+    return OraclePointer(lambda st, e: step_keypoint_pose(u, st)[0][e].cpu().numpy(), lambda: true_camera(env),
+                         pixel_noise=pixel_noise, wrong_part_prob=wrong_part_prob, seed=seed)
+
+
+def nominal_source(env, pointer) -> KeypointSource:
+    u = env.unwrapped
+    return KeypointSource(pointer, offsets={s.name: s.offset for s in u.task_steps if s.offset is not None})
+
+
+def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, pixel_noise: float = 4.0,
+                sigma0: float = 0.02, min_gain: float = 0.01, pool=None, progress: bool = True,
+                on_step=None) -> tuple[dict, dict[str, StepRefinement]]:
+    """Refine ``steps`` in order (module docstring); returns the attention file's ``steps`` and
+    the refinements. ``on_step(name, refinement, entry)`` is told as each step is done."""
+    u = env.unwrapped
+    source = nominal_source(env, sim_pointer(env, 0.0, 0.0, seed))  # the basis: noise-free perception
+    entries, refinements = {}, {}
+    for i, name in enumerate(steps):
+        step = u.step_by_name(name)
+        start = prepare_step_start(env, name, seed, reacher, source)
+        start.restore(env)
+        robot = robot_view(env, seed)
+        memory = start.memory
+        basis_p, basis_q = source(robot, step, memory)
+        if step.perceived:
+            noisy = KeypointSource(sim_pointer(env, pixel_noise, 0.0, seed * 1000 + i))
+            mu0, _ = noisy(robot, step, memory)
+        else:
+            mu0 = basis_p
+            rec = memory[step.frame]
+            basis_p, basis_q = rec.tcp_pos, rec.tcp_quat  # the frame the offset lives in
+        start.restore(env)
+        space0 = GaussianSpace(mu0[0].double(), torch.eye(3, dtype=torch.float64) * sigma0 ** 2)
+        ref = refine_step(env, start, space0, basis_p[0], basis_q[0], cfg, reacher, pool, progress=progress)
+        rep = ref.report
+        if step.perceived:
+            base_return = rep["return_basis"]
+            accepted = rep["return_final"] >= base_return + min_gain
+            residual = ref.in_basis if accepted else [0.0, 0.0, 0.0]
+            entry = {"source": "perceived", "residual_in_keypoint_frame": residual, "frame": None}
+        else:
+            nominal = list(step.offset[0])
+            # the basis rollout of a derived step sits at its frame (offset 0); judge against the nominal
+            base_return = rep["return_prior"]
+            accepted = rep["return_final"] >= base_return + min_gain
+            entry = {"source": "derived", "frame": step.frame,
+                     "offset": {"position": ref.in_basis if accepted else nominal, "quat": list(step.offset[1])}}
+        entry.update(accepted=accepted, prior={"mean": rep["mean_prior"], "cov": space0.cov.tolist()},
+                     refined={"mean": rep["mean_final"], "cov": ref.result.space.cov.tolist()},
+                     **{k: rep[k] for k in ("return_prior", "return_final", "return_basis", "success_prior",
+                                            "success_final", "iterations", "rollouts", "wall_time_s")})
+        entries[name] = entry
+        refinements[name] = ref
+        if entry["source"] == "perceived":
+            source.residuals[name] = entry["residual_in_keypoint_frame"]
+        else:
+            source.offsets[name] = (entry["offset"]["position"], entry["offset"]["quat"])
+        if on_step is not None:
+            on_step(name, ref, entry)
+    return entries, refinements

@@ -1,0 +1,90 @@
+"""Models of what a task needs of an object's package, whatever its link and joint names: a
+drawer (a prismatic joint), and the link collision vertices that shaped rewards measure against.
+
+They read a package (ground-truth or reconstructed) once, at env construction; they hold geometry
+in the package's own frames and never read the simulator.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+DOWN_QUAT = (0.0, 1.0, 0.0, 0.0)
+"""wxyz: the TCP pointing straight down (its z along -z of the world)."""
+HANDLE_ALIASES = ("handle", "moving_front")
+"""A drawer's handle keypoint: the library names it ``handle``, a reconstruction ``moving_front``."""
+
+
+def surface_points(pkg: dict, link: str | None = None, n: int = 2048) -> np.ndarray:
+    """[n, 3] points spread over the collision surface of ``link`` (default: the package's first
+    link), in the link's frame, the same ones every time: what a shaped reward measures the
+    distance to the object's surface against (hull vertices alone lie only at corners)."""
+    links = pkg["links"]
+    lk = links[0] if link is None else next(x for x in links if x["name"] == link)
+    mesh = trimesh.util.concatenate([trimesh.load(os.path.join(pkg["root"], rel), force="mesh")
+                                     for rel in lk["collision_parts"]])
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=0)
+    return np.asarray(pts, dtype=np.float32)
+
+
+class DrawerModel:
+    """What the task needs of a drawer package, whatever its link and joint names: the prismatic
+    joint, its moving link, the axis (moving link frame), the tray box (moving link frame) and the
+    handle / inside keypoints."""
+
+    def __init__(self, pkg: dict):
+        joints = [j for j in pkg.get("joints", []) if j["type"] == "prismatic"]
+        if not joints:
+            raise ValueError(f"{pkg['root']}: the drawer package has no prismatic joint")
+        j = joints[0]
+        self.joint_name, self.link_name, self.parent_name = j["name"], j["child"], j["parent"]
+        axis = np.asarray(j["axis"], dtype=float)
+        self.axis = axis / np.linalg.norm(axis)
+        self.limits = tuple(map(float, j["limits"]))
+        link = next(lk for lk in pkg["links"] if lk["name"] == self.link_name)
+        parts = [trimesh.load(os.path.join(pkg["root"], rel), force="mesh").vertices for rel in link["collision_parts"]]
+        # the tray: the moving link's parts without those that stick out at the front (the handle);
+        # "front" is where the drawer moves to when it opens
+        front = np.array([float((v @ self.axis).max()) for v in parts])
+        body = np.concatenate([v for v, f in zip(parts, front) if f <= np.median(front) + 0.005])
+        self.link_vertices = np.concatenate(parts).astype(np.float32)  # the moving link's hulls
+        lo, hi = body.min(0), body.max(0)
+        self.body_front = float((body @ self.axis).max())  # the front face, along the opening axis
+        margin = 0.01
+        self.tray_lo = lo + margin
+        self.tray_hi = hi - margin
+        self.tray_lo[2], self.tray_hi[2] = lo[2], hi[2] + 0.02
+        kps = pkg["keypoints"]
+        self.keypoints: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
+        for name, kp in kps.items():
+            quat = kp.get("orientation")
+            if quat is None:  # a reconstructed package: positions only
+                quat = self.handle_grasp_quat() if name in HANDLE_ALIASES else DOWN_QUAT
+            self.keypoints[name] = (kp["link"], np.asarray(kp["position"], float), np.asarray(quat, float))
+        # where the handle sits in the root (carcass) frame with the drawer closed
+        hk = next((self.keypoints[n] for n in HANDLE_ALIASES if n in self.keypoints), None)
+        self.handle_in_root = np.zeros(3)
+        if hk is not None:
+            self.handle_in_root = hk[1] + (np.asarray(j["origin"]["xyz"], float) if hk[0] == self.link_name else 0.0)
+        # how far the handle stands out of the front face
+        self.handle_depth = max(0.0, float(hk[1] @ self.axis) - self.body_front) if hk is not None else 0.0
+        if "inside" not in self.keypoints:  # a reconstructed drawer: the tray's centre, 3 cm above its floor
+            c = (lo + hi) / 2
+            c[2] = lo[2] + 0.03
+            self.keypoints["inside"] = (self.link_name, c, np.asarray(DOWN_QUAT))
+
+    def handle_grasp_quat(self) -> tuple[float, float, float, float]:
+        """The TCP orientation (moving link frame, wxyz) that grasps a handle from the front: the
+        approach axis (TCP z) into the drawer, against the opening axis; the TCP's y up, so that
+        the fingers close vertically around a horizontal handle (the library's own handle
+        orientation for an axis along -x)."""
+        z = -self.axis
+        y = np.array([0.0, 0.0, 1.0]) - z[2] * z
+        y /= np.linalg.norm(y)
+        x = np.cross(y, z)
+        qx, qy, qz, qw = Rotation.from_matrix(np.stack([x, y, z], -1)).as_quat()
+        return (float(qw), float(qx), float(qy), float(qz))

@@ -1,0 +1,1 @@
+"""Tasks of the AgileX Piper (registered on import); none yet beyond Reach."""
