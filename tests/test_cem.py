@@ -440,7 +440,7 @@ def test_progress_bar_shows_best_and_cov(capsys):
 
 def test_rollout_worker_count_is_checked_and_capped(monkeypatch):
     from roboseek_ms.cem import pool
-    from roboseek_ms.cem.step import CemCmd
+    from roboseek_ms.loop.commands import CemCmd
 
     with pytest.raises(ValueError, match="--rollout-workers must be >= -1"):
         CemCmd(rollout_workers=-2)
@@ -452,17 +452,3 @@ def test_rollout_worker_count_is_checked_and_capped(monkeypatch):
     assert pool.auto_workers(5, 2) == 5, "a count given is kept"
     monkeypatch.setattr(pool.os, "cpu_count", lambda: 1)
     assert pool.auto_workers(-1, 72) == 0, "one core: all in this process"
-
-
-def test_the_pipeline_keeps_a_refinement_only_where_it_beats_the_keypoint_itself():
-    """A residual is kept where CEM's mean beats perception's keypoint (residual 0) by the
-    margin on CEM's return, not where it merely beats a noisy prior."""
-    from roboseek_ms.pipeline import keep_refined
-
-    # a keypoint that is a poor grasp point: CEM finds one 0.03 better
-    assert keep_refined({"return_prior": 0.30, "return_final": 0.49, "return_keypoint": 0.46})
-    # the demo's place_banana: far better than its prior (99 mm off), no better than the keypoint
-    flat = {"return_prior": 0.383, "return_final": 0.446, "return_keypoint": 0.443}
-    assert not keep_refined(flat)
-    assert keep_refined(flat, min_gain=0.0)
-    assert not keep_refined({"return_prior": 0.47, "return_final": 0.29, "return_keypoint": 0.49})

@@ -9,7 +9,7 @@ import torch
 
 import roboseek_ms  # noqa: F401
 from roboseek_ms.reconstruct.package import read_package
-from roboseek_ms.tasks.drawer_placing import ENV_ID
+from roboseek_ms.tasks.kinova_gen3.drawer_placing import ENV_ID
 from roboseek_ms.tasks.steps import TaskStep, step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
 
@@ -22,14 +22,14 @@ def make(world, **kw):
 
 @pytest.fixture(scope="module")
 def sim_env():
-    env = make("sim")
+    env = make("library")  # the ground-truth geometry with the sim world's physics
     yield env
     env.close()
 
 
 @pytest.fixture(scope="module")
 def real_env():
-    env = make("proxy-real")
+    env = make("proxy-real", control_delay=1)  # a fixed latency of one control step (the first stage's spelling)
     yield env
     env.close()
 
@@ -62,10 +62,11 @@ def test_both_worlds_build_reset_and_expose_the_five_steps(sim_env, real_env):
         assert not torch.allclose(cabs[0], cabs[1]) and not torch.allclose(bans[0], bans[1])
         env.reset(seed=0)
         assert torch.allclose(u.cabinet.pose.raw_pose, cabs[0]), "placements are not seeded"
-    assert sim_env.unwrapped.world_params["control_delay"] == 0
+    assert sim_env.unwrapped.world_params["robot_gap"]["latency_steps"] == (0, 0)
     wp = real_env.unwrapped.world_params
-    assert wp["world"] == "proxy-real" and wp["control_delay"] == 1 and wp["obs_noise_std"] > 0
-    assert set(wp["physics"]) >= {"friction_scale", "banana_mass_scale", "drawer_damping_scale"}
+    assert wp["world"] == "proxy-real" and wp["robot_gap"]["latency_steps"] == (1, 1)
+    assert wp["robot_gap"]["encoder_noise"] > 0 and wp["robot_gap"]["depth_noise_coeff"] > 0
+    assert set(wp["physics"]) >= {"friction_scale", "mass_scale", "joint_damping_scale", "pd_gain_scale"}
 
 
 def test_task_camera_gives_rgb_and_depth(sim_env):
@@ -205,13 +206,29 @@ def test_proxy_real_applies_actions_one_step_late(sim_env, real_env):
     assert moved["proxy-real"][1] == pytest.approx(d, rel=0.3), moved
 
 
-def test_proxy_real_observations_are_noisy_and_sim_ones_exact(sim_env, real_env):
-    for env, noisy in ((sim_env, False), (real_env, True)):
-        obs, _ = env.reset(seed=0)
-        u = env.unwrapped
-        err = float((obs["extra"]["tcp_pose"][0, :3] - u.agent.tcp_pose.p[0]).norm())
-        assert (err > 1e-5) == noisy, err
-        assert err < 0.02
+def test_proxy_real_draws_a_robot_side_gap_each_episode_and_records_it():
+    env = make("proxy-real")
+    try:
+        draws = []
+        for seed in (0, 1):
+            env.reset(seed=seed)
+            u = env.unwrapped
+            phys, robot = u.world_params["physics"], u.world_params["robot"]
+            assert phys["latency_steps"][0] in (1, 2, 3) and 0.8 <= phys["pd_gain_scale"][0] <= 1.25
+            assert len(robot["joint_friction"][0]) == 7 and all(0 <= f <= 0.3 for f in robot["joint_friction"][0])
+            j = u.agent.robot.active_joints_map["joint_1"]._objs[0]
+            assert j.friction == pytest.approx(robot["joint_friction"][0][0], rel=1e-4)
+            draws.append(phys["pd_gain_scale"][0])
+        assert draws[0] != draws[1]
+    finally:
+        env.close()
+    off = make("proxy-real", robot_gap=False)
+    try:
+        off.reset(seed=0)
+        assert off.unwrapped.world_params["physics"]["latency_steps"] == [0]
+        assert off.unwrapped.world_params["robot_gap"]["encoder_noise"] == 0.0
+    finally:
+        off.close()
 
 
 def test_sim_world_loads_given_packages(tmp_path):
@@ -229,13 +246,16 @@ def test_sim_world_loads_given_packages(tmp_path):
         env.close()
     with pytest.raises(KeyError, match=r"unknown package key.*'oven'.*drawer_cabinet"):
         make("sim", packages={"oven": tmp_path})
+    with pytest.raises(ValueError, match=r"sim world is built from reconstructed packages.*\['banana'\]"):
+        make("sim", packages={"drawer_cabinet": pk["drawer_cabinet"]})
 
 
 def _ik_driver(env):
-    from roboseek_ms.execute.executor import IKReacher
+    from roboseek_ms.execute.reachers import IKReacher
+    from roboseek_ms.execute.robot import robot_view
 
     u = env.unwrapped
-    pol = IKReacher(env).policy  # the executor's IK: it keeps to the arm's branch
+    pol = IKReacher(robot_view(env).facts).policy  # the executor's IK: it keeps to the arm's branch
 
     def go(pos, quat, grip, n):
         pol.gripper = grip

@@ -76,6 +76,7 @@ class DrawerPlacingEnv(RoboSeekTaskEnv):
 
     SPEC = SPEC
     SUPPORTED_ROBOTS = list(SPEC.robots)
+    PUSH_HEIGHT = PUSH_HEIGHT
     KEYPOINT_ALIASES = {"drawer_cabinet": {"handle": HANDLE_ALIASES}, "banana": {"grasp": ("grasp", "top")}}
     DERIVED_KEYPOINTS = {"drawer_cabinet": ("handle_open", "front_closed", "above_inside"), "banana": ()}
 
