@@ -7,5 +7,8 @@ works from any tool that accepts gymnasium's ``module:id`` form.
 
 __version__ = "0.1.0"
 
-from roboseek_ms import _no_prompt  # noqa: E402,F401  (before anything can trigger a download)
-from roboseek_ms import agents, tasks  # noqa: E402,F401
+from roboseek_ms import (  # noqa: E402,F401
+    _no_prompt,  # noqa: E402,F401  (before anything can trigger a download)
+    agents,
+    tasks,
+)

@@ -144,13 +144,12 @@ def run_check(_: Check) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.eval.actuator import EvalActuatorConfig
-    from roboseek_ms.policy.package import PackageActuator
-    from roboseek_ms.rl.train import TrainConfig
-
-    from roboseek_ms.loop.commands import CemCmd
-    from roboseek_ms.eval.task import EvalCmd
     from roboseek_ms.eval.pipeline import PipelineCmd
+    from roboseek_ms.eval.task import EvalCmd
+    from roboseek_ms.loop.commands import CemCmd
+    from roboseek_ms.policy.package import PackageActuator
     from roboseek_ms.reconstruct.commands import COMMANDS as REAL2SIM
+    from roboseek_ms.rl.train import TrainConfig
 
     cmd = tyro.extras.subcommand_cli_from_dict(
         {

@@ -179,7 +179,7 @@ def test_unknown_names_and_other_robots_raise_clear_errors(sim_env):
         u.keypoint_pose("drawer_cabinet", "knob")
     with pytest.raises(KeyError, match=r"unknown object 'oven'.*drawer_cabinet.*banana"):
         u.keypoint_pose("oven", "handle")
-    with pytest.raises(ValueError, match=r"Kinova Gen3 task.*kinova_gen3.*'piper'"):
+    with pytest.raises(ValueError, match=r"runs on \['kinova_gen3'\].*'piper'"):
         gym.make(ENV_ID, robot_uids="piper", obs_mode="state_dict", sim_backend="physx_cpu")
     with pytest.raises(ValueError, match=r"unknown world 'real'.*proxy-real"):
         make("real")

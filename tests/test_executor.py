@@ -1,7 +1,6 @@
 """The long-horizon executor: waypoints and gripper logic per mode, safe transitions, the boundary
 (the robot's view and nothing else), a whole run of Drawer Placing from perception, step starts."""
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -212,7 +211,6 @@ def test_a_step_start_restores_the_state_and_memory(env):
     from roboseek_ms.execute.reachers import load_reacher
     from roboseek_ms.loop.refine_task import nominal_source
 
-    u = env.unwrapped
     reacher = load_reacher(robot_view(env).facts, "ik")
     start = prepare_step_start(env, "open_drawer", 10000, reacher, nominal_source(env, _oracle(env, 0.0)))
     assert set(start.memory) == {"grasp_handle"} and start.before[0]["success"]

@@ -9,8 +9,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from roboseek_ms.agents import ROBOT_UIDS
+from roboseek_ms.agents.model import robot_model
 from roboseek_ms.policy.actor_critic import actuator_inputs
 from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
+from roboseek_ms.rl.device import DeviceEnv
+from roboseek_ms.rl.imitation import ObsIKExpert
+from roboseek_ms.rl.twin import KinematicReachEnv
+from roboseek_ms.rl.vec_env import make_batched_env
 
 
 @dataclass(frozen=True)
@@ -39,7 +45,6 @@ class EvalActuatorConfig:
     progress: bool = True
 
     def __post_init__(self):
-        from roboseek_ms.agents import ROBOT_UIDS
 
         if self.robot not in ROBOT_UIDS:
             raise ValueError(f"--robot: unknown robot uid {self.robot!r}; valid: {list(ROBOT_UIDS)}")
@@ -52,8 +57,6 @@ class EvalActuatorConfig:
 def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
     from tqdm.auto import tqdm
 
-    from roboseek_ms.agents.model import robot_model
-    from roboseek_ms.rl.imitation import ObsIKExpert
 
     n = robot_model(cfg.robot).chain.dof
     if cfg.expert:
@@ -65,19 +68,16 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
             raise ValueError(f"checkpoint {ckpt}: {policy.cfg.num_joints} arm joints, robot {cfg.robot} has {n}")
     num_envs = min(cfg.num_envs, cfg.episodes)
     if cfg.backend == "twin":
-        from roboseek_ms.rl.twin import KinematicReachEnv
 
         env = KinematicReachEnv(cfg.robot, num_envs, randomization=None, seed=cfg.seed,
                                 max_episode_steps=cfg.max_episode_steps, terminate_on_success=cfg.stop_at_success)
     else:
-        from roboseek_ms.rl.vec_env import make_batched_env
 
         extra = {"num_workers": cfg.num_workers} if cfg.num_workers else {}
         env = make_batched_env("RoboSeek-Reach-v1", num_envs, sim_backend=cfg.backend, seed=cfg.seed,
                                robot_uids=cfg.robot, obs_mode="state_dict", control_mode="pd_joint_delta_pos",
                                max_episode_steps=cfg.max_episode_steps, terminate_on_success=cfg.stop_at_success,
                                **extra)
-    from roboseek_ms.rl.device import DeviceEnv
 
     env = DeviceEnv(env, "cpu")  # the GPU vector env's tensors are judged here on the CPU
     expert = ObsIKExpert(cfg.robot, num_envs) if cfg.expert else None

@@ -34,6 +34,10 @@ from roboseek_ms.execute.robot import robot_view
 from roboseek_ms.keypoints.attention_file import write_attention
 from roboseek_ms.loop.commands import DEFAULT_BUDGET, CemCmd
 from roboseek_ms.loop.refine_task import refine_task
+from roboseek_ms.reconstruct.articulation import ArticulationConfig, build_articulated_package, ground_truth_joint
+from roboseek_ms.reconstruct.build import reconstruct_capture
+from roboseek_ms.reconstruct.capture import CaptureConfig, library_scene, render_capture
+from roboseek_ms.reconstruct.metrics import joint_errors
 from roboseek_ms.tasks.registry import make_task_env, task_class, task_ids
 from roboseek_ms.utils.io import save_atomic
 
@@ -121,11 +125,6 @@ def _stage(report: dict, name: str, t0: float, **fields) -> None:
 
 def capture_and_reconstruct(cfg: PipelineCmd, report: dict) -> Path:
     """Stages 1-2 for the task's objects; returns the packages folder (``<object>/``)."""
-    from roboseek_ms.reconstruct.articulation import (ArticulationConfig, build_articulated_package,
-                                                      ground_truth_joint)
-    from roboseek_ms.reconstruct.build import reconstruct_capture
-    from roboseek_ms.reconstruct.capture import CaptureConfig, library_scene, render_capture
-    from roboseek_ms.reconstruct.metrics import joint_errors
 
     spec = task_class(tasks()[cfg.task][0]).SPEC
     out = Path(cfg.out)

@@ -26,6 +26,7 @@ from roboseek_ms.tasks.registry import check_env_id, make_task_env
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.tasks.world import check_world
 from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.render_device import require_render_device
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,6 @@ def evaluate_task(cfg: EvalCmd) -> dict:
     check_env_id(cfg.env)
     render = cfg.video is not None and cfg.video_trials > 0
     if render:
-        from roboseek_ms.utils.render_device import require_render_device
 
         require_render_device()
     kw = {} if cfg.world != "proxy-real" else {"robot_gap": cfg.robot_gap}
@@ -120,10 +120,10 @@ def evaluate_task(cfg: EvalCmd) -> dict:
                 cfg.pixel_noise, cfg.wrong_part_prob, _distractors(env), seed=seed)
             truth, judged = {}, {}
 
-            def before(step):
+            def before(step, truth=truth):
                 truth[step.name] = step_keypoint_pose(u, step)[0][0].cpu()
 
-            def after(step, outcome):
+            def after(step, outcome, truth=truth, judged=judged):
                 err = float(torch.linalg.norm(torch.tensor(outcome.keypoint_pos[0]) - truth[step.name]))
                 judged[step.name] = {"success": bool(step.success(u)[0]), "keypoint_error_m": err,
                                      "control_steps": int(outcome.steps[0]), "held": bool(outcome.held[0]),

@@ -8,10 +8,12 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 
+from roboseek_ms.execute.scripted import IKReachPolicy
+from roboseek_ms.policy.actor_critic import actuator_inputs
+from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 from roboseek_ms.tasks.registry import env_ids as roboseek_env_ids  # noqa: F401  (the old name)
 from roboseek_ms.tasks.registry import make_env
 from roboseek_ms.utils.render_device import require_render_device
@@ -79,16 +81,13 @@ def record_episode(
             obs, _ = env.reset(seed=seed + ep)
             ik = actuator = None
             if policy == "actuator":
-                from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 
                 actuator, _ = load_actuator(checkpoint or packaged_checkpoint(robot))
             if policy == "ik":
-                from roboseek_ms.execute.scripted import IKReachPolicy
 
                 ik = IKReachPolicy(robot, u.agent.arm_delta_limit)
             for _ in range(max_steps):
                 if actuator is not None:
-                    from roboseek_ms.policy.actor_critic import actuator_inputs
 
                     a = actuator.act(actuator_inputs(obs, actuator.cfg.num_joints), deterministic=True)[0]
                     action = torch.cat([a.clamp(-1, 1), torch.ones(a.shape[0], 1)], -1)

@@ -21,7 +21,7 @@ import torch
 
 from roboseek_ms.agents.model import robot_model
 from roboseek_ms.perception.priors import CameraView
-from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_to_matrix
+from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_to_matrix
 
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 _PRIVILEGED = ("unwrapped", "env", "scene", "agent", "objects", "keypoint_pose", "keypoint_names", "task_steps",
@@ -192,7 +192,6 @@ def true_camera(env) -> list[CameraView]:
 
 def to_base(facts: RobotFacts, pos: torch.Tensor, quat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """World poses -> the robot base frame."""
-    from roboseek_ms.utils.geometry import quat_mul
 
     R = quat_to_matrix(facts.base_quat.to(pos))
     p = (pos - facts.base_pos.to(pos)) @ R

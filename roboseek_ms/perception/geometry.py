@@ -46,9 +46,10 @@ def _quat(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.array([qw, qx, qy, qz])
 
 
-def front_quat(points: np.ndarray, at: np.ndarray, base: np.ndarray = np.zeros(3), radius: float = 0.08) -> np.ndarray:
+def front_quat(points: np.ndarray, at: np.ndarray, base: np.ndarray | None = None, radius: float = 0.08) -> np.ndarray:
     """Approach against the surface normal around ``at`` (the normal that faces the robot's base),
     kept level, the TCP's y up."""
+    base = np.zeros(3) if base is None else np.asarray(base, dtype=float)
     near = _near(points, at, radius, "front_quat")
     c = near - near.mean(0)
     n = np.linalg.eigh(c.T @ c)[1][:, 0]
@@ -81,7 +82,7 @@ def top_down_across_quat(points: np.ndarray, at: np.ndarray, table_z: float = 0.
     return np.array([0.0, np.cos(yaw / 2), np.sin(yaw / 2), 0.0])  # yaw about z, then DOWN
 
 
-def orientation(rule: str, view: CameraView, at: np.ndarray, base: np.ndarray = np.zeros(3)) -> np.ndarray:
+def orientation(rule: str, view: CameraView, at: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
     """The orientation (wxyz) of a keypoint at ``at`` by ``rule`` (module docstring)."""
     if rule == "down":
         return DOWN.copy()

@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from roboseek_ms.reconstruct.capture import link_poses
+
 _EDGE_REL = 0.03
 """Neighbouring window medians further apart than this fraction of depth straddle a depth edge."""
 
@@ -260,7 +262,6 @@ def package_keypoints(pkg: dict, root_pose=None, qpos: dict | None = None) -> di
     from ``read_package``) placed at ``root_pose`` (4x4) with joint values ``qpos``."""
     from scipy.spatial.transform import Rotation
 
-    from roboseek_ms.reconstruct.capture import link_poses
 
     poses = link_poses(pkg, root_pose, qpos)
     out = {}
@@ -283,7 +284,6 @@ def package_distractors(pkg: dict, root_pose=None, qpos: dict | None = None,
     as a VLM pointing at the wrong part would give."""
     import trimesh
 
-    from roboseek_ms.reconstruct.capture import link_poses
 
     poses = link_poses(pkg, root_pose, qpos)
     centres = []

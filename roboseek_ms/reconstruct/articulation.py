@@ -30,9 +30,21 @@ from pathlib import Path
 
 import numpy as np
 
-from roboseek_ms.reconstruct.capture import CaptureError, load_capture
-from roboseek_ms.reconstruct.fusion import (FusionConfig, carve_grid, colorize, floor_fix, pick_segment, seen_free,
-                                            solid_mesh, surface_in, tsdf_fuse, tsdf_mesh)
+from roboseek_ms.reconstruct.build import CoacdConfig, decompose, inertia_of
+from roboseek_ms.reconstruct.capture import CaptureError, link_poses, load_capture, origin_matrix
+from roboseek_ms.reconstruct.fusion import (
+    FusionConfig,
+    carve_grid,
+    colorize,
+    floor_fix,
+    pick_segment,
+    seen_free,
+    solid_mesh,
+    surface_in,
+    tsdf_fuse,
+    tsdf_mesh,
+)
+from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, read_package, write_package
 
 TEMPLATES = {
     # physical priors per category: damping (N s/m or N m s/rad), PhysX joint friction coefficient
@@ -301,8 +313,6 @@ def build_articulated_package(capture_closed, capture_open, out_dir, name: str =
                               cfg: ArticulationConfig = ArticulationConfig(), density: float = 400.0,
                               segment_id: int | None = None, progress: bool = True) -> dict:
     """Estimate the joint from two captures and write a two-link asset package. Returns a report."""
-    from roboseek_ms.reconstruct.build import CoacdConfig, decompose, inertia_of
-    from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, write_package
 
     t0 = time.time()
     est, det = estimate_joint(capture_closed, capture_open, cfg, segment_id)
@@ -426,8 +436,6 @@ def fit_template(capture, template: str, out_dir=None, name: str = "articulated"
               "box": {"depth": float(depth), "width": float(hi_s - lo_s), "height": float(hi_u - lo_u)}}
     if out_dir is None:
         return report
-    from roboseek_ms.reconstruct.build import CoacdConfig, decompose, inertia_of
-    from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, write_package
 
     lo = np.floor(p_t.min(0) / vs) * vs - cfg.fusion.pad_voxels * vs
     hi = np.ceil(p_t.max(0) / vs) * vs + cfg.fusion.pad_voxels * vs
@@ -455,8 +463,6 @@ def fit_template(capture, template: str, out_dir=None, name: str = "articulated"
 
 def ground_truth_joint(capture) -> dict | None:
     """The true joint of the first articulated object of a synthetic capture, in its world frame."""
-    from roboseek_ms.reconstruct.capture import link_poses, origin_matrix
-    from roboseek_ms.reconstruct.package import read_package
 
     gt = load_capture(capture).ground_truth()
     if gt is None:

@@ -18,9 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from roboseek_ms.reconstruct.capture import CaptureError, load_capture
-from roboseek_ms.reconstruct.fusion import FusionConfig, ObjectReconstruction, is_closed, reconstruct_object, segment
-from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, write_package
+from roboseek_ms.reconstruct import metrics as M
+from roboseek_ms.reconstruct.capture import CaptureError, link_poses, load_capture
+from roboseek_ms.reconstruct.fusion import (
+    FusionConfig,
+    ObjectReconstruction,
+    is_closed,
+    reconstruct_object,
+    segment,
+    simplify,
+)
+from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, read_package, write_package
 
 
 @dataclass(frozen=True)
@@ -59,7 +67,6 @@ def decompose(mesh, cfg: CoacdConfig = CoacdConfig(), cache: Path | None = None)
     import coacd
     import trimesh
 
-    from roboseek_ms.reconstruct.fusion import simplify
 
     mesh = simplify(mesh, cfg.input_faces)
     key = hashlib.sha256(np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
@@ -128,9 +135,6 @@ def ground_truth_metrics(rec: ObjectReconstruction, mesh_o, gt_obj: dict, visibl
     ``metrics``), in the capture's world frame."""
     import trimesh
 
-    from roboseek_ms.reconstruct import metrics as M
-    from roboseek_ms.reconstruct.capture import link_poses
-    from roboseek_ms.reconstruct.package import read_package
 
     pkg = read_package(gt_obj["package"])
     poses = link_poses(pkg, np.asarray(gt_obj["pose"]), gt_obj.get("qpos"))
@@ -172,7 +176,6 @@ def reconstruct_capture(capture_dir: str | os.PathLike, out_dir: str | os.PathLi
     """Reconstruct every object of a capture into ``out_dir/<name>``; returns the report."""
     from tqdm import tqdm
 
-    from roboseek_ms.reconstruct import metrics as M
 
     t0 = time.time()
     cap = load_capture(capture_dir)

@@ -32,7 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+from roboseek_ms.reconstruct.objects import write_library
+from roboseek_ms.reconstruct.package import read_package
 from roboseek_ms.utils.io import atomic_dir, read_json
+from roboseek_ms.utils.render_device import require_render_device
 
 # SAPIEN's camera entity frame (x forward, y left, z up) in OpenCV camera axes (x right, y down, z forward)
 CV_TO_SAPIEN = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
@@ -368,8 +371,6 @@ def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: 
     import sapien
     from tqdm import tqdm
 
-    from roboseek_ms.reconstruct.package import read_package
-    from roboseek_ms.utils.render_device import require_render_device
 
     require_render_device()
     if not objects:
@@ -468,8 +469,6 @@ def library_scene(categories: list[str], seed: int = 0, qpos: dict | None = None
                   library_dir: str | os.PathLike | None = None) -> list[SceneObject]:
     """Library objects in a row along y on the table (ground-truth packages written to
     ``library_dir``, a temporary folder by default)."""
-    from roboseek_ms.reconstruct.objects import write_library
-    from roboseek_ms.reconstruct.package import read_package
 
     lib_dir = Path(library_dir or tempfile.mkdtemp(prefix="roboseek-library-"))
     paths = write_library(lib_dir, seed=seed, categories=categories)

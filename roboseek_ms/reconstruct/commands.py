@@ -8,6 +8,19 @@ from pathlib import Path
 import numpy as np
 from tyro.conf import Positional
 
+from roboseek_ms.reconstruct.articulation import (
+    ArticulationConfig,
+    build_articulated_package,
+    fit_template,
+    ground_truth_joint,
+)
+from roboseek_ms.reconstruct.build import ReconstructConfig, reconstruct_capture
+from roboseek_ms.reconstruct.capture import CaptureConfig, DepthNoise, library_scene, load_capture, render_capture
+from roboseek_ms.reconstruct.fusion import FusionConfig
+from roboseek_ms.reconstruct.import_mesh import import_mesh
+from roboseek_ms.reconstruct.metrics import joint_errors
+from roboseek_ms.reconstruct.package import read_package
+from roboseek_ms.reconstruct.preview import write_preview
 from roboseek_ms.utils.io import save_atomic
 
 
@@ -98,7 +111,6 @@ def _parse_qpos(items) -> dict:
 def run_capture(cfg: CaptureCmd) -> int:
     import time
 
-    from roboseek_ms.reconstruct.capture import CaptureConfig, DepthNoise, library_scene, render_capture
 
     t = time.time()
     qpos = _parse_qpos(cfg.qpos)
@@ -126,8 +138,6 @@ def _print_objects(report: dict) -> None:
 
 
 def run_reconstruct(cfg: ReconstructCmd) -> int:
-    from roboseek_ms.reconstruct.build import ReconstructConfig, reconstruct_capture
-    from roboseek_ms.reconstruct.fusion import FusionConfig
 
     rcfg = ReconstructConfig(fusion=FusionConfig(voxel_size=cfg.voxel_size), density=cfg.density)
     report = reconstruct_capture(cfg.capture, cfg.out, rcfg, names=list(cfg.names) or None)
@@ -141,9 +151,6 @@ def run_reconstruct(cfg: ReconstructCmd) -> int:
 
 
 def _preview_capture(png, packages, capture) -> None:
-    from roboseek_ms.reconstruct.capture import load_capture
-    from roboseek_ms.reconstruct.package import read_package
-    from roboseek_ms.reconstruct.preview import write_preview
 
     rec = [(p, np.asarray(read_package(p)["capture_pose"]), {}) for p in packages]
     gt = load_capture(capture).ground_truth()
@@ -152,9 +159,6 @@ def _preview_capture(png, packages, capture) -> None:
 
 
 def run_articulate(cfg: ArticulateCmd) -> int:
-    from roboseek_ms.reconstruct.articulation import (ArticulationConfig, build_articulated_package, fit_template,
-                                                      ground_truth_joint)
-    from roboseek_ms.reconstruct.metrics import joint_errors
 
     acfg = ArticulationConfig(template=cfg.template)
     if cfg.opened is not None:
@@ -181,7 +185,6 @@ def run_articulate(cfg: ArticulateCmd) -> int:
 
 
 def run_import_mesh(cfg: ImportMeshCmd) -> int:
-    from roboseek_ms.reconstruct.import_mesh import import_mesh
 
     name = cfg.name or cfg.mesh.stem
     report = import_mesh(cfg.mesh, cfg.capture, cfg.out / name, name=name, segment_id=cfg.segment, density=cfg.density)

@@ -22,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from roboseek_ms.reconstruct.build import CoacdConfig, decompose, inertia_of
 from roboseek_ms.reconstruct.capture import load_capture
 from roboseek_ms.reconstruct.fusion import FusionConfig, pick_segment, seen_free
+from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, write_package
 
 
 def load_mesh(path: str | os.PathLike):
@@ -152,8 +154,6 @@ def import_mesh(mesh_path, capture_dir, out_dir, name: str | None = None, segmen
     by default) of the capture; ``resting``: the object stands on the table. Returns a report."""
     import trimesh
 
-    from roboseek_ms.reconstruct.build import CoacdConfig, decompose, inertia_of
-    from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, write_package
 
     t0 = time.time()
     fusion = fusion or FusionConfig()

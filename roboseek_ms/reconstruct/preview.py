@@ -12,6 +12,18 @@ from pathlib import Path
 
 import numpy as np
 
+from roboseek_ms.reconstruct.capture import (
+    CV_TO_SAPIEN,
+    _add_package_visuals,
+    _table,
+    link_poses,
+    look_at,
+    make_camera,
+    object_bounds,
+)
+from roboseek_ms.reconstruct.package import read_package
+from roboseek_ms.utils.io import save_atomic
+
 
 def render_packages(items: list[tuple[str, np.ndarray, dict]], views: list[np.ndarray], width: int = 480,
                     height: int = 360, fovy_deg: float = 50.0) -> list[np.ndarray]:
@@ -19,8 +31,6 @@ def render_packages(items: list[tuple[str, np.ndarray, dict]], views: list[np.nd
     ``cam_to_world`` views."""
     import sapien
 
-    from roboseek_ms.reconstruct.capture import CV_TO_SAPIEN, _add_package_visuals, _table, link_poses, make_camera
-    from roboseek_ms.reconstruct.package import read_package
 
     scene = sapien.Scene()
     scene.set_ambient_light([0.45, 0.45, 0.45])
@@ -44,11 +54,7 @@ def write_preview(png: str | Path, reconstructed: list[tuple[str, np.ndarray, di
     """Compose a labelled grid (rows: views; columns: reconstruction, ground truth) into ``png``."""
     import cv2
 
-    from roboseek_ms.reconstruct.capture import look_at, object_bounds
-    from roboseek_ms.reconstruct.package import read_package
-    from roboseek_ms.utils.io import save_atomic
 
-    from roboseek_ms.reconstruct.capture import link_poses
 
     bounds = []
     for d, pose, qpos in reconstructed + (ground_truth or []):

@@ -14,8 +14,11 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from roboseek_ms.agents import agent_class
 from roboseek_ms.agents.kinematics import homogeneous, solve_ik
+from roboseek_ms.agents.model import robot_model
 from roboseek_ms.policy.actor_critic import ActorCritic, actuator_inputs
+from roboseek_ms.rl.device import DeviceEnv
 from roboseek_ms.rl.twin import KinematicReachEnv
 from roboseek_ms.utils.geometry import quat_to_matrix
 
@@ -48,8 +51,6 @@ class ObsIKExpert:
     on the CPU in double precision; goals and actions follow the observation's device."""
 
     def __init__(self, uid: str, num_envs: int):
-        from roboseek_ms.agents import agent_class
-        from roboseek_ms.agents.model import robot_model
 
         self.model = robot_model(uid)
         self.n = self.model.chain.dof
@@ -105,7 +106,6 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
     ``on_iteration(row)`` is called with each iteration's history row (snapshots)."""
     from tqdm.auto import tqdm
 
-    from roboseek_ms.rl.device import DeviceEnv
 
     g = generator or torch.Generator().manual_seed(0)  # a CPU generator: draws are moved to `device`
     uid = uid or env.uid
@@ -177,7 +177,6 @@ def held_out_success(policy: ActorCritic, uid: str, attention_space, n: int = 12
                      seed: int = 10_007) -> float:
     """Deterministic success (ends at success) on ``n`` held-out twin keypoints (the twin runs on
     the CPU; the policy wherever it lives)."""
-    from roboseek_ms.rl.device import DeviceEnv
 
     device = next(policy.parameters()).device
     env = DeviceEnv(KinematicReachEnv(uid, n, attention_space=attention_space, randomization=None, seed=seed,

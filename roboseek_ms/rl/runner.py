@@ -19,8 +19,8 @@ import torch
 
 from roboseek_ms.policy.actor_critic import ActorCritic, ActuatorConfig, actuator_inputs
 from roboseek_ms.policy.checkpoint import load_weights
-from roboseek_ms.rl.device import DeviceEnv, resolve_device, tree_to
 from roboseek_ms.rl.curriculum import RewardCurriculum
+from roboseek_ms.rl.device import DeviceEnv, resolve_device, tree_to
 from roboseek_ms.rl.ppo import PPO, PPOConfig
 from roboseek_ms.tasks.rewards import reach_reward
 from roboseek_ms.utils.io import save_atomic

@@ -9,10 +9,15 @@ from pathlib import Path
 
 import torch
 
+from roboseek_ms.agents import ROBOT_UIDS
+from roboseek_ms.agents.model import robot_model
 from roboseek_ms.policy.actor_critic import ActuatorConfig
 from roboseek_ms.rl.curriculum import RewardCurriculum
+from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
 from roboseek_ms.rl.ppo import PPOConfig
 from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig
+from roboseek_ms.rl.twin import KinematicReachEnv, TwinRandomization
+from roboseek_ms.rl.vec_env import make_batched_env
 from roboseek_ms.utils.io import save_atomic
 
 BACKENDS = ("twin", "auto", "cpu", "gpu")
@@ -96,7 +101,6 @@ class TrainConfig:
     """torch threads (0: leave torch's default)."""
 
     def __post_init__(self):
-        from roboseek_ms.agents import ROBOT_UIDS
 
         if self.robot not in ROBOT_UIDS:
             raise ValueError(f"--robot: unknown robot uid {self.robot!r}; valid: {list(ROBOT_UIDS)}")
@@ -125,12 +129,10 @@ def attention_kwargs(cfg: TrainConfig) -> dict | None:
 def make_train_env(cfg: TrainConfig):
     n = cfg.num_envs or DEFAULT_NUM_ENVS.get(cfg.backend, DEFAULT_NUM_ENVS["gpu" if torch.cuda.is_available() else "cpu"])
     if cfg.backend == "twin":
-        from roboseek_ms.rl.twin import KinematicReachEnv, TwinRandomization
 
         return KinematicReachEnv(cfg.robot, n, attention_space=attention_kwargs(cfg), seed=cfg.seed,
                                  randomization=TwinRandomization() if cfg.domain_randomization else None,
                                  terminate_on_success=cfg.terminate_on_success)
-    from roboseek_ms.rl.vec_env import make_batched_env
 
     if cfg.backend == "auto" and not cfg.num_envs:
         n = DEFAULT_NUM_ENVS["gpu" if torch.cuda.is_available() else "cpu"]
@@ -142,7 +144,6 @@ def make_train_env(cfg: TrainConfig):
 
 
 def train(cfg: TrainConfig) -> dict:
-    from roboseek_ms.agents.model import robot_model
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -208,8 +209,6 @@ def train(cfg: TrainConfig) -> dict:
 
 
 def run_pretraining(cfg: TrainConfig, runner: OnPolicyRunner) -> dict:
-    from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
-    from roboseek_ms.rl.twin import KinematicReachEnv, TwinRandomization
 
     twin = KinematicReachEnv(cfg.robot, cfg.pretrain_envs, attention_space=attention_kwargs(cfg), seed=cfg.seed + 1,
                              randomization=TwinRandomization() if cfg.domain_randomization else None)
@@ -225,7 +224,6 @@ def run_pretraining(cfg: TrainConfig, runner: OnPolicyRunner) -> dict:
 
 
 def run_dagger_finetune(cfg: TrainConfig, runner: OnPolicyRunner, env) -> dict:
-    from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
 
     icfg = ImitationConfig(steps=cfg.total_steps, rollout_steps=cfg.num_steps, updates_per_rollout=cfg.pretrain_updates,
                            batch_size=cfg.pretrain_batch, lr=cfg.lr, expert_mix_until=0.0,

@@ -15,9 +15,11 @@ from dataclasses import dataclass
 
 import torch
 
+from roboseek_ms.agents import agent_class
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.agents.model import robot_model
 from roboseek_ms.tasks.attention import AttentionSpace
+from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
 from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
 from roboseek_ms.utils.geometry import matrix_to_quat
 
@@ -43,8 +45,6 @@ class KinematicReachEnv:
                  max_episode_steps: int = 100, success_pos_tol: float = 0.01, success_rot_tol: float = 0.1,
                  robot_init_qpos_noise: float = 0.02, randomization: TwinRandomization | None = TwinRandomization(),
                  terminate_on_success: bool = True, seed: int = 0):
-        from roboseek_ms.agents import agent_class
-        from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
 
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")

@@ -16,6 +16,7 @@ import numpy as np
 import sapien
 
 from roboseek_ms.reconstruct.package import read_package
+from roboseek_ms.utils.geometry import euler_to_quat
 
 
 def _rot_x_to(axis) -> np.ndarray:
@@ -35,7 +36,6 @@ def _rot_x_to(axis) -> np.ndarray:
 
 
 def _pose(xyz, rpy=(0.0, 0.0, 0.0)) -> sapien.Pose:
-    from roboseek_ms.utils.geometry import euler_to_quat
 
     return sapien.Pose(list(map(float, xyz)), list(euler_to_quat(*rpy)))
 

@@ -43,6 +43,8 @@ from mani_skill.utils.structs.types import SimConfig
 from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.reconstruct.package import read_package
+from roboseek_ms.tasks.objects import DOWN_QUAT
+from roboseek_ms.tasks.scene import reset_robot_to_rest
 from roboseek_ms.tasks.steps import StepsMixin, TaskStep
 from roboseek_ms.tasks.world import ObjectGap, RobotGap, check_world, library_packages
 
@@ -176,7 +178,6 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
     # ------------------------------------------------------------------ episodes
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         with torch.device(self.device):
-            from roboseek_ms.tasks.scene import reset_robot_to_rest
 
             b = len(env_idx)
             reset_robot_to_rest(self.agent, b, self.robot_init_qpos_noise)
@@ -331,7 +332,6 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
     # ------------------------------------------------------------------ keypoints
     def _package_keypoint(self, obj: str, name: str):
         """(link name, position, quat) of a package keypoint, through the aliases."""
-        from roboseek_ms.tasks.objects import DOWN_QUAT
 
         pkg = self.packages[obj]
         kps = {k: (v["link"], np.asarray(v["position"], float), np.asarray(v.get("orientation") or DOWN_QUAT, float))

@@ -16,6 +16,9 @@ import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+from roboseek_ms.reconstruct.objects import write_library
+from roboseek_ms.reconstruct.package import read_package
+
 WORLDS = ("sim", "library", "proxy-real")
 
 
@@ -33,8 +36,6 @@ def library_dir() -> Path:
 def library_packages(objects, seed: int = 0) -> dict[str, Path]:
     """The ground-truth packages of ``objects`` (library categories), written once into
     :func:`library_dir`."""
-    from roboseek_ms.reconstruct.objects import write_library
-    from roboseek_ms.reconstruct.package import read_package
 
     out = library_dir()
     paths = {c: out / f"{c}_{seed}" for c in objects}

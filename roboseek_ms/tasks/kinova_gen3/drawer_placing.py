@@ -8,6 +8,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, Waypoint, approach_axis, line
 from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, surface_points
@@ -113,7 +114,6 @@ class DrawerPlacingEnv(RoboSeekTaskEnv):
 
     # ------------------------------------------------------------------ scene
     def _load_task_scene(self, options: dict):
-        from roboseek_ms.tasks.assets import build_asset
 
         build_tabletop(self.scene)
         self.cabinet = build_asset(self.scene, self.package_dirs["drawer_cabinet"], name="drawer_cabinet",
