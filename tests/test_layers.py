@@ -64,3 +64,17 @@ def test_the_core_never_imports_the_baselines():
             if isinstance(n, (ast.Import, ast.ImportFrom)) and any(
                 (getattr(n, "module", None) or "").startswith("baselines") or a.name.startswith("baselines") for a in n.names)]
     assert not hits, f"roboseek_ms imports baselines (they plug in through entry points): {hits}"
+
+
+def test_imports_of_the_package_stand_at_the_top_of_their_modules():
+    """Imports hidden in functions hide the layering from readers and linters; only the CLI's
+    handlers import lazily (to keep ``roboseek --help`` fast)."""
+    hidden = []
+    for p in ROOT.rglob("*.py"):
+        if p.name in ("cli.py", "_no_prompt.py"):
+            continue
+        for f in ast.walk(ast.parse(p.read_text())):
+            if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                hidden += [f"{p.relative_to(ROOT.parent)}:{n.lineno}" for n in ast.walk(f)
+                           if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("roboseek_ms.")]
+    assert not hidden, f"imports of roboseek_ms inside functions: {hidden}"
