@@ -25,7 +25,9 @@ from typing import Protocol, Sequence
 from roboseek_ms.execute.episode import KeypointSource, execute_task
 from roboseek_ms.execute.reachers import load_reacher
 from roboseek_ms.execute.robot import RobotView
-from roboseek_ms.keypoints.attention_file import read_attention
+from roboseek_ms.keypoints.attention_file import read_attention, read_attention_packages
+from roboseek_ms.perception.registration import PackageModel
+from roboseek_ms.tasks.registry import task_class
 from roboseek_ms.tasks.steps import TaskStep
 
 GROUP = "roboseek_ms.methods"
@@ -51,26 +53,39 @@ def nominal_offsets(steps: Sequence[TaskStep]) -> dict:
 
 class RoboSeekMethod:
     """RoboSeek at trial time: each perceived step's keypoint from the pointing prior on this
-    trial's image, lifted with the robot's depth, moved by the step's CEM residual; each derived
+    trial's image, lifted with the robot's depth, then (``registration``, where the attention file
+    names the reconstructed packages) read off the package registered into the trial's point
+    cloud, moved by the step's CEM residual; each derived
     step's keypoint from CEM's refined offset (or the task's nominal where the attention file has
     none); the executor driven by ``reacher``. Offline (``roboseek pipeline``) it writes the
     attention file this reads."""
 
     name = "roboseek"
 
-    def __init__(self, attention: Path | None = None, reacher: str = "ik", checkpoint: Path | None = None, **_):
+    def __init__(self, attention: Path | None = None, reacher: str = "ik", checkpoint: Path | None = None,
+                 registration: bool = True, **_):
         self.attention, self.reacher_kind, self.checkpoint = attention, reacher, checkpoint
+        self.registration = registration
         self.residuals: dict = {}
         self.offsets: dict = {}
+        self.models: dict = {}
+        self.aliases: dict = {}
 
     def prepare(self, env_id: str, robot: str, step_names: Sequence[str]) -> dict:
         self.residuals, self.offsets = read_attention(self.attention, list(step_names))
+        packages = read_attention_packages(self.attention) if self.registration else None
+        cls = task_class(env_id)
+        self.aliases = cls.KEYPOINT_ALIASES
+        self.models = {} if packages is None else {
+            c: PackageModel.from_package(Path(packages) / c) for c in cls.SPEC.objects if (Path(packages) / c).exists()}
         return {"attention": str(self.attention) if self.attention else None, "residuals": self.residuals,
-                "offsets": {k: list(map(list, v)) for k, v in self.offsets.items()}, "reacher": self.reacher_kind}
+                "offsets": {k: list(map(list, v)) for k, v in self.offsets.items()}, "reacher": self.reacher_kind,
+                "registration": sorted(self.models) or None, "packages": packages}
 
     def run_trial(self, robot: RobotView, steps: Sequence[TaskStep], pointer, hooks: TrialHooks) -> dict:
         reacher = load_reacher(robot.facts, self.reacher_kind, self.checkpoint)
-        source = KeypointSource(pointer, dict(self.residuals), {**nominal_offsets(steps), **self.offsets})
+        source = KeypointSource(pointer, dict(self.residuals), {**nominal_offsets(steps), **self.offsets},
+                                self.models, self.aliases)
         out = execute_task(robot, steps, source, reacher, after_step=hooks.after_step, before_step=hooks.before_step)
         return {"steps": out["steps"], "perceived": source.perceived}
 

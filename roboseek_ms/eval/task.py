@@ -59,6 +59,9 @@ class EvalCmd:
     """The VLM stand-in's chance of pointing at another part of the object."""
     robot_gap: bool = True
     """Proxy-real's robot-side reality gap (tasks.world.RobotGap); --no-robot-gap turns it off."""
+    registration: bool = True
+    """roboseek: register the attention file's reconstructed packages into each trial's point
+    cloud, seeded by the prior (--no-registration: the prior's lifted point alone)."""
     progress: bool = True
 
     def __post_init__(self):
@@ -102,7 +105,8 @@ def evaluate_task(cfg: EvalCmd) -> dict:
     trials, videos = [], []
     try:
         u = env.unwrapped
-        method = load_method(cfg.method, attention=cfg.attention, reacher=cfg.reacher, checkpoint=cfg.checkpoint)
+        method = load_method(cfg.method, attention=cfg.attention, reacher=cfg.reacher, checkpoint=cfg.checkpoint,
+                             registration=cfg.registration)
         prepared = method.prepare(cfg.env, cfg.robot, u.step_names)
         file_pointer = FilePointer(cfg.prior_file, u.step_names) if cfg.prior_file is not None else None
         bar = tqdm(range(cfg.trials), disable=not cfg.progress, desc=f"eval {cfg.method} {cfg.world}", unit="trial")

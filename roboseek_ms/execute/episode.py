@@ -23,6 +23,7 @@ from roboseek_ms.execute.robot import RobotView
 from roboseek_ms.execute.runner import StepOutcome, run_step
 from roboseek_ms.perception.geometry import orientation
 from roboseek_ms.perception.priors import lift
+from roboseek_ms.perception.registration import PackageModel, register
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import quat_mul, quat_to_matrix
 
@@ -37,6 +38,13 @@ class KeypointSource:
     pointer: object | None = None
     residuals: dict[str, Sequence[float]] = field(default_factory=dict)
     offsets: dict[str, tuple[Sequence[float], Sequence[float]]] = field(default_factory=dict)
+    models: dict[str, PackageModel] = field(default_factory=dict)
+    """Reconstructed packages by object: a perceived keypoint is then read off the package
+    registered into the view, seeded by the prior's point (:mod:`roboseek_ms.perception.registration`)."""
+    aliases: dict[str, dict[str, tuple[str, ...]]] = field(default_factory=dict)
+    """The task's names of its package keypoints (``KEYPOINT_ALIASES``)."""
+    min_fitness: float = 0.25
+    """A registration that explains less of the scene than this is not trusted: the prior's point stays."""
     perceived: dict[str, list] = field(default_factory=dict)
     """Filled as the steps run: the pixel and the lifted point of each perceived step, per env."""
 
@@ -63,12 +71,20 @@ class KeypointSource:
         ps, qs, rows = [], [], []
         for e, view in enumerate(views):
             uv = self.pointer.pixel(step, view, e)
-            p = lift(uv, view)
+            p = prior = lift(uv, view)
+            row = {"uv": np.asarray(uv).tolist(), "prior_point": np.asarray(prior).tolist(),
+                   "wrong_part": bool(getattr(self.pointer, "last_wrong", False))}
+            model = self.models.get(step.object)
+            if model is not None:
+                names = self.aliases.get(step.object, {}).get(step.keypoint, (step.keypoint,))
+                reg = register(model, view, prior, names)
+                row["registration"] = {"fitness": reg.fitness, "rmse": reg.rmse}
+                if reg.fitness >= self.min_fitness:
+                    p = reg.pose[:3, :3] @ model.keypoint(names) + reg.pose[:3, 3]
             q = orientation(step.orient, view, p, base)
             ps.append(p)
             qs.append(q)
-            rows.append({"uv": np.asarray(uv).tolist(), "point": np.asarray(p).tolist(), "quat": np.asarray(q).tolist(),
-                         "wrong_part": bool(getattr(self.pointer, "last_wrong", False))})
+            rows.append(row | {"point": np.asarray(p).tolist(), "quat": np.asarray(q).tolist()})
         self.perceived[step.name] = rows
         pos = torch.as_tensor(np.stack(ps), dtype=torch.float32)
         quat = torch.as_tensor(np.stack(qs), dtype=torch.float32)

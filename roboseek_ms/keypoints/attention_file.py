@@ -66,3 +66,14 @@ def read_attention(path: Path | None, step_names: list[str]) -> tuple[dict, dict
             raise ValueError(f"{path}: field 'steps.{name}.residual_in_keypoint_frame' must be 3 finite numbers, got {r!r}")
         residuals[name] = [float(x) for x in r]
     return residuals, offsets
+
+
+def read_attention_packages(path: Path | None) -> str | None:
+    """The reconstructed packages' folder an attention file was refined in (None: none named)."""
+    if path is None:
+        return None
+    d = read_json(Path(path))
+    pk = d.get("packages")
+    if pk is not None and not isinstance(pk, str):
+        raise ValueError(f"{path}: field 'packages' must be a folder path, got {pk!r}")
+    return pk

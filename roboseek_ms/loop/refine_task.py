@@ -4,9 +4,11 @@ For each step, from where the refined earlier steps leave the scene (``seed``'s 
 
 - a *perceived* step: the prior is the pointing prior's answer on the sim world's task camera (the
   VLM stand-in's error model), lifted with depth; N(mu0, Sigma0) around it, Sigma0 = sigma0^2 I.
-  The basis, what the executor would use unrefined, is the same lifted point from a noise-free
-  pointer; the residual kept is the refined mean in the basis's frame (it carries the systematic
-  part of the perception's error into later scenes, not this scene's noise);
+  The basis, what the executor would use unrefined, is the keypoint from a noise-free pointer,
+  read off the package registered into the view (``registration``) as the method does at trial
+  time; the residual kept is the refined mean in the basis's frame (it carries the systematic part
+  of the perception's error, such as a reconstruction's "top" keypoint 14 mm above the banana's
+  centre line, into later scenes, not this scene's noise);
 - a *derived* step: mu0 is the task's nominal offset in its frame step's end TCP frame, and the
   refined mean is kept as the new offset.
 A step keeps its refinement only where CEM's mean beats the basis by ``min_gain`` on CEM's return
@@ -23,6 +25,7 @@ from roboseek_ms.cem.refine import StepRefinement, refine_step
 from roboseek_ms.execute.episode import KeypointSource
 from roboseek_ms.execute.robot import robot_view, true_camera
 from roboseek_ms.perception.pointing import OraclePointer
+from roboseek_ms.perception.registration import PackageModel
 from roboseek_ms.tasks.steps import step_keypoint_pose
 
 
@@ -33,18 +36,23 @@ def sim_pointer(env, pixel_noise: float = 4.0, wrong_part_prob: float = 0.0, see
                          pixel_noise=pixel_noise, wrong_part_prob=wrong_part_prob, seed=seed)
 
 
-def nominal_source(env, pointer) -> KeypointSource:
+def nominal_source(env, pointer, registration: bool = False) -> KeypointSource:
+    """The unrefined keypoints: ``pointer``'s perception (with ``registration``, of the sim world's
+    own packages into its camera view) and the task's nominal offsets."""
     u = env.unwrapped
-    return KeypointSource(pointer, offsets={s.name: s.offset for s in u.task_steps if s.offset is not None})
+    models = {c: PackageModel.from_package(d) for c, d in u.package_dirs.items()} if registration else {}
+    return KeypointSource(pointer, offsets={s.name: s.offset for s in u.task_steps if s.offset is not None},
+                          models=models, aliases=u.KEYPOINT_ALIASES)
 
 
 def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, pixel_noise: float = 4.0,
                 sigma0: float = 0.02, min_gain: float = 0.01, pool=None, progress: bool = True,
-                on_step=None) -> tuple[dict, dict[str, StepRefinement]]:
+                on_step=None, registration: bool = True) -> tuple[dict, dict[str, StepRefinement]]:
     """Refine ``steps`` in order (module docstring); returns the attention file's ``steps`` and
     the refinements. ``on_step(name, refinement, entry)`` is told as each step is done."""
     u = env.unwrapped
-    source = nominal_source(env, sim_pointer(env, 0.0, 0.0, seed))  # the basis: noise-free perception
+    # the basis: noise-free perception (registered, as the method does at trial time)
+    source = nominal_source(env, sim_pointer(env, 0.0, 0.0, seed), registration)
     entries, refinements = {}, {}
     for i, name in enumerate(steps):
         step = u.step_by_name(name)

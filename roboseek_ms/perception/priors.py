@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from roboseek_ms.reconstruct.capture import link_poses
+from roboseek_ms.reconstruct.package import link_poses
 
 _EDGE_REL = 0.03
 """Neighbouring window medians further apart than this fraction of depth straddle a depth edge."""

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from roboseek_ms.reconstruct.build import CoacdConfig, decompose, inertia_of
-from roboseek_ms.reconstruct.capture import CaptureError, link_poses, load_capture, origin_matrix
+from roboseek_ms.reconstruct.capture import CaptureError, load_capture
 from roboseek_ms.reconstruct.fusion import (
     FusionConfig,
     carve_grid,
@@ -44,7 +44,7 @@ from roboseek_ms.reconstruct.fusion import (
     tsdf_fuse,
     tsdf_mesh,
 )
-from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, read_package, write_package
+from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, link_poses, origin_matrix, read_package, write_package
 
 TEMPLATES = {
     # physical priors per category: damping (N s/m or N m s/rad), PhysX joint friction coefficient

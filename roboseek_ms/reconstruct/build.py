@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from roboseek_ms.reconstruct import metrics as M
-from roboseek_ms.reconstruct.capture import CaptureError, link_poses, load_capture
+from roboseek_ms.reconstruct.capture import CaptureError, load_capture
 from roboseek_ms.reconstruct.fusion import (
     FusionConfig,
     ObjectReconstruction,
@@ -28,7 +28,7 @@ from roboseek_ms.reconstruct.fusion import (
     segment,
     simplify,
 )
-from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, read_package, write_package
+from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, link_poses, read_package, write_package
 
 
 @dataclass(frozen=True)

@@ -161,3 +161,46 @@ def read_package(path: str | os.PathLike) -> dict:
         _check_finite(meta, f"joints[{i}].axis", j.get("axis"), 3)
     data["root"] = str(root.resolve())
     return data
+
+
+# ---------------------------------------------------------------------- package kinematics
+def _joint_motion(j: dict, q: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    axis = np.asarray(j["axis"], float)
+    axis = axis / np.linalg.norm(axis)
+    M = np.eye(4)
+    if j["type"] == "prismatic":
+        M[:3, 3] = axis * q
+    else:
+        M[:3, :3] = Rotation.from_rotvec(axis * q).as_matrix()
+    return M
+
+
+def origin_matrix(origin: dict) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", origin.get("rpy", [0, 0, 0])).as_matrix()
+    T[:3, 3] = origin["xyz"]
+    return T
+
+
+def link_poses(pkg: dict, root_pose=None, qpos: dict | None = None) -> dict[str, np.ndarray]:
+    """World pose (4x4) of every link of a package (dict from ``read_package``) at joint values
+    ``qpos`` (missing joints at 0). The child's frame is the joint origin frame moved by the joint,
+    as the loader builds it."""
+    qpos = qpos or {}
+    names = {j["name"] for j in pkg.get("joints", [])}
+    unknown = set(qpos) - names
+    if unknown:
+        raise KeyError(f"{pkg['root']}: no joint {sorted(unknown)}; joints: {sorted(names)}")
+    poses = {pkg["links"][0]["name"]: np.eye(4) if root_pose is None else np.asarray(root_pose, float)}
+    pending = list(pkg.get("joints", []))
+    while pending:
+        j = next((j for j in pending if j["parent"] in poses), None)
+        if j is None:
+            raise ValueError(f"{pkg['root']}: links not connected by joints")
+        pending.remove(j)
+        poses[j["child"]] = poses[j["parent"]] @ origin_matrix(j["origin"]) @ _joint_motion(j, qpos.get(j["name"], 0.0))
+    return poses

@@ -1,0 +1,119 @@
+"""Perception on one trial's view: orientation from the point cloud, pointing priors (the VLM
+stand-in and answer files), registration of a package into the view, and the worlds' settings."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from roboseek_ms.perception.geometry import front_quat, orientation, top_down_across_quat
+from roboseek_ms.perception.pointing import FilePointer, OraclePointer
+from roboseek_ms.perception.priors import CameraView, PerceptionError, project
+from roboseek_ms.tasks.steps import TaskStep
+from roboseek_ms.tasks.world import RobotGap, check_world
+from roboseek_ms.utils.geometry import quat_to_matrix
+
+
+
+
+def _R(q):
+    return quat_to_matrix(torch.as_tensor(q, dtype=torch.float64)).numpy()
+
+
+def test_front_quat_approaches_against_the_normal_that_faces_the_robot_level_with_y_up():
+    rng = np.random.default_rng(0)
+    # a vertical wall at x = 0.7 facing the robot (-x), turned 0.2 rad about z
+    a = 0.2
+    n = np.array([-np.cos(a), -np.sin(a), 0.0])
+    u = np.array([-np.sin(a), np.cos(a), 0.0])
+    pts = np.array([0.7, 0.0, 0.1]) + rng.uniform(-0.06, 0.06, (500, 1)) * u + rng.uniform(-0.06, 0.06, (500, 1)) * [0, 0, 1]
+    R = _R(front_quat(pts, np.array([0.7, 0.0, 0.1])))
+    np.testing.assert_allclose(R[:, 2], -n, atol=1e-6)  # the approach axis into the wall
+    np.testing.assert_allclose(R[:, 1], [0, 0, 1], atol=1e-6)  # the TCP's y up
+    with pytest.raises(PerceptionError, match="faces up"):
+        front_quat(np.c_[rng.uniform(-0.05, 0.05, (200, 2)), np.zeros(200)], np.zeros(3))
+
+
+def test_top_down_across_closes_the_fingers_across_the_long_axis():
+    rng = np.random.default_rng(1)
+    yaw = 0.6
+    d = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    pts = np.array([0.5, -0.3, 0.0]) + rng.uniform(-0.08, 0.08, (400, 1)) * d + rng.normal(0, 0.006, (400, 3)) * [1, 1, 0]
+    pts[:, 2] = rng.uniform(0.006, 0.03, 400)
+    R = _R(top_down_across_quat(pts, np.array([0.5, -0.3, 0.02])))
+    np.testing.assert_allclose(R[:, 2], [0, 0, -1], atol=1e-6)  # pointing down
+    assert abs(R[:, 0] @ d) > 0.99, "TCP x along the long axis: the fingers (y) close across it"
+    with pytest.raises(PerceptionError, match="above the table"):
+        top_down_across_quat(pts, np.array([2.0, 2.0, 0.0]))
+
+
+def _flat_view(z=0.8, w=64, h=48):
+    K = np.array([[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
+    T[2, 3] = z
+    depth = np.full((h, w), z, np.float32)
+    depth[:, : w // 8] = 0.0  # a strip with no readings
+    return CameraView(np.zeros((h, w, 3), np.uint8), depth, K, T)
+
+
+STEP = TaskStep("grasp_banana", "banana", "grasp", "open_then_close", reward=lambda e: 0, success=lambda e: 0)
+
+
+def test_the_oracle_points_where_the_truth_projects_on_the_true_view_and_adds_its_noise():
+    view = _flat_view()
+    truth = np.array([0.05, 0.02, 0.0])
+    exact = OraclePointer(lambda s, e: truth, lambda: [view], pixel_noise=0.0, wrong_part_prob=0.0)
+    np.testing.assert_allclose(exact.pixel(STEP, view), project(truth, view)[0], atol=1e-9)
+    noisy = OraclePointer(lambda s, e: truth, lambda: [view], pixel_noise=4.0, wrong_part_prob=0.0, seed=3)
+    offs = np.array([noisy.pixel(STEP, view) - project(truth, view)[0] for _ in range(400)])
+    assert offs.std(0) == pytest.approx([4.0, 4.0], rel=0.15)
+    wrong = OraclePointer(lambda s, e: truth, lambda: [view], pixel_noise=0.0, wrong_part_prob=1.0,
+                          distractors=lambda s, e: [np.array([-0.05, -0.02, 0.0])])
+    np.testing.assert_allclose(wrong.pixel(STEP, view), project([-0.05, -0.02, 0.0], view)[0], atol=1e-9)
+    assert wrong.last_wrong
+
+
+def test_prior_files_are_checked_naming_the_file_the_step_and_the_value(tmp_path):
+    view = _flat_view()
+    f = tmp_path / "answers.json"
+    f.write_text(json.dumps({"grasp_banana": "<point>[[40, 20]]</point>"}))
+    np.testing.assert_allclose(FilePointer(f, ["grasp_handle", "grasp_banana"]).pixel(STEP, view), [40, 20])
+    f.write_text(json.dumps({"open_oven": "<point>[[40, 20]]</point>"}))
+    with pytest.raises(PerceptionError, match=r"answers.json: answers for unknown step\(s\) \['open_oven'\]"):
+        FilePointer(f, ["grasp_banana"])
+    f.write_text(json.dumps({"grasp_banana": "<point>[[400, 20]]</point>"}))
+    with pytest.raises(PerceptionError, match=r"answers.json: step 'grasp_banana': point \[400.0, 20.0\].*outside"):
+        FilePointer(f, ["grasp_banana"]).pixel(STEP, view)
+    f.write_text(json.dumps({"grasp_banana": "<point>[[2, 20]]</point>"}))  # on the strip without depth
+    with pytest.raises(PerceptionError, match=r"answers.json: step 'grasp_banana': point \[2.0, 20.0\]"):
+        FilePointer(f, ["grasp_banana"]).pixel(STEP, view)
+    other = TaskStep("grasp_handle", "drawer_cabinet", "handle", "open_then_close", reward=lambda e: 0, success=lambda e: 0)
+    f.write_text(json.dumps({"grasp_banana": "<point>[[40, 20]]</point>"}))
+    with pytest.raises(PerceptionError, match=r"no answer for step 'grasp_handle'"):
+        FilePointer(f, ["grasp_handle", "grasp_banana"]).pixel(other, view)
+
+
+def test_orientation_rules_are_named():
+    with pytest.raises(PerceptionError, match="unknown orientation rule 'sideways'"):
+        orientation("sideways", _flat_view(), np.zeros(3))
+    np.testing.assert_allclose(orientation("down", _flat_view(), np.zeros(3)), [0, 1, 0, 0])
+    with pytest.raises(ValueError, match="orient 'sideways'"):
+        TaskStep("s", "banana", "grasp", "closed", reward=lambda e: 0, success=lambda e: 0, orient="sideways")
+    with pytest.raises(ValueError, match="derived step.*needs a nominal offset"):
+        TaskStep("s", "banana", "grasp", "closed", reward=lambda e: 0, success=lambda e: 0, frame="x")
+
+
+def test_the_robot_gap_is_checked_and_can_be_switched_off():
+    with pytest.raises(ValueError, match=r"RobotGap.latency_steps.*\(3, 1\)"):
+        RobotGap(latency_steps=(3, 1))
+    with pytest.raises(ValueError, match=r"RobotGap.encoder_noise.*-0.1"):
+        RobotGap(encoder_noise=-0.1)
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['backlash'\]"):
+        RobotGap.coerce({"backlash": 0.1})
+    off = RobotGap.coerce(False)
+    assert off.latency_steps == (0, 0) and off.encoder_noise == 0 and off.pd_gain_scale == (1.0, 1.0)
+    assert RobotGap.coerce(None) == RobotGap()
+    with pytest.raises(ValueError, match=r"unknown world 'real'; valid: \['sim', 'library', 'proxy-real'\]"):
+        check_world("real")
