@@ -68,6 +68,9 @@ class PipelineCmd:
     """The VLM stand-in's pixel noise (px per axis) for the CEM priors and the evaluation."""
     wrong_part_prob: float = 0.1
     """The VLM stand-in's chance of pointing at another part, in the evaluation."""
+    prior_file: Path | None = None
+    """Pointing answers per step for the evaluations (``roboseek eval --prior-file``) instead of the
+    VLM stand-in; CEM's priors in the sim world come from the stand-in on the sim camera."""
     sigma0: float = CemCmd.sigma0
     cem_steps: tuple[str, ...] = ()
     """Steps to refine with CEM (default: all)."""
@@ -231,7 +234,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
                                    video=(out / "videos") if cfg.video else None, attention=out / "attention.json",
                                    packages_dir=pk if world == "sim" else None, reacher=cfg.reacher,
                                    pixel_noise=cfg.pixel_noise, wrong_part_prob=cfg.wrong_part_prob,
-                                   progress=cfg.progress))
+                                   prior_file=cfg.prior_file, progress=cfg.progress))
         save_atomic(ev, out / f"eval_{world}.json")
         report["eval"][world] = {"success_rate": ev["success_rate"], "step_success": ev["step_success"],
                                  "keypoint_error_m": ev["keypoint_error_m"], "videos": ev["videos"],

@@ -101,6 +101,8 @@ def run_waypoints(robot: RobotView, waypoints: list[Waypoint], reacher, active: 
         hold_grip = torch.where(running, grip, hold_grip)
         arm = torch.where(running[:, None], arm, torch.zeros_like(arm))
         robot.command(arm, hold_grip)
+        if on_step is not None:
+            on_step()
         steps += running.long()
         in_seg += running.long()
         grip_now = robot.gripper_opening().cpu()
@@ -153,13 +155,8 @@ def run_step(robot: RobotView, step: TaskStep, pos: torch.Tensor, quat: torch.Te
         return torch.linalg.norm(robot.tcp_pose()[0] - pos, dim=-1)
 
     gap = miss()
-
-    class Track(RobotViewProxy):
-        def command(self, arm, gripper):
-            robot.command(arm, gripper)
-            torch.minimum(gap, miss(), out=gap)
-
-    r = run_waypoints(Track(robot), motion, reacher, active, budget=step.budget)
+    r = run_waypoints(robot, motion, reacher, active, budget=step.budget,
+                      on_step=lambda: torch.minimum(gap, miss(), out=gap))
     if step.gripper == "open_then_close":  # where the hand ended once the fingers closed
         gap = torch.maximum(gap, miss())
     frac = None
@@ -171,30 +168,3 @@ def run_step(robot: RobotView, step: TaskStep, pos: torch.Tensor, quat: torch.Te
     record = StepRecord(step.name, pos, quat, tcp_p, tcp_q, held)
     memory[step.name] = record
     return StepOutcome(step.name, r["steps"].tolist(), pos.tolist(), held.tolist(), frac, gap.tolist()), record
-
-
-class RobotViewProxy:
-    """A view that forwards to another (to wrap ``command``)."""
-
-    def __init__(self, inner: RobotView):
-        self._inner = inner
-        self.facts = inner.facts
-        self.num_envs = inner.num_envs
-
-    def joint_positions(self):
-        return self._inner.joint_positions()
-
-    def gripper_opening(self):
-        return self._inner.gripper_opening()
-
-    def tcp_pose(self):
-        return self._inner.tcp_pose()
-
-    def camera(self):
-        return self._inner.camera()
-
-    def time(self):
-        return self._inner.time()
-
-    def command(self, arm, gripper):
-        self._inner.command(arm, gripper)

@@ -302,13 +302,20 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         targets, the actions in flight (proxy-real's latency) and the elapsed steps."""
         state = super().get_state_dict()
         task = {"step_index": self.step_index.clone(), "elapsed_steps": self._elapsed_steps.clone()}
+        targets = {}
         for n, c in self.agent.controller.controllers.items():
-            for attr in ("_start_qpos", "_target_qpos"):
-                v = getattr(c, attr, None)
-                if v is not None:
-                    task[f"controller/{n}/{attr[1:]}"] = v.clone()
-        for i, a in enumerate(self._queue):
-            task[f"queue/{i}"] = a.clone()
+            if getattr(c, "_target_qpos", None) is not None:
+                targets[n] = {"start_qpos": c._start_qpos.clone(), "target_qpos": c._target_qpos.clone()}
+        task["controller"] = targets
+        # the actions in flight, in a fixed shape [N, L + 1, A] with their count (trajectory files
+        # need the same keys and shapes at every step)
+        width = int(self.robot_gap.latency_steps[1]) + 1
+        adim = int(np.prod(self.agent.single_action_space.shape))
+        queue = torch.zeros(self.num_envs, width, adim, device=self.device)
+        for i, a in enumerate(self._queue[-width:]):
+            queue[:, i] = a
+        task["action_queue"] = queue
+        task["action_queue_len"] = torch.full((self.num_envs,), min(len(self._queue), width), device=self.device)
         state["task"] = task
         return state
 
@@ -318,15 +325,25 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         super().set_state_dict(state, env_idx)
         if task is None:
             return
-        self.step_index = task["step_index"].clone().to(self.device)
-        self._elapsed_steps = task["elapsed_steps"].clone().to(self.device)
+        unbatched = np.ndim(task["step_index"]) == 0  # one env's state (trajectory files)
+
+        def tensor(v):
+            if isinstance(v, dict):
+                return {k: tensor(x) for k, x in v.items()}
+            t = common.to_tensor(v, device=self.device)
+            return t[None] if unbatched else t
+
+        task = tensor(task)
+        self.step_index = task["step_index"].clone().long()
+        self._elapsed_steps = task["elapsed_steps"].clone().to(self._elapsed_steps.dtype)
         for n, c in self.agent.controller.controllers.items():
-            start, target = task.get(f"controller/{n}/start_qpos"), task.get(f"controller/{n}/target_qpos")
-            if target is not None:
-                c._start_qpos, c._target_qpos = start.clone(), target.clone()
+            saved = task.get("controller", {}).get(n)
+            if saved is not None:
+                c._start_qpos, c._target_qpos = saved["start_qpos"].clone().float(), saved["target_qpos"].clone().float()
                 c.set_drive_targets(c._target_qpos)
-        self._queue = [task[k].clone() for k in sorted((k for k in task if k.startswith("queue/")),
-                                                        key=lambda k: int(k.split("/")[1]))]
+        n = int(torch.as_tensor(task["action_queue_len"]).reshape(-1)[0])
+        queue = task["action_queue"].float()
+        self._queue = [queue[:, i].clone() for i in range(n)]
         self._memo = None
 
     # ------------------------------------------------------------------ keypoints
