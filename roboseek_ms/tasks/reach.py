@@ -235,6 +235,43 @@ class ReachEnv(BaseEnv):
             terminated = torch.zeros_like(terminated)
         return obs, reward, terminated, truncated, info
 
+    # ------------------------------------------------------------------ state
+    def get_state_dict(self):
+        """ManiSkill's state dict (the keypoint marker is a kinematic actor, so its pose is under
+        ``actors/keypoint``) plus the task's state outside the simulator under ``task``: the last
+        two actions applied (``last_action`` is observed as ``prev_action``; both feed the
+        action-rate reward), [num_envs, action_dim] float tensors like the simulator's entries,
+        so RecordEpisode stores them and ``replay_trajectory --use-env-states`` restores them."""
+        state = super().get_state_dict()
+        state["task"] = {"last_action": self._last_action.clone(), "prev_action": self._prev_action.clone()}
+        return state
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
+        """Restores the simulator (ManiSkill's part) and the task state under ``task``. Leaves
+        may be batched [b, D] or, as the trajectory tools index a single-env trajectory,
+        unbatched [D], numpy or torch; with ``env_idx`` they hold either those envs' rows or all
+        envs'. A state without ``task`` (one recorded before it was kept, or rebuilt from a flat
+        vector by ManiSkill's ``set_state``, which knows only actors and articulations) leaves
+        the actions as they are."""
+        super().set_state_dict(state, env_idx)
+        task = state.get("task")
+        if task is None:
+            return
+        idx = (torch.arange(self.num_envs, device=self.device) if env_idx is None
+               else common.to_tensor(env_idx, device=self.device).long().reshape(-1))
+        for key, attr in (("last_action", "_last_action"), ("prev_action", "_prev_action")):
+            buf = getattr(self, attr)
+            value = common.to_tensor(task[key], device=self.device).float()
+            if value.ndim == 1:
+                value = value[None]
+            if value.shape[0] == self.num_envs and len(idx) != self.num_envs:
+                value = value[idx]
+            if value.shape[-1] != buf.shape[1]:
+                # recorded under another control mode (replay with --use-first-env-state and a
+                # control mode conversion): its actions mean nothing in this one
+                value = torch.zeros(value.shape[0], buf.shape[1], device=self.device)
+            buf[idx] = value.expand(len(idx), -1)
+
     # ------------------------------------------------------------------ task
     def evaluate(self) -> dict[str, torch.Tensor]:
         tcp = self.agent.tcp_pose
