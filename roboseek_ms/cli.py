@@ -129,6 +129,12 @@ def run_pipeline(cfg) -> int:
     return 0
 
 
+def run_replay(cfg) -> int:
+    from roboseek_ms.eval.replay import run_replay as replay
+
+    return replay(cfg)
+
+
 def run_check(_: Check) -> int:
     from roboseek_ms.utils.render_device import render_device_problem
 
@@ -145,6 +151,7 @@ def run_check(_: Check) -> int:
 def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.eval.actuator import EvalActuatorConfig
     from roboseek_ms.eval.pipeline import PipelineCmd
+    from roboseek_ms.eval.replay import ReplayCmd
     from roboseek_ms.eval.task import EvalCmd
     from roboseek_ms.loop.commands import CemCmd
     from roboseek_ms.policy.package import PackageActuator
@@ -163,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             "cem": CemCmd,
             "eval": EvalCmd,
             "pipeline": PipelineCmd,
+            "replay": ReplayCmd,
         },
         args=argv,
         prog="roboseek",
@@ -173,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
 
     handlers = {Render: run_render, Demo: run_demo, Check: run_check, TrainConfig: run_train,
                 EvalActuatorConfig: run_eval_actuator, PackageActuator: run_package,
-                CemCmd: run_cem, EvalCmd: run_eval, PipelineCmd: run_pipeline,
+                CemCmd: run_cem, EvalCmd: run_eval, PipelineCmd: run_pipeline, ReplayCmd: run_replay,
                 **{c: run for c, run in REAL2SIM.values()}}
     try:
         return handlers[type(cmd)](cmd)

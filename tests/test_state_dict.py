@@ -1,6 +1,12 @@
 """ManiSkill's state-dict convention on RoboSeek-Reach-v1: ``set_state_dict(get_state_dict())``
 restores everything the observation and reward read, including the task's own state (the last two
-actions) that lives outside the simulator."""
+actions) that lives outside the simulator; and ``roboseek replay``, ManiSkill's trajectory replay
+with the project's envs registered, reproduces a RecordEpisode trajectory by env states."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -81,3 +87,106 @@ def test_set_state_dict_restores_observation_and_task_state(uid):
             assert_same(env.step(a)[0], o, "observation after a step from the restored state")
     finally:
         env.close()
+
+
+ROBOSEEK = [sys.executable, "-m", "roboseek_ms.cli"]
+# the checkout under test first on the subprocess's path (it may not be the installed one)
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(
+    [str(Path(roboseek_ms.__file__).resolve().parents[1])] + [p for p in [os.environ.get("PYTHONPATH")] if p])}
+
+
+def record(out_dir, seeds, steps=15):
+    """Episodes of Reach (kinova_gen3, pd_joint_delta_pos, random actions) recorded by ManiSkill's
+    RecordEpisode into ``out_dir/reach.h5`` (info_on_video=True breaks on numpy 2.4; no video)."""
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    env = RecordEpisode(make("kinova_gen3", obs_mode="state", control_mode="pd_joint_delta_pos"),
+                        output_dir=str(out_dir), save_video=False, save_trajectory=True, info_on_video=False,
+                        trajectory_name="reach")
+    rng = np.random.default_rng(0)
+    try:
+        for seed in seeds:
+            env.reset(seed=seed)
+            for a in random_actions(env, rng, steps):
+                env.step(a)
+    finally:
+        env.close()
+    return Path(out_dir) / "reach.h5"
+
+
+def h5_leaves(group, prefix=""):
+    import h5py
+
+    out = {}
+    for k in group:
+        if isinstance(group[k], h5py.Group):
+            out.update(h5_leaves(group[k], f"{prefix}{k}/"))
+        else:
+            out[prefix + k] = np.asarray(group[k])
+    return out
+
+
+def replay(traj, *extra):
+    return subprocess.run(ROBOSEEK + ["replay", "--traj-path", str(traj), "--use-env-states", "--save-traj",
+                                      "--allow-failure", *extra],
+                          capture_output=True, text=True, timeout=300, env=ENV, stdin=subprocess.DEVNULL)
+
+
+def test_replay_command_takes_maniskills_options():
+    from dataclasses import fields
+
+    from mani_skill.trajectory.replay_trajectory import Args
+
+    from roboseek_ms.eval.replay import ReplayCmd
+
+    assert [f.name for f in fields(ReplayCmd)] == [f.name for f in fields(Args)]
+
+
+def test_replay_is_a_subcommand_with_help(capsys):
+    from roboseek_ms.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0 and "replay" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["replay", "--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and "--use-env-states" in out and "Replay by the recorded env states" in out
+    with pytest.raises(SystemExit) as e:
+        main(["replay", "--traj-path", "/nonexistent/reach.h5"])
+    assert e.value.code != 0 and "no trajectory at" in capsys.readouterr().err
+
+
+def test_roboseek_replay_by_env_states_reproduces_a_recorded_trajectory(tmp_path):
+    import h5py
+
+    traj = record(tmp_path, seeds=[3])
+    r = replay(traj)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Replayed 1 episodes, 1/1" in r.stdout, r.stdout[-2000:]
+    out = tmp_path / "reach.state.pd_joint_delta_pos.physx_cpu.h5"
+    assert out.is_file() and out.with_suffix(".json").is_file(), sorted(p.name for p in tmp_path.iterdir())
+    with h5py.File(traj) as fa, h5py.File(out) as fb:
+        a, b = h5_leaves(fa["traj_0"]), h5_leaves(fb["traj_0"])
+    assert {"env_states/task/last_action", "env_states/task/prev_action", "env_states/actors/keypoint"} <= set(a)
+    assert len(a["actions"]) == 15
+    np.testing.assert_array_equal(a["actions"], b["actions"])
+    # The replay steps from each recorded state and records where it lands; measured: at most
+    # 6e-7 from the recording (float32 rounding), so 1e-5. Row 0 of env_states is left out:
+    # ManiSkill 3.0.1's replay_cpu_sim overwrites the replay's first state with the recording's
+    # second (it drops state 0 from its list before the overwrite); its obs row 0 is right.
+    for key in [k for k in a if k.startswith("env_states/")]:
+        assert a[key].shape == b[key].shape == (16, a[key].shape[-1]), key
+        np.testing.assert_allclose(b[key][1:], a[key][1:], atol=1e-5, rtol=0, err_msg=key)
+    np.testing.assert_allclose(b["obs"], a["obs"], atol=1e-5, rtol=0)
+    np.testing.assert_array_equal(a["success"], b["success"])
+
+
+def test_roboseek_replay_in_worker_processes(tmp_path):
+    """-n 2 on the CPU backend: ManiSkill's process pool, whose spawned workers must register the
+    envs themselves (without that: gymnasium's NameNotFound in each worker)."""
+    traj = record(tmp_path, seeds=[3, 4], steps=5)
+    r = replay(traj, "-n", "2")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Replayed 2 episodes, 2/2" in r.stdout, r.stdout[-2000:]
+    assert (tmp_path / "reach.state.pd_joint_delta_pos.physx_cpu.h5").is_file()
