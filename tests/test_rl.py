@@ -287,9 +287,11 @@ def test_ppo_learns_a_tiny_batched_env(tmp_path):
 
 
 def test_dagger_from_the_ik_expert_learns(tmp_path):
-    """DAgger fits the IK expert's actions on held-out states and brings the arm closer."""
+    """DAgger fits the IK expert's actions on held-out states, brings the arm closer and reaches
+    held-out keypoints: 40 iterations (15 left the held-out success at 1.6 %, too little to tell
+    learning from noise)."""
     from roboseek_ms.policy.actor_critic import actuator_inputs
-    from roboseek_ms.rl.imitation import ImitationConfig, TwinIKExpert, pretrain_from_ik
+    from roboseek_ms.rl.imitation import ImitationConfig, TwinIKExpert, held_out_success, pretrain_from_ik
 
     torch.manual_seed(0)
     runner = _runner(tmp_path, total_iters=1, half=(0.04, 0.06, 0.03))
@@ -304,12 +306,18 @@ def test_dagger_from_the_ik_expert_learns(tmp_path):
             return float(((runner.policy(inputs)[0] - labels)[expert.valid] ** 2).mean())
 
     loss0, dist0 = held_out_loss(), _final_distance(runner)
+    success0 = held_out_success(runner.policy, "piper", runner.env.attention_space)
     env = KinematicReachEnv("piper", 64, attention_space=runner.env.attention_space, seed=5)
-    hist = pretrain_from_ik(runner.policy, env, ImitationConfig(steps=64 * 16 * 15, updates_per_rollout=16,
-                                                                batch_size=512, eval_every=5), progress=False)
+    hist = pretrain_from_ik(runner.policy, env, ImitationConfig(steps=64 * 16 * 40, updates_per_rollout=16,
+                                                                batch_size=512, eval_every=40), progress=False)
     assert held_out_loss() < 0.5 * loss0, (loss0, held_out_loss())
     assert _final_distance(runner) < 0.9 * dist0
-    assert 0.0 <= hist[-1]["eval/success_rate"] <= 1.0
+    # held-out success (128 twin keypoints, deterministic), evaluated after the last iteration
+    # only; measured: 0.0 before training, 0.48 after (0.30 and 0.66 with the training twin
+    # seeded 6 or 7 instead of 5; after 15 iterations 0.016): at least 0.25, and up by 0.2
+    assert [h["iteration"] for h in hist if h["eval/success_rate"] == h["eval/success_rate"]] == [39]
+    after = hist[-1]["eval/success_rate"]
+    assert after >= 0.25 and after >= success0 + 0.2, (success0, after)
 
 
 def test_resume_reproduces_the_same_next_update(tmp_path):
