@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -40,7 +41,16 @@ def test_train_on_the_twin_then_resume_then_eval(tmp_path):
                 "checkpoint"):
         assert key in rep, key
     assert rep["episodes"] == 8 and rep["seed"] == 10001 and len(rep["trials"]) == 8
-    assert 0.0 <= rep["success_rate"] <= 1.0
+    # the report's figures are its trials', and each trial's success is its errors within 1 cm /
+    # 0.1 rad (this 512-step policy: measured 0 of 8, median 71 mm; the IK expert on the same
+    # seed 8 of 8, sub-millimetre: test_eval_actuator_judges_the_ik_expert_as_the_reference)
+    trials = rep["trials"]
+    assert rep["success_rate"] == pytest.approx(sum(t["success"] for t in trials) / 8)
+    assert rep["reached_rate"] == pytest.approx(sum(t["reached"] for t in trials) / 8)
+    assert rep["position_error_median_m"] == pytest.approx(float(np.median([t["position_error_m"] for t in trials])))
+    for t in trials:
+        within = t["position_error_m"] <= rep["success_pos_tol_m"] and t["orientation_error_rad"] <= rep["success_rot_tol_rad"]
+        assert t["success"] == within, t
     # reach and hold by default: every episode runs its full length, judged at its last step
     assert all(t["steps"] == 100 for t in rep["trials"]), [t["steps"] for t in rep["trials"]]
     assert all(t["reached"] or not t["success"] for t in rep["trials"])
@@ -140,6 +150,24 @@ def test_packaged_actuators_load_and_are_judged_by_default(tmp_path):
              "--max-episode-steps", "20", "--report", str(report), "--no-progress"])
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads(report.read_text())["checkpoint"].endswith(f"actuator_{uid}.pt")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("uid", ["kinova_gen3", "piper"])
+def test_packaged_actuators_reach_held_out_keypoints_in_physics(uid):
+    """Each packaged actuator measured anew (not its stored figures) by eval-actuator's code path
+    on 50 held-out keypoints in ManiSkill physics (physx_cpu, reach and hold: judged at the last
+    of 100 steps), seed 30000: neither a training seed (small ones) nor the model card's
+    evaluation seed (10000). Measured on the 2-core machine: kinova_gen3 49 of 50 (98 %, median
+    2.4 mm; the one miss 11.2 mm), 143 s; piper 50 of 50 (median 0.8 mm), 95 s. At least 95 %:
+    the cards' 500-keypoint figures (98.4 % and 99.2 %) less a margin for 50 keypoints."""
+    from roboseek_ms.eval.actuator import EvalActuatorConfig, evaluate_actuator
+
+    rep = evaluate_actuator(EvalActuatorConfig(robot=uid, episodes=50, seed=30_000, backend="cpu", num_envs=4,
+                                               num_workers=1, progress=False))
+    assert rep["world"] == "maniskill" and rep["episodes"] == 50 and rep["checkpoint"].endswith(f"actuator_{uid}.pt")
+    assert rep["success_rate"] >= 0.95, (rep["success_rate"], rep["position_error_median_m"],
+                                         [t for t in rep["trials"] if not t["success"]])
 
 
 def test_packaging_an_actuator_writes_weights_and_a_model_card(tmp_path):
