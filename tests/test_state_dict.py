@@ -190,3 +190,59 @@ def test_roboseek_replay_in_worker_processes(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "Replayed 2 episodes, 2/2" in r.stdout, r.stdout[-2000:]
     assert (tmp_path / "reach.state.pd_joint_delta_pos.physx_cpu.h5").is_file()
+
+
+@pytest.mark.parametrize("world", ["library", "proxy-real"])
+def test_drawer_placing_state_dict_restores_observation_step_machine_and_actions_in_flight(world):
+    """The task base's own state (step index, controller targets, proxy-real's actions in flight)
+    travels in the state dict. What a reset draws outside the state (proxy-real's physics and
+    latency) is the seed's: restore after a reset with the same seed, as CEM's workers do."""
+    env = gym.make("RoboSeek-DrawerPlacing-v1", world=world, obs_mode="state_dict", robot_init_qpos_noise=0.0)
+    try:
+        u = env.unwrapped
+        rng = np.random.default_rng(2)
+        env.reset(seed=5)
+        for a in random_actions(env, rng, 6):
+            obs, *_ = env.step(a)
+        state = u.get_state_dict()
+        assert {"step_index", "controller", "action_queue", "action_queue_len"} <= set(state["task"])
+        saved = common.to_cpu_tensor(obs)
+        after = random_actions(env, rng, 4)
+        led_to = [common.to_cpu_tensor(env.step(a)[0]) for a in after]
+        env.reset(seed=5)
+        for a in random_actions(env, rng, 3):
+            env.step(a)
+        for restore in (state, unbatched_numpy(state)):
+            u.set_state_dict(restore)
+            assert_same(u.get_obs(), saved, "observation")
+        u.set_state_dict(state)
+        for a, o in zip(after, led_to):
+            assert_same(env.step(a)[0], o, "observation after a step from the restored state")
+    finally:
+        env.close()
+
+
+def test_roboseek_replay_reproduces_a_drawer_placing_trajectory(tmp_path):
+    import h5py
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    env = RecordEpisode(gym.make("RoboSeek-DrawerPlacing-v1", world="library", obs_mode="state"),
+                        output_dir=str(tmp_path), save_video=False, save_trajectory=True, info_on_video=False,
+                        trajectory_name="drawer")
+    rng = np.random.default_rng(0)
+    try:
+        env.reset(seed=3)
+        for a in random_actions(env, rng, 8):
+            env.step(a)
+    finally:
+        env.close()
+    r = replay(tmp_path / "drawer.h5")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Replayed 1 episodes, 1/1" in r.stdout, r.stdout[-2000:]
+    out = tmp_path / "drawer.state.pd_joint_delta_pos.physx_cpu.h5"
+    with h5py.File(tmp_path / "drawer.h5") as fa, h5py.File(out) as fb:
+        a, b = h5_leaves(fa["traj_0"]), h5_leaves(fb["traj_0"])
+    assert "env_states/task/step_index" in a and "env_states/articulations/drawer_cabinet" in a
+    for key in [k for k in a if k.startswith("env_states/")]:
+        np.testing.assert_allclose(b[key][1:], a[key][1:], atol=1e-4, rtol=0, err_msg=key)
+    np.testing.assert_allclose(b["obs"], a["obs"], atol=1e-4, rtol=0)

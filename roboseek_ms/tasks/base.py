@@ -301,7 +301,8 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         """ManiSkill's state dict plus the task's own: the step index, the controllers' joint
         targets, the actions in flight (proxy-real's latency) and the elapsed steps."""
         state = super().get_state_dict()
-        task = {"step_index": self.step_index.clone(), "elapsed_steps": self._elapsed_steps.clone()}
+        # every leaf [N, D], ManiSkill's shape for state (its trajectory tools index [-1, :])
+        task = {"step_index": self.step_index[:, None].float(), "elapsed_steps": self._elapsed_steps[:, None].float()}
         targets = {}
         for n, c in self.agent.controller.controllers.items():
             if getattr(c, "_target_qpos", None) is not None:
@@ -314,8 +315,8 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         queue = torch.zeros(self.num_envs, width, adim, device=self.device)
         for i, a in enumerate(self._queue[-width:]):
             queue[:, i] = a
-        task["action_queue"] = queue
-        task["action_queue_len"] = torch.full((self.num_envs,), min(len(self._queue), width), device=self.device)
+        task["action_queue"] = queue.reshape(self.num_envs, -1)
+        task["action_queue_len"] = torch.full((self.num_envs, 1), float(min(len(self._queue), width)), device=self.device)
         state["task"] = task
         return state
 
@@ -325,7 +326,7 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         super().set_state_dict(state, env_idx)
         if task is None:
             return
-        unbatched = np.ndim(task["step_index"]) == 0  # one env's state (trajectory files)
+        unbatched = np.ndim(task["step_index"]) == 1  # one env's state [D] (trajectory files)
 
         def tensor(v):
             if isinstance(v, dict):
@@ -334,15 +335,16 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
             return t[None] if unbatched else t
 
         task = tensor(task)
-        self.step_index = task["step_index"].clone().long()
-        self._elapsed_steps = task["elapsed_steps"].clone().to(self._elapsed_steps.dtype)
+        self.step_index = task["step_index"][:, 0].round().long()
+        self._elapsed_steps = task["elapsed_steps"][:, 0].round().to(self._elapsed_steps.dtype)
         for n, c in self.agent.controller.controllers.items():
             saved = task.get("controller", {}).get(n)
             if saved is not None:
                 c._start_qpos, c._target_qpos = saved["start_qpos"].clone().float(), saved["target_qpos"].clone().float()
                 c.set_drive_targets(c._target_qpos)
-        n = int(torch.as_tensor(task["action_queue_len"]).reshape(-1)[0])
-        queue = task["action_queue"].float()
+        n = int(round(float(task["action_queue_len"].reshape(-1)[0])))
+        adim = int(np.prod(self.agent.single_action_space.shape))
+        queue = task["action_queue"].float().reshape(self.num_envs, -1, adim)
         self._queue = [queue[:, i].clone() for i in range(n)]
         self._memo = None
 
