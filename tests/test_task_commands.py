@@ -58,6 +58,22 @@ def test_attention_files_are_checked(tmp_path):
         read_attention(tmp_path / "none.json", STEPS)
 
 
+def test_an_attention_file_names_its_packages_relative_to_itself(tmp_path):
+    from roboseek_ms.keypoints.attention_file import read_attention_packages
+
+    (tmp_path / "packages").mkdir()
+    f = tmp_path / "attention.json"
+    f.write_text(json.dumps({"packages": "packages", "steps": {}}))
+    assert read_attention_packages(f) == str(tmp_path / "packages")
+    f.write_text(json.dumps({"packages": str(tmp_path / "packages"), "steps": {}}))
+    assert read_attention_packages(f) == str(tmp_path / "packages")
+    f.write_text(json.dumps({"packages": "gone", "steps": {}}))
+    with pytest.raises(FileNotFoundError, match=r"attention.json: field 'packages' names .*gone.*not a folder"):
+        read_attention_packages(f)
+    f.write_text(json.dumps({"steps": {}}))
+    assert read_attention_packages(f) is None
+
+
 def test_the_sim_world_without_packages_is_an_error_naming_them(capsys):
     rc = main(["cem", "--step", "grasp_handle", "--world", "sim", "--no-progress"])
     assert rc == 2

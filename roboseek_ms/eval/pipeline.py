@@ -221,7 +221,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
     finally:
         stack.close()
         env.close()
-    write_attention(out / "attention.json", {"env": env_id, "robot": cfg.robot, "packages": str(pk),
+    write_attention(out / "attention.json", {"env": env_id, "robot": cfg.robot, "packages": pk.name,
                                              "prior": {"kind": "oracle", "pixel_noise_px": cfg.pixel_noise},
                                              "sigma0_m": cfg.sigma0}, entries)
     report["cem"] = entries

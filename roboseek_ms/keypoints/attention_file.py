@@ -69,11 +69,17 @@ def read_attention(path: Path | None, step_names: list[str]) -> tuple[dict, dict
 
 
 def read_attention_packages(path: Path | None) -> str | None:
-    """The reconstructed packages' folder an attention file was refined in (None: none named)."""
+    """The reconstructed packages' folder an attention file was refined in (None: none named); a
+    relative path is taken from the attention file's folder, so that a run folder can move."""
     if path is None:
         return None
     d = read_json(Path(path))
     pk = d.get("packages")
-    if pk is not None and not isinstance(pk, str):
+    if pk is None:
+        return None
+    if not isinstance(pk, str):
         raise ValueError(f"{path}: field 'packages' must be a folder path, got {pk!r}")
-    return pk
+    folder = Path(path).parent / pk if not Path(pk).is_absolute() else Path(pk)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{path}: field 'packages' names {str(folder)!r}, which is not a folder")
+    return str(folder)
