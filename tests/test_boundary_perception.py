@@ -7,14 +7,12 @@ import numpy as np
 import pytest
 import torch
 
+from roboseek_ms.perception.camera import CameraView, PerceptionError, project
 from roboseek_ms.perception.geometry import front_quat, orientation, top_down_across_quat
 from roboseek_ms.perception.pointing import FilePointer, OraclePointer
-from roboseek_ms.perception.priors import CameraView, PerceptionError, project
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.tasks.world import RobotGap, check_world
 from roboseek_ms.utils.geometry import quat_to_matrix
-
-
 
 
 def _R(q):

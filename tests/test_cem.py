@@ -20,7 +20,7 @@ from roboseek_ms.cem import (
     pose_vector_to_pose,
     save_history,
 )
-from roboseek_ms.cem import optimizer as cem_opt
+from roboseek_ms.cem import history as cem_history
 from roboseek_ms.utils.geometry import quat_angle, quat_mul
 
 X_STAR = torch.tensor([0.5, 0.1, 0.3], dtype=torch.float64)
@@ -405,7 +405,7 @@ def test_failed_writes_leave_no_partial_files(tmp_path, monkeypatch):
             f.write(text[: len(text) // 2])
         raise OSError("disk full")
 
-    monkeypatch.setattr(cem_opt, "_write_text", broken_write)
+    monkeypatch.setattr(cem_history, "_write_text", broken_write)
     with pytest.raises(OSError, match="disk full"):
         save_history(res, tmp_path / "cem.json")
     assert list(tmp_path.iterdir()) == []
@@ -425,7 +425,7 @@ def test_failed_writes_leave_no_partial_files(tmp_path, monkeypatch):
     # an earlier good file at the target survives a failed rewrite untouched
     monkeypatch.undo()
     good = save_history(res, tmp_path / "cem.json").read_text()
-    monkeypatch.setattr(cem_opt, "_write_text", broken_write)
+    monkeypatch.setattr(cem_history, "_write_text", broken_write)
     with pytest.raises(OSError):
         save_history(res, tmp_path / "cem.json")
     assert (tmp_path / "cem.json").read_text() == good

@@ -6,11 +6,33 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from roboseek_ms.perception import (CameraView, FileProvider, KeypointProposal, NoisyOracle, PerceptionError, lift,
-                                    package_distractors, package_keypoints, parse_points, pose_from_vector,
-                                    prior_to_attention_pose, prior_to_attention_space, project, viewing_ray)
-from roboseek_ms.reconstruct.capture import (CaptureConfig, DepthNoise, apply_depth_noise, library_scene, link_poses,
-                                             load_capture, look_at, object_bounds, render_capture)
+from roboseek_ms.perception import (
+    CameraView,
+    FileProvider,
+    KeypointProposal,
+    NoisyOracle,
+    PerceptionError,
+    lift,
+    package_distractors,
+    package_keypoints,
+    parse_points,
+    pose_from_vector,
+    prior_to_attention_pose,
+    prior_to_attention_space,
+    project,
+    viewing_ray,
+)
+from roboseek_ms.reconstruct.capture import (
+    CaptureConfig,
+    DepthNoise,
+    apply_depth_noise,
+    library_scene,
+    link_poses,
+    load_capture,
+    look_at,
+    object_bounds,
+    render_capture,
+)
 from roboseek_ms.reconstruct.package import read_package
 
 W, H = 640, 480

@@ -10,12 +10,26 @@ import torch
 import trimesh
 
 import roboseek_ms  # noqa: F401
-from roboseek_ms.reconstruct.articulation import (build_articulated_package, estimate_joint, fit_template,
-                                                  ground_truth_joint)
+from roboseek_ms.reconstruct.articulation import (
+    build_articulated_package,
+    estimate_joint,
+    fit_template,
+    ground_truth_joint,
+)
 from roboseek_ms.reconstruct.build import decompose, reconstruct_capture
-from roboseek_ms.reconstruct.capture import (CaptureConfig, CaptureError, DepthNoise, Frame, SceneObject,
-                                             apply_depth_noise, library_scene, load_capture, look_at, render_capture,
-                                             write_capture)
+from roboseek_ms.reconstruct.capture import (
+    CaptureConfig,
+    CaptureError,
+    DepthNoise,
+    Frame,
+    SceneObject,
+    apply_depth_noise,
+    library_scene,
+    load_capture,
+    look_at,
+    render_capture,
+    write_capture,
+)
 from roboseek_ms.reconstruct.fusion import FusionConfig, segment, tsdf_fuse, tsdf_mesh
 from roboseek_ms.reconstruct.import_mesh import import_mesh
 from roboseek_ms.reconstruct.metrics import joint_errors, sample_mesh, sample_parts_surface, surface_metrics

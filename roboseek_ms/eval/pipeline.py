@@ -26,7 +26,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from roboseek_ms.cem.optimizer import CEMConfig, plot_history, save_history
+from roboseek_ms.cem.history import plot_history, save_history
+from roboseek_ms.cem.optimizer import CEMConfig
 from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
 from roboseek_ms.eval.task import EvalCmd, evaluate_task
 from roboseek_ms.execute.reachers import REACHERS, load_reacher

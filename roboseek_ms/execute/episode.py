@@ -21,8 +21,8 @@ import torch
 
 from roboseek_ms.execute.robot import RobotView
 from roboseek_ms.execute.runner import StepOutcome, run_step
+from roboseek_ms.perception.camera import lift
 from roboseek_ms.perception.geometry import orientation
-from roboseek_ms.perception.priors import lift
 from roboseek_ms.perception.registration import PackageModel, register
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import quat_mul, quat_to_matrix

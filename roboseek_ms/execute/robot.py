@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from roboseek_ms.agents.model import robot_model
-from roboseek_ms.perception.priors import CameraView
+from roboseek_ms.perception.camera import CameraView
 from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_to_matrix
 
 _GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])

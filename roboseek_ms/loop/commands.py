@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from roboseek_ms.cem.optimizer import CEMConfig, plot_history, save_history
+from roboseek_ms.cem.history import plot_history, save_history
+from roboseek_ms.cem.optimizer import CEMConfig
 from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
 from roboseek_ms.execute.reachers import REACHERS, load_reacher
 from roboseek_ms.execute.robot import robot_view

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from roboseek_ms.perception.priors import CameraView, PerceptionError
+from roboseek_ms.perception.camera import CameraView, PerceptionError
 
 DOWN = np.array([0.0, 1.0, 0.0, 0.0])
 

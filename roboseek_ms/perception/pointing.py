@@ -24,7 +24,8 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from roboseek_ms.perception.priors import CameraView, FileProvider, NoisyOracle, PerceptionError, lift, pixel_index
+from roboseek_ms.perception.camera import CameraView, PerceptionError, lift, pixel_index
+from roboseek_ms.perception.priors import FileProvider, NoisyOracle
 
 
 class Pointer(Protocol):

@@ -20,8 +20,8 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
+from roboseek_ms.perception.camera import CameraView, PerceptionError
 from roboseek_ms.perception.geometry import view_points
-from roboseek_ms.perception.priors import CameraView, PerceptionError
 from roboseek_ms.reconstruct.package import link_poses, read_package
 
 
