@@ -17,8 +17,8 @@ python:
 check:
 	@$(PY) -m roboseek_ms.cli check
 
-# reach videos of both robots, then the RoboSeek pipeline on Drawer Placing (IK reacher, no
-# actuator fine-tuning; runs/demo: packages, CEM histories, evaluations, videos, report.json)
+# reach videos of both robots, then the RoboSeek pipeline on Drawer Placing under the boundary
+# (IK reacher; runs/demo: packages, CEM histories, attention.json, evaluations, videos, report.json)
 demo: setup
 	$(PY) -m roboseek_ms.cli demo --out-dir videos --report videos/demo_report.json
 	$(PY) -m roboseek_ms.cli pipeline --task DrawerPlacing --robot kinova_gen3 --no-finetune --out runs/demo

@@ -247,13 +247,16 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
 
 
 def summary(rep: dict) -> str:
-    lines = [f"RoboSeek pipeline: {rep['task']} with {rep['robot']} ({rep['wall_time_s'] / 60:.1f} min)"]
+    lines = [f"RoboSeek pipeline: {rep['task']} with {rep['robot']} ({rep['wall_time_s'] / 60:.1f} min; the method "
+             f"sees the robot's camera and joints only)"]
     for s, c in rep.get("cem", {}).items():
         lines.append(f"  cem {s:14s} ({c['source']}) return {c['return_prior']:7.3f} -> {c['return_final']:7.3f}"
                      + ("" if c.get("accepted", True) else "   (no better than unrefined: not kept)"))
     for w, e in rep.get("eval", {}).items():
         steps = ", ".join(f"{k} {100 * v:.0f}%" for k, v in e["step_success"].items())
         lines.append(f"  eval {w:10s} success {100 * e['success_rate']:3.0f}%  ({steps})")
+        errs = ", ".join(f"{k} {1000 * v['median']:.0f}" for k, v in e.get("keypoint_error_m", {}).items())
+        lines.append(f"    median keypoint error (mm, against the ground truth): {errs}")
         for v in e["videos"]:
             lines.append(f"    video: {v}")
     return "\n".join(lines)

@@ -12,6 +12,7 @@ from roboseek_ms.execute.reachers import REACHERS, load_reacher
 from roboseek_ms.execute.robot import robot_view
 from roboseek_ms.loop.refine_task import refine_task
 from roboseek_ms.tasks.registry import check_env_id, make_task_env
+from roboseek_ms.tasks.world import check_world
 from roboseek_ms.utils.io import save_atomic
 
 DEFAULT_BUDGET = CEMConfig(m=12, n=1, k=3, max_iters=6, eps=1e-6, noise_std=0.02, noise_decay=0.7, keep_elites=1)
@@ -67,6 +68,10 @@ class CemCmd:
             raise ValueError(f"--rollout-workers must be >= -1 (-1: auto), got {self.rollout_workers}")
         if self.report is not None and Path(self.report).suffix != ".json":
             raise ValueError(f"--report must name a .json file, got {str(self.report)!r}")
+        check_world(self.world)
+        if self.world == "proxy-real":
+            raise ValueError("--world proxy-real: CEM refines in the sim world (or 'library'); the proxy-real world "
+                             "stands in for the real robot and is never trained on")
         self.cem_config()
 
     def cem_config(self) -> CEMConfig:
