@@ -219,3 +219,31 @@ def test_a_step_start_restores_the_state_and_memory(env):
     a = rollout_candidates(env, start, reacher, row[None], [0], 0.0, 0)
     b = rollout_candidates(env, start, reacher, row[None], [1], 0.0, 0)
     assert a[0][0] == pytest.approx(b[0][0], abs=2e-3) and a[0][0] > 0.1, (a, b)  # the pull opens the drawer
+
+
+def test_a_grasp_residual_moves_the_hand_not_the_frames_of_later_steps():
+    """A residual CEM learned for a grasp (along a handle's bar, say) shifts where the hand holds
+    the object; a step that keeps holding it moves the hand from there, and steps derived later
+    take the object's own reference point (measured in sim: a 3.8 cm lateral residual on the
+    handle grasp put the banana over the tray's edge in 5 of 20 trials before)."""
+    from roboseek_ms.execute.episode import KeypointSource
+    from roboseek_ms.execute.runner import StepRecord
+
+    front = torch.tensor([[0.5, 0.5, 0.5, 0.5]])  # TCP z along +x (into the drawer), y up, x along +y
+    grasp = _step("open_then_close")
+    pull = TaskStep("pull", "banana", "grasp", "closed", reward=lambda e: 0, success=lambda e: 0, frame="s",
+                    offset=((0.0, 0.0, -0.15), (1.0, 0.0, 0.0, 0.0)))
+    place = TaskStep("place", "banana", "grasp", "release", reward=lambda e: 0, success=lambda e: 0, frame="pull",
+                     offset=((0.0, 0.05, 0.1), (1.0, 0.0, 0.0, 0.0)))
+    src = KeypointSource(residuals={"s": [0.04, 0.0, 0.0]}, offsets={"pull": pull.offset, "place": place.offset})
+    tcp = torch.tensor([[0.70, 0.04, 0.09]])  # the hand closed 4 cm along the bar (world +y) from the handle's point
+    memory = {"s": StepRecord("s", tcp, front, tcp, front, torch.tensor([True]))}
+    memory["s"].hold_offset = src.hold_offset(grasp, memory)
+    np.testing.assert_allclose(memory["s"].frame()[0][0].numpy(), [0.70, 0.0, 0.09], atol=1e-6)
+    p, _ = src(None, pull, memory)  # still holding: the hand pulls straight back from where it holds
+    np.testing.assert_allclose(p[0].numpy(), [0.55, 0.04, 0.09], atol=1e-6)
+    memory["pull"] = StepRecord("pull", p, front, p, front, torch.tensor([True]))
+    memory["pull"].hold_offset = src.hold_offset(pull, memory)
+    memory["x"] = StepRecord("x", p, front, p, front, torch.tensor([False]))  # a step in between
+    q, _ = src(None, place, memory)  # derived from the handle's point, not from the hand's
+    np.testing.assert_allclose(q[0].numpy(), [0.65, 0.0, 0.14], atol=1e-6)

@@ -56,12 +56,35 @@ class KeypointSource:
         if step.name not in self.offsets:
             raise KeyError(f"step {step.name!r}: no offset in {step.frame!r}'s frame (the attention file's "
                            f"'offset' of the step, or the task's nominal one)")
-        rec = memory[step.frame]
+        fp, fq = memory[step.frame].frame()
         off_p, off_q = self.offsets[step.name]
         off_p = torch.as_tensor(off_p, dtype=torch.float32).reshape(1, 3, 1)
-        off_q = torch.as_tensor(off_q, dtype=torch.float32).reshape(1, 4).expand(rec.tcp_quat.shape[0], 4)
-        pos = rec.tcp_pos + (quat_to_matrix(rec.tcp_quat) @ off_p)[..., 0]
-        return pos, quat_mul(rec.tcp_quat, off_q)
+        off_q = torch.as_tensor(off_q, dtype=torch.float32).reshape(1, 4).expand(fq.shape[0], 4)
+        pos = fp + (quat_to_matrix(fq) @ off_p)[..., 0]
+        quat = quat_mul(fq, off_q)
+        hold = self._held_offset(step, memory)
+        if hold is not None:  # the hand still holds the object where it grasped it: its TCP goes there
+            pos = pos + (quat_to_matrix(quat) @ hold[..., None])[..., 0]
+        return pos, quat
+
+    @staticmethod
+    def _held_offset(step: TaskStep, memory: dict) -> torch.Tensor | None:
+        """A derived step right after its frame step, fingers still closed on what that step held,
+        keeps that step's hold offset; any other step holds nothing of an earlier step."""
+        if step.perceived or step.gripper != "closed" or not memory or list(memory)[-1] != step.frame:
+            return None
+        rec = memory[step.frame]
+        return rec.hold_offset if bool(rec.held.all()) else None
+
+    def hold_offset(self, step: TaskStep, memory: dict) -> torch.Tensor | None:
+        """Where the TCP holds ``step``'s object relative to its reference point once the step is
+        done (:class:`~roboseek_ms.execute.runner.StepRecord`): a perceived grasp's residual; a step
+        that keeps holding what its frame step held carries that step's offset; else none. Called
+        after the step ran, with the memory holding it."""
+        if step.perceived and step.gripper == "open_then_close" and step.name in self.residuals:
+            return torch.as_tensor(self.residuals[step.name], dtype=torch.float32).reshape(1, 3)
+        before = {k: v for k, v in memory.items() if k != step.name}
+        return self._held_offset(step, before)
 
     def _perceive(self, robot: RobotView, step: TaskStep) -> tuple[torch.Tensor, torch.Tensor]:
         if self.pointer is None:
@@ -106,7 +129,10 @@ def execute_task(robot: RobotView, steps: Sequence[TaskStep], keypoints: Callabl
         if before_step is not None:
             before_step(step)
         pos, quat = keypoints(robot, step, memory)
-        outcome, _ = run_step(robot, step, pos, quat, reacher, previous, memory)
+        outcome, record = run_step(robot, step, pos, quat, reacher, previous, memory)
+        if hasattr(keypoints, "hold_offset"):
+            off = keypoints.hold_offset(step, memory)
+            record.hold_offset = None if off is None else off.expand(robot.num_envs, 3).clone()
         outcomes.append(outcome)
         if after_step is not None:
             after_step(step, outcome)

@@ -21,7 +21,7 @@ from roboseek_ms.execute.reachers import AutoReacher
 from roboseek_ms.execute.robot import RobotView
 from roboseek_ms.tasks.motion import OPEN, Waypoint, free_space_path, step_motion, transition
 from roboseek_ms.tasks.steps import TaskStep
-from roboseek_ms.utils.geometry import quat_angle
+from roboseek_ms.utils.geometry import quat_angle, quat_to_matrix
 
 HELD_OPENING = 0.003
 """m of finger travel left when the fingers stop closing: more than this, something is held."""
@@ -40,6 +40,17 @@ class StepRecord:
     tcp_pos: torch.Tensor
     tcp_quat: torch.Tensor
     held: torch.Tensor
+    hold_offset: torch.Tensor | None = None
+    """[N, 3] in the TCP frame: where the TCP holds the object relative to the object's own
+    reference point (a perceived keypoint's refinement residual; carried on while the object stays
+    held). Later steps derive their keypoints from :meth:`frame` so that a residual learned for one
+    grasp (along a handle's bar, say) does not shift them."""
+
+    def frame(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The object's reference frame where the step ended: the TCP pose less the hold offset."""
+        if self.hold_offset is None:
+            return self.tcp_pos, self.tcp_quat
+        return self.tcp_pos - (quat_to_matrix(self.tcp_quat) @ self.hold_offset[..., None])[..., 0], self.tcp_quat
 
 
 @dataclass

@@ -66,8 +66,7 @@ def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, p
             mu0, _ = noisy(robot, step, memory)
         else:
             mu0 = basis_p
-            rec = memory[step.frame]
-            basis_p, basis_q = rec.tcp_pos, rec.tcp_quat  # the frame the offset lives in
+            basis_p, basis_q = memory[step.frame].frame()  # the frame the offset lives in
         start.restore(env)
         space0 = GaussianSpace(mu0[0].double(), torch.eye(3, dtype=torch.float64) * sigma0 ** 2)
         ref = refine_step(env, start, space0, basis_p[0], basis_q[0], cfg, reacher, pool, progress=progress)
