@@ -21,6 +21,7 @@ import torch
 from roboseek_ms.eval.methods import TrialHooks, load_method, method_names
 from roboseek_ms.eval.video import write_video
 from roboseek_ms.execute.robot import robot_view, true_camera
+from roboseek_ms.perception.camera import PerceptionFailure
 from roboseek_ms.perception.pointing import FilePointer, OraclePointer
 from roboseek_ms.tasks.registry import check_env_id, make_task_env
 from roboseek_ms.tasks.steps import step_keypoint_pose
@@ -133,9 +134,12 @@ def evaluate_task(cfg: EvalCmd) -> dict:
                                      "control_steps": int(outcome.steps[0]), "held": bool(outcome.held[0]),
                                      "actuator_fraction": outcome.actuator_fraction}
 
-            out = method.run_trial(robot, u.task_steps, pointer, TrialHooks(before, after))
+            try:
+                out, error = method.run_trial(robot, u.task_steps, pointer, TrialHooks(before, after)), None
+            except PerceptionFailure as e:  # the robot stops where its perception fails: the trial fails
+                out, error = {}, f"{type(e).__name__}: {e}"
             info = u.get_info()
-            trial = {"seed": seed, "success": bool(info["success"][0]),
+            trial = {"seed": seed, "success": bool(info["success"][0]) and error is None, "error": error,
                      "step_success": {k: v["success"] for k, v in judged.items()}, "steps": judged,
                      "perceived": out.get("perceived", {}), "control_steps": int(u.elapsed_steps.max()),
                      "world_draw": {k: u.world_params[k] for k in ("physics", "robot")}}
@@ -155,6 +159,7 @@ def evaluate_task(cfg: EvalCmd) -> dict:
     return {
         "command": "eval", "env": cfg.env, "robot": cfg.robot, "method": cfg.method, "world": cfg.world,
         "trials_run": len(trials), "seed": cfg.seed,
+        "perception_failures": sum(t["error"] is not None for t in trials),
         "success_rate": float(np.mean([t["success"] for t in trials])),
         "step_success": {n: float(np.mean([t["step_success"].get(n, False) for t in trials])) for n in names},
         "keypoint_error_m": {n: {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))} for n, v in errs.items() if v},

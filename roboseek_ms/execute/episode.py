@@ -21,8 +21,8 @@ import torch
 
 from roboseek_ms.execute.robot import RobotView
 from roboseek_ms.execute.runner import StepOutcome, run_step
-from roboseek_ms.perception.camera import lift
-from roboseek_ms.perception.geometry import orientation
+from roboseek_ms.perception.camera import PerceptionFailure, lift
+from roboseek_ms.perception.geometry import orientation, view_points
 from roboseek_ms.perception.registration import PackageModel, register
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import quat_mul, quat_to_matrix
@@ -45,6 +45,9 @@ class KeypointSource:
     """The task's names of its package keypoints (``KEYPOINT_ALIASES``)."""
     min_fitness: float = 0.25
     """A registration that explains less of the scene than this is not trusted: the prior's point stays."""
+    max_surface_gap: float = 0.02
+    """Nor one whose keypoint lies further than this (m) from every depth point: a keypoint on a
+    handle or a banana's top is on the surface the camera sees."""
     perceived: dict[str, list] = field(default_factory=dict)
     """Filled as the steps run: the pixel and the lifted point of each perceived step, per env."""
 
@@ -100,10 +103,17 @@ class KeypointSource:
             model = self.models.get(step.object)
             if model is not None:
                 names = self.aliases.get(step.object, {}).get(step.keypoint, (step.keypoint,))
-                reg = register(model, view, prior, names)
-                row["registration"] = {"fitness": reg.fitness, "rmse": reg.rmse}
-                if reg.fitness >= self.min_fitness:
-                    p = reg.pose[:3, :3] @ model.keypoint(names) + reg.pose[:3, 3]
+                try:
+                    reg = register(model, view, prior, names)
+                except PerceptionFailure as e:  # nothing to register against: the prior's point stays
+                    row["registration"] = {"used": False, "failed": str(e)}
+                else:
+                    k = reg.pose[:3, :3] @ model.keypoint(names) + reg.pose[:3, 3]
+                    gap = float(np.linalg.norm(view_points(view) - k, axis=-1).min())
+                    used = reg.fitness >= self.min_fitness and gap <= self.max_surface_gap
+                    row["registration"] = {"fitness": reg.fitness, "rmse": reg.rmse, "surface_gap_m": gap, "used": used}
+                    if used:
+                        p = k
             q = orientation(step.orient, view, p, base)
             ps.append(p)
             qs.append(q)

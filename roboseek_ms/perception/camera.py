@@ -23,6 +23,11 @@ class PerceptionError(ValueError):
     """Bad input to a keypoint prior: names the pixel, keypoint, file or key and what is wrong."""
 
 
+class PerceptionFailure(PerceptionError):
+    """Perception found nothing to go on in this view (too few depth points, no surface to
+    approach): the robot stops there; the harness records a failed trial, not a crash."""
+
+
 # ------------------------------------------------------------------------------------- camera
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from roboseek_ms.perception.camera import CameraView, PerceptionError
+from roboseek_ms.perception.camera import CameraView, PerceptionError, PerceptionFailure
 
 DOWN = np.array([0.0, 1.0, 0.0, 0.0])
 
@@ -37,7 +37,7 @@ def view_points(view: CameraView) -> np.ndarray:
 def _near(points: np.ndarray, at: np.ndarray, radius: float, what: str) -> np.ndarray:
     near = points[np.linalg.norm(points - at, axis=-1) <= radius]
     if len(near) < 10:
-        raise PerceptionError(f"{what}: only {len(near)} depth points within {radius} m of {np.round(at, 3).tolist()}")
+        raise PerceptionFailure(f"{what}: only {len(near)} depth points within {radius} m of {np.round(at, 3).tolist()}")
     return near
 
 
@@ -58,7 +58,7 @@ def front_quat(points: np.ndarray, at: np.ndarray, base: np.ndarray | None = Non
     z = -n
     z[2] = 0.0
     if np.linalg.norm(z) < 1e-6:
-        raise PerceptionError(f"front_quat: the surface at {np.round(at, 3).tolist()} faces up; no front to approach")
+        raise PerceptionFailure(f"front_quat: the surface at {np.round(at, 3).tolist()} faces up; no front to approach")
     z /= np.linalg.norm(z)
     y = np.array([0.0, 0.0, 1.0])
     return _quat(np.cross(y, z), y, z)
@@ -72,7 +72,7 @@ def top_down_across_quat(points: np.ndarray, at: np.ndarray, table_z: float = 0.
     xy = np.linalg.norm(points[:, :2] - at[:2], axis=-1) <= radius
     near = points[xy & (points[:, 2] > table_z + min_height)]
     if len(near) < 10:
-        raise PerceptionError(f"top_down_across_quat: only {len(near)} points above the table near "
+        raise PerceptionFailure(f"top_down_across_quat: only {len(near)} points above the table near "
                               f"{np.round(at, 3).tolist()}")
     c = near[:, :2] - near[:, :2].mean(0)
     d = np.linalg.eigh(c.T @ c)[1][:, -1]

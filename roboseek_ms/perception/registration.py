@@ -20,7 +20,7 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
-from roboseek_ms.perception.camera import CameraView, PerceptionError
+from roboseek_ms.perception.camera import CameraView, PerceptionError, PerceptionFailure
 from roboseek_ms.perception.geometry import view_points
 from roboseek_ms.reconstruct.package import link_poses, read_package
 
@@ -117,7 +117,7 @@ def register(model: PackageModel, view: CameraView, seed_point: np.ndarray, keyp
         keep &= ~(d <= exclude[None, :, 3]).any(-1)
     near = pts[keep]
     if len(near) < min_points:
-        raise PerceptionError(f"registration of {model.name!r}: only {len(near)} depth points within {crop:.2f} m of "
+        raise PerceptionFailure(f"registration of {model.name!r}: only {len(near)} depth points within {crop:.2f} m of "
                               f"{np.round(seed_point, 3).tolist()}")
     scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near))
     scene = scene.voxel_down_sample(0.006)
