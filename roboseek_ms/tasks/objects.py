@@ -51,6 +51,12 @@ class DrawerModel:
         # "front" is where the drawer moves to when it opens
         front = np.array([float((v @ self.axis).max()) for v in parts])
         body = np.concatenate([v for v, f in zip(parts, front) if f <= np.median(front) + 0.005])
+        handle = [v for v, f in zip(parts, front) if f > np.median(front) + 0.005]
+        # the handle's bar runs across the front, level: its half length along that direction
+        across = np.cross([0.0, 0.0, 1.0], self.axis)
+        across /= max(np.linalg.norm(across), 1e-9)
+        self.bar_axis = across
+        self.bar_half_length = (float(np.ptp(np.concatenate(handle) @ across)) / 2 if handle else 0.0)
         self.link_vertices = np.concatenate(parts).astype(np.float32)  # the moving link's hulls
         lo, hi = body.min(0), body.max(0)
         self.body_front = float((body @ self.axis).max())  # the front face, along the opening axis

@@ -204,9 +204,16 @@ class DrawerPlacingEnv(RoboSeekTaskEnv):
             self.agent.tcp_pose.p, entity.pose.to_transformation_matrix(), self._surface[which]))
 
     def handle_grasped_at_handle(self) -> torch.Tensor:
-        """The judge's grasp_handle: the drawer held, the TCP within 1.5 cm of the handle."""
+        """The judge's grasp_handle: the drawer held, the TCP within 1.5 cm of the handle's bar
+        (the segment through the handle keypoint across the front; anywhere along the bar is a
+        grasp of the handle)."""
         p, _ = self.keypoint_pose("drawer_cabinet", "handle")
-        return (torch.linalg.norm(self.agent.tcp_pose.p - p, dim=-1) <= 0.015) & self.grasped(self.drawer_link)
+        rot = self.drawer_link.pose.to_transformation_matrix()[:, :3, :3]
+        bar = rot @ torch.as_tensor(self.drawer_model.bar_axis, dtype=torch.float32, device=self.device)
+        d = self.agent.tcp_pose.p - p
+        along = (d * bar).sum(-1, keepdim=True).clamp(-self.drawer_model.bar_half_length, self.drawer_model.bar_half_length)
+        off_bar = torch.linalg.norm(d - along * bar, dim=-1)
+        return (off_bar <= 0.015) & self.grasped(self.drawer_link)
 
     def _banana_in_tray_frame(self) -> torch.Tensor:
         def f():
