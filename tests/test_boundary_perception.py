@@ -115,3 +115,19 @@ def test_the_robot_gap_is_checked_and_can_be_switched_off():
     assert RobotGap.coerce(None) == RobotGap()
     with pytest.raises(ValueError, match=r"unknown world 'real'; valid: \['sim', 'library', 'proxy-real'\]"):
         check_world("real")
+
+
+def test_a_point_lifted_onto_the_table_beside_an_object_snaps_onto_it():
+    from roboseek_ms.perception.geometry import snap_to_object, view_points
+
+    view = _flat_view()
+    view.depth[20:24, 40:44] = 0.78  # a 2 cm high object
+    top = view_points(view)
+    top = top[top[:, 2] > 0.01]
+    on_table = np.array([top[:, 0].mean() + 0.015, top[:, 1].mean(), 0.0])
+    snapped = snap_to_object(view, on_table)
+    assert snapped[2] == pytest.approx(0.02, abs=1e-4)
+    assert np.linalg.norm(snapped[:2] - on_table[:2]) < 0.03
+    far = np.array([top[:, 0].mean() + 0.2, top[:, 1].mean(), 0.0])
+    np.testing.assert_allclose(snap_to_object(view, far), far)  # nothing within reach: as it is
+    np.testing.assert_allclose(snap_to_object(view, snapped), snapped)  # above the table: as it is

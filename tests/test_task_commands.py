@@ -98,7 +98,7 @@ def test_cem_command_writes_its_report_and_history(tmp_path):
                "--iters", "1", "--reacher", "ik", "--report", str(report), "--no-progress"])
     assert rc == 0
     rep = json.loads(report.read_text())
-    assert rep["source"] == "perceived" and rep["iterations"] == 1 and rep["rollouts"] == 3 + 3
+    assert rep["source"] == "perceived" and rep["iterations"] == 1 and rep["rollouts"] == 3 + 3 * 3
     from roboseek_ms.cem.pool import auto_workers
 
     assert rep["rollout_workers"] == auto_workers(-1, 3)
@@ -166,7 +166,7 @@ def test_pipeline_on_a_tiny_budget(tmp_path, capsys):
     assert att["format"] == "roboseek-attention/2" and list(att["steps"]) == ["grasp_handle"]
     assert len(att["steps"]["grasp_handle"]["residual_in_keypoint_frame"]) == 3
     c = rep["cem"]["grasp_handle"]
-    assert c["iterations"] == 1 and c["rollouts"] == 2 + 3
+    assert c["iterations"] == 1 and c["rollouts"] == 2 + 3 * 3
     assert c["accepted"] == (c["return_final"] >= c["return_basis"] + 0.01)
     for world in ("sim", "proxy-real"):
         ev = json.loads((out / f"eval_{world}.json").read_text())

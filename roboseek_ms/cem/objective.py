@@ -6,7 +6,8 @@ env's state dict (the task base's includes the step index, controller targets an
 flight) and the episode memory. Each candidate (a keypoint position [3]) is rolled out from that
 state: the step's motion to it, ending on what the robot senses. Its return is the step's
 task-completion reward when the step ends (the sim world's state: the drawer's opening, the banana
-held or in the tray, never the distance to a keypoint the env knows), less ``reach_gap_weight``
+held (after a small tug: :func:`hold_test`) or in the tray, never the distance to a keypoint the
+env knows), less ``reach_gap_weight``
 times the reach gap on grasp steps: how far the TCP stayed from the candidate, and how far the
 grasped object was shoved as the fingers closed (measured in the sim's state). The task reward
 alone is nearly flat over candidates that still end in a grasp: the closing fingers centre the
@@ -21,7 +22,8 @@ import torch
 
 from roboseek_ms.execute.episode import execute_task
 from roboseek_ms.execute.robot import robot_view
-from roboseek_ms.execute.runner import run_step
+from roboseek_ms.execute.runner import run_step, run_waypoints
+from roboseek_ms.tasks.motion import CLOSED, Waypoint, approach_axis
 from roboseek_ms.tasks.steps import TaskStep, step_keypoint_pose
 
 
@@ -73,6 +75,18 @@ def restore_step_start(env, start: StepStart) -> None:
     start.restore(env)
 
 
+HOLD_TEST = 0.03
+"""m the TCP moves back along its approach axis, fingers closed, after a grasp closes in CEM's
+rollouts: a grasp that holds only until the object is moved (a banana pinched at its tip) then
+loses the step's ``grasped`` reward. The executor itself does not tug."""
+
+
+def hold_test(robot, reacher, distance: float = HOLD_TEST, steps: int = 15) -> None:
+    p, q = robot.tcp_pose()
+    back = Waypoint(p - distance * approach_axis(q), q, CLOSED, 0.01, steps)
+    run_waypoints(robot, [back], reacher, torch.ones(robot.num_envs, dtype=torch.bool), budget=steps)
+
+
 def rollout_candidates(env, start: StepStart, reacher, rows: torch.Tensor, ids: list[int], qpos_noise: float,
                        seed: int) -> list[tuple[float, bool, float]]:
     """Each row [3] (a keypoint position) rolled out from ``start``: (reward, success, reach gap).
@@ -92,8 +106,11 @@ def rollout_candidates(env, start: StepStart, reacher, rows: torch.Tensor, ids: 
             u.agent.robot.set_qpos(q)
         held_from = step_keypoint_pose(u, step)[0].clone() if grasp else None
         memory = {k: v for k, v in start.memory.items()}
-        o, _ = run_step(robot_view(env, start.seed), step, row[None].float(), start.keypoint_quat, reacher, previous, memory)
+        robot = robot_view(env, start.seed)
+        o, _ = run_step(robot, step, row[None].float(), start.keypoint_quat, reacher, previous, memory)
         gap = float(o.reach_gap[0])
+        if grasp:  # still held after a small tug back along the approach (up, for a top grasp)
+            hold_test(robot, reacher)
         if grasp:  # how far the object was shoved: a keypoint off a banana gets it pushed into the hand
             gap = max(gap, float(torch.linalg.norm(step_keypoint_pose(u, step)[0] - held_from, dim=-1)[0]))
         out.append((float(step.reward(u)[0]), bool(step.success(u)[0]), gap))

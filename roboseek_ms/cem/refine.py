@@ -35,7 +35,11 @@ class StepRefinement:
 
 def refine_step(env, start: StepStart, space0: GaussianSpace, basis_pos: torch.Tensor, basis_quat: torch.Tensor,
                 cfg: CEMConfig, reacher, pool=None, reach_gap_weight: float = 1.0, rollout_qpos_noise: float = 0.005,
-                progress: bool = True) -> StepRefinement:
+                progress: bool = True, judge_rollouts: int = 3) -> StepRefinement:
+    """CEM on the step from ``start`` (module docstring). The prior's mean, the final mean and the
+    basis are then judged with ``judge_rollouts`` rollouts each, the arm's start perturbed by
+    ``rollout_qpos_noise`` rad: one rollout each left a flat landscape's noise in the decision to
+    keep a refinement (a 3.7 cm residual along the banana that grasped it near its tip)."""
     u = env.unwrapped
     step = u.step_by_name(start.step_name)
     if step.gripper != "open_then_close":
@@ -48,14 +52,14 @@ def refine_step(env, start: StepStart, space0: GaussianSpace, basis_pos: torch.T
     noise = rollout_qpos_noise if cfg.n > 1 else 0.0
     count = {"n": 0}
 
-    def rollout(batch: torch.Tensor):
+    def rollout(batch: torch.Tensor, qpos_noise: float = noise):
         ids = list(range(count["n"], count["n"] + len(batch)))
         count["n"] += len(batch)
 
         def local(rows, ids_):
-            return rollout_candidates(env, start, reacher, rows, ids_, noise, start.seed)
+            return rollout_candidates(env, start, reacher, rows, ids_, qpos_noise, start.seed)
 
-        res = pool.map(local, batch, ids, noise, start.seed) if parallel else local(batch, ids)
+        res = pool.map(local, batch, ids, qpos_noise, start.seed) if parallel else local(batch, ids)
         r, s, gap = zip(*res)
         return torch.tensor(r), torch.tensor(s), torch.tensor(gap)
 
@@ -66,8 +70,8 @@ def refine_step(env, start: StepStart, space0: GaussianSpace, basis_pos: torch.T
     res = cross_entropy_method(evaluate, space0, cfg, progress=progress)
     mu0, final = space0.mean.float(), res.space.mean.float()
     basis_pos = basis_pos.reshape(3).float()
-    n = cfg.n
-    r, s, gap = rollout(torch.stack([mu0] * n + [final] * n + [basis_pos] * n))
+    n = max(1, judge_rollouts)
+    r, s, gap = rollout(torch.stack([mu0] * n + [final] * n + [basis_pos] * n), rollout_qpos_noise if n > 1 else 0.0)
     parts = {k: (r[i * n:(i + 1) * n], s[i * n:(i + 1) * n], gap[i * n:(i + 1) * n])
              for i, k in enumerate(("prior", "final", "basis"))}
     R = quat_to_matrix(basis_quat.reshape(4).double())

@@ -39,6 +39,8 @@ class EvalCmd:
     method: str = "roboseek"
     """roboseek, planner, or any method plugged in through the roboseek_ms.methods entry points."""
     world: str = "proxy-real"
+    """proxy-real (the stand-in for the real robot; the default since the sim world needs
+    packages), sim (with --packages-dir) or library (ground-truth geometry, sim physics)."""
     trials: int = 20
     seed: int = 10_000
     report: Path | None = None

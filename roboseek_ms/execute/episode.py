@@ -22,7 +22,7 @@ import torch
 from roboseek_ms.execute.robot import RobotView
 from roboseek_ms.execute.runner import StepOutcome, run_step
 from roboseek_ms.perception.camera import PerceptionFailure, lift
-from roboseek_ms.perception.geometry import orientation, view_points
+from roboseek_ms.perception.geometry import orientation, snap_to_object, view_points
 from roboseek_ms.perception.registration import PackageModel, register
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import quat_mul, quat_to_matrix
@@ -45,6 +45,9 @@ class KeypointSource:
     """The task's names of its package keypoints (``KEYPOINT_ALIASES``)."""
     min_fitness: float = 0.25
     """A registration that explains less of the scene than this is not trusted: the prior's point stays."""
+    table_z: float = 0.0
+    """The table's height (m), the robot's knowledge of its workspace: a prior's point lifted onto
+    the table next to an object is moved onto the object (:func:`~roboseek_ms.perception.geometry.snap_to_object`)."""
     max_surface_gap: float = 0.02
     """Nor one whose keypoint lies further than this (m) from every depth point: a keypoint on a
     handle or a banana's top is on the surface the camera sees."""
@@ -97,7 +100,7 @@ class KeypointSource:
         ps, qs, rows = [], [], []
         for e, view in enumerate(views):
             uv = self.pointer.pixel(step, view, e)
-            p = prior = lift(uv, view)
+            p = prior = snap_to_object(view, lift(uv, view), self.table_z)
             row = {"uv": np.asarray(uv).tolist(), "prior_point": np.asarray(prior).tolist(),
                    "wrong_part": bool(getattr(self.pointer, "last_wrong", False))}
             model = self.models.get(step.object)

@@ -82,6 +82,20 @@ def top_down_across_quat(points: np.ndarray, at: np.ndarray, table_z: float = 0.
     return np.array([0.0, np.cos(yaw / 2), np.sin(yaw / 2), 0.0])  # yaw about z, then DOWN
 
 
+def snap_to_object(view: CameraView, at: np.ndarray, table_z: float = 0.0, radius: float = 0.03,
+                   min_height: float = 0.005) -> np.ndarray:
+    """A lifted point that landed on the table (a pixel just off a small object's edge) moved to
+    the nearest depth point above the table within ``radius``; a point above the table as it is."""
+    if at[2] > table_z + min_height:
+        return at
+    pts = view_points(view)
+    above = pts[pts[:, 2] > table_z + min_height]
+    d = np.linalg.norm(above - at, axis=-1) if len(above) else np.zeros(0)
+    if not len(d) or d.min() > radius:
+        return at
+    return above[int(np.argmin(d))]
+
+
 def orientation(rule: str, view: CameraView, at: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
     """The orientation (wxyz) of a keypoint at ``at`` by ``rule`` (module docstring)."""
     if rule == "down":
