@@ -247,3 +247,20 @@ def test_a_grasp_residual_moves_the_hand_not_the_frames_of_later_steps():
     memory["x"] = StepRecord("x", p, front, p, front, torch.tensor([False]))  # a step in between
     q, _ = src(None, place, memory)  # derived from the handle's point, not from the hand's
     np.testing.assert_allclose(q[0].numpy(), [0.65, 0.0, 0.14], atol=1e-6)
+
+
+@pytest.mark.parametrize("latency", [0, 1, 2, 3])
+def test_the_ik_reachers_gain_is_stable_under_its_design_latency(latency):
+    """e[t+1] = e[t] - k e[t-L]: the error decays at the reacher's gain for L up to MAX_LATENCY,
+    and grows just above the bound (so the bound is the right one)."""
+    from roboseek_ms.execute.reachers import MAX_LATENCY, stable_gain
+
+    def final_error(k):
+        e = [1.0] * (latency + 1)
+        for _ in range(400):
+            e.append(e[-1] - k * e[-1 - latency])
+        return max(abs(x) for x in e[-20:])
+
+    assert latency <= MAX_LATENCY
+    assert final_error(stable_gain()) < 1e-3
+    assert final_error(stable_gain(latency, margin=1.05)) > 1.0

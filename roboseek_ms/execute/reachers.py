@@ -8,6 +8,7 @@ builds one by name, reading an actuator's training space from its checkpoint.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Literal, Sequence
 
@@ -23,6 +24,19 @@ from roboseek_ms.utils.geometry import matrix_to_quat, quat_slerp, quat_to_matri
 
 ReacherKind = Literal["ik", "auto", "actuator"]
 REACHERS = ("ik", "auto", "actuator")
+MAX_LATENCY = 3
+"""Control steps of actuation latency the scripted reacher is designed to stay stable under (the
+range real arms' command paths show; DESIGN.md's proxy-real gap draws 1-3)."""
+
+
+def stable_gain(max_latency: int = MAX_LATENCY, margin: float = 0.8) -> float:
+    """The IK reacher's loop gain: each control step it commands ``gain`` times the joint error it
+    reads, which the arm applies ``L`` steps later, so the error follows e[t+1] = e[t] - gain * e[t-L],
+    whose roots stay inside the unit circle only for gain < 2 sin(pi / (2 (2L + 1))) (the delayed
+    integrator's bound: 2 for L = 0, 1 for L = 1, 0.445 for L = 3); ``margin`` of that. The first
+    stage's 0.7, chosen for one step of delay, oscillates at 2 and 3 steps (measured: Drawer
+    Placing in proxy-real 5 of 20 with the robot gap, 18 of 20 without it)."""
+    return margin * 2.0 * math.sin(math.pi / (2 * (2 * max_latency + 1)))
 
 
 class IKReacher:
@@ -36,8 +50,8 @@ class IKReacher:
     """rad: a via point whose solution moves a joint further than this is dropped (a turn of the
     hand by 15 degrees near the Gen3's elbow limit takes up to about 1.4 rad)."""
 
-    def __init__(self, facts: RobotFacts, gain: float = 0.7):
-        # a gain below 1 keeps the loop stable under proxy-real's control latency
+    def __init__(self, facts: RobotFacts, gain: float | None = None):
+        gain = stable_gain() if gain is None else float(gain)
         self.policy = IKReachPolicy(facts.uid, facts.arm_delta_limit, gain=gain)
         rest = facts.rest_qpos.double()[: self.policy.model.chain.dof]
         model = self.policy.model
