@@ -17,9 +17,12 @@ A step keeps its refinement only where CEM's mean beats the basis by ``min_gain`
 
 from __future__ import annotations
 
+import copy
+
+import numpy as np
 import torch
 
-from roboseek_ms.cem.objective import prepare_step_start
+from roboseek_ms.cem.objective import prepare_step_start, rollout_candidates
 from roboseek_ms.cem.optimizer import CEMConfig, GaussianSpace
 from roboseek_ms.cem.refine import StepRefinement, refine_step
 from roboseek_ms.execute.episode import KeypointSource
@@ -45,11 +48,34 @@ def nominal_source(env, pointer, registration: bool = False) -> KeypointSource:
                           models=models, aliases=u.KEYPOINT_ALIASES)
 
 
+def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher, seeds) -> tuple[float, float]:
+    """CEM's return of the unrefined (``source``) and the refined keypoint of ``step`` in other
+    scenes (``seeds``: each reset, its earlier steps run by ``source``), averaged over them: a
+    refinement CEM found in one scene is kept only where it carries over to others."""
+    weight = 1.0 if step.gripper == "open_then_close" else 0.0
+    base, final = [], []
+    for v in seeds:
+        start = prepare_step_start(env, step.name, v, reacher, source)
+        start.restore(env)
+        robot = robot_view(env, v)
+        p0, _ = source(robot, step, start.memory)
+        p1, _ = refined(robot, step, start.memory)
+        (r0, _, g0), (r1, _, g1) = rollout_candidates(env, start, reacher, torch.cat([p0, p1]), [0, 1], 0.0, v)
+        base.append(r0 - weight * g0)
+        final.append(r1 - weight * g1)
+    return float(np.mean(base)), float(np.mean(final))
+
+
 def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, pixel_noise: float = 4.0,
                 sigma0: float = 0.02, min_gain: float = 0.01, pool=None, progress: bool = True,
-                on_step=None, registration: bool = True) -> tuple[dict, dict[str, StepRefinement]]:
+                on_step=None, registration: bool = True,
+                validation_scenes: int = 2) -> tuple[dict, dict[str, StepRefinement]]:
     """Refine ``steps`` in order (module docstring); returns the attention file's ``steps`` and
-    the refinements. ``on_step(name, refinement, entry)`` is told as each step is done."""
+    the refinements. ``on_step(name, refinement, entry)`` is told as each step is done. A
+    refinement that beats the unrefined keypoint in CEM's scene is then checked in
+    ``validation_scenes`` other scenes (seeds ``seed + 1``, ...) and kept only where it beats it
+    there too (measured: without this check, a grasp CEM moved 10 cm along the banana, to its tip,
+    and a place refined for that grasp, took sim success from 70 % to 5 %)."""
     u = env.unwrapped
     # the basis: noise-free perception (registered, as the method does at trial time)
     source = nominal_source(env, sim_pointer(env, 0.0, 0.0, seed), registration)
@@ -83,7 +109,24 @@ def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, p
             accepted = rep["return_final"] >= base_return + min_gain
             entry = {"source": "derived", "frame": step.frame,
                      "offset": {"position": ref.in_basis if accepted else nominal, "quat": list(step.offset[1])}}
-        entry.update(accepted=accepted, prior={"mean": rep["mean_prior"], "cov": space0.cov.tolist()},
+        validation = None
+        if accepted and validation_scenes > 0:
+            refined = copy.deepcopy(source)
+            if entry["source"] == "perceived":
+                refined.residuals[name] = entry["residual_in_keypoint_frame"]
+            else:
+                refined.offsets[name] = (entry["offset"]["position"], entry["offset"]["quat"])
+            seeds = [seed + 1 + j for j in range(validation_scenes)]
+            b, f = validate(env, step, source, refined, reacher, seeds)
+            validation = {"seeds": seeds, "return_unrefined": b, "return_refined": f}
+            if f < b + min_gain:
+                accepted = False
+                if entry["source"] == "perceived":
+                    entry["residual_in_keypoint_frame"] = [0.0, 0.0, 0.0]
+                else:
+                    entry["offset"]["position"] = list(step.offset[0])
+        entry.update(accepted=accepted, validation=validation, cem_refined_in_frame=ref.in_basis,
+                     prior={"mean": rep["mean_prior"], "cov": space0.cov.tolist()},
                      refined={"mean": rep["mean_final"], "cov": ref.result.space.cov.tolist()},
                      **{k: rep[k] for k in ("return_prior", "return_final", "return_basis", "success_prior",
                                             "success_final", "iterations", "rollouts", "wall_time_s")})
