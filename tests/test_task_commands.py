@@ -105,7 +105,14 @@ def test_cem_command_writes_its_report_and_history(tmp_path):
     w = rep["reach_gap_weight"]
     for who in ("prior", "final", "basis"):
         assert rep[f"return_{who}"] == pytest.approx(rep[f"reward_{who}"] - w * rep[f"reach_gap_{who}_m"], abs=1e-6)
-    assert rep["accepted"] == (rep["return_final"] >= rep["return_basis"] + 0.01)
+    # kept only where it beats the unrefined keypoint in CEM's scene and in the validation scenes
+    if rep["return_final"] < rep["return_basis"] + 0.01:
+        assert not rep["accepted"] and rep["validation"] is None
+    if rep["accepted"]:
+        v = rep["validation"]
+        assert v["seeds"] == [2, 3] and v["return_refined"] >= v["return_unrefined"] + 0.01
+    else:
+        assert rep["residual_in_keypoint_frame"] == [0.0, 0.0, 0.0]
     assert len(rep["residual_in_keypoint_frame"]) == 3
     assert (tmp_path / "cem.history.json").exists() and (tmp_path / "cem.history.png").stat().st_size > 1000
 
@@ -167,7 +174,8 @@ def test_pipeline_on_a_tiny_budget(tmp_path, capsys):
     assert len(att["steps"]["grasp_handle"]["residual_in_keypoint_frame"]) == 3
     c = rep["cem"]["grasp_handle"]
     assert c["iterations"] == 1 and c["rollouts"] == 2 + 3 * 3
-    assert c["accepted"] == (c["return_final"] >= c["return_basis"] + 0.01)
+    if c["return_final"] < c["return_basis"] + 0.01:
+        assert not c["accepted"]
     for world in ("sim", "proxy-real"):
         ev = json.loads((out / f"eval_{world}.json").read_text())
         assert ev["world"] == world and ev["trials_run"] == 1 and set(ev["step_success"]) == set(STEPS)

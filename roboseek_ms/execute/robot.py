@@ -46,6 +46,9 @@ class RobotFacts:
     base_quat: torch.Tensor
     gripper_open: float
     gripper_closed: float
+    """The closing command's joint target (below contact, to squeeze)."""
+    gripper_min: float
+    """The driven finger's joint reading when fully closed on nothing (its lower limit)."""
     control_freq: int
 
 
@@ -130,14 +133,16 @@ def robot_view(env, seed: int = 0, on_step=None) -> RobotView:
     model = robot_model(u.robot_uids)
     dof = model.chain.dof
     base = agent.robot.pose
+    finger = agent.robot.active_joints_map[agent.gripper_joint_names[0]]
+    driven = finger.active_index[0]
     facts = RobotFacts(u.robot_uids, dof, torch.as_tensor(agent.arm_delta_limit, dtype=torch.float64),
                        torch.as_tensor(agent.keyframes["rest"].qpos, dtype=torch.float64)[:dof],
                        base.p[0].cpu().clone(), base.q[0].cpu().clone(),
-                       float(agent.gripper_open), float(agent.gripper_closed), int(u.control_freq))
+                       float(agent.gripper_open), float(agent.gripper_closed),
+                       float(finger.get_limits().reshape(-1)[0]), int(u.control_freq))
     gen = np.random.default_rng(seed)
     tgen = torch.Generator().manual_seed(seed)
     cam_err = _camera_error(gen, gap.camera_rot_error, gap.camera_pos_error)
-    driven = agent.robot.active_joints_map[agent.gripper_joint_names[0]].active_index[0]
     base_R = quat_to_matrix(facts.base_quat.double())
     t0 = {"steps": int(u.elapsed_steps.max())}
 

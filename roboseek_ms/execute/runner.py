@@ -24,7 +24,7 @@ from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import quat_angle, quat_to_matrix
 
 HELD_OPENING = 0.003
-"""m of finger travel left when the fingers stop closing: more than this, something is held."""
+"""m the finger stops short of fully closed (its joint's lower limit): more than this, something is held."""
 STOPPED = 2e-4
 """m per control step: the fingers moved less than this, they have stopped."""
 
@@ -85,8 +85,9 @@ def run_waypoints(robot: RobotView, waypoints: list[Waypoint], reacher, active: 
     hold_grip = torch.full((n,), OPEN)
     anchor = torch.zeros(n, 3)  # per env: the TCP where its current relative waypoint began
     last = len(waypoints) - 1
-    closed = robot.facts.gripper_closed
+    closed = robot.facts.gripper_min
     grip_prev = robot.gripper_opening().cpu()
+    closing = torch.zeros(n, dtype=torch.bool)  # the fingers have begun to move in this hold
     while running.any():
         idx = seg.clamp(max=last)
         starting = (in_seg == 0) & running
@@ -123,17 +124,21 @@ def run_waypoints(robot: RobotView, waypoints: list[Waypoint], reacher, active: 
             w = waypoints[int(idx[e])]
             if w.hold > 0:
                 reached[e] = in_seg[e] >= w.hold
-                if w.grasp and in_seg[e] >= 4 and abs(float(grip_now[e] - grip_prev[e])) < STOPPED:
-                    # the fingers have stopped: on something, or fully closed on nothing
+                moved = abs(float(grip_now[e] - grip_prev[e])) >= STOPPED
+                if w.grasp and moved:
+                    closing[e] = True  # (the command reaches the fingers only after the arm's latency)
+                elif w.grasp and closing[e]:
+                    # the fingers moved and have stopped: on something, or fully closed on nothing
                     held[e] = float(grip_now[e]) - closed > HELD_OPENING
                     reached[e] = True
-                elif w.grasp and reached[e]:
+                if w.grasp and reached[e]:
                     held[e] = float(grip_now[e]) - closed > HELD_OPENING
             else:
                 there = bool(torch.linalg.norm(tcp_p[e] - pos[e]) <= w.tol)
                 turned = float(quat_angle(tcp_q[e], w.quat[e].cpu().to(tcp_q.dtype))) <= w.rot_tol
                 reached[e] = (there and turned) or in_seg[e] >= w.max_steps or bool(skip[e])
         grip_prev = grip_now
+        closing &= ~reached
         seg = torch.where(reached & running, seg + 1, seg)
         in_seg = torch.where(reached, torch.zeros_like(in_seg), in_seg)
         running &= (seg <= last) & (steps < budget)
@@ -173,7 +178,7 @@ def run_step(robot: RobotView, step: TaskStep, pos: torch.Tensor, quat: torch.Te
     frac = None
     if isinstance(reacher, AutoReacher):
         frac = float(r["actuator_steps"].sum() / r["steps"].sum().clamp(min=1))
-    held = r["held"] if step.gripper == "open_then_close" else (robot.gripper_opening().cpu() - robot.facts.gripper_closed
+    held = r["held"] if step.gripper == "open_then_close" else (robot.gripper_opening().cpu() - robot.facts.gripper_min
                                                                > HELD_OPENING)
     tcp_p, tcp_q = robot.tcp_pose()
     record = StepRecord(step.name, pos, quat, tcp_p, tcp_q, held)
