@@ -88,6 +88,9 @@ class PipelineCmd:
     cem_noise_decay: float = CemCmd.noise_decay
     cem_keep_elites: int = CemCmd.keep_elites
     """Elites carried, with their returns, into the next iteration's selection."""
+    validation_scenes: int = 5
+    """Scenes (seeds --seed + 1, ...) where a step's refinement must beat the unrefined keypoint too,
+    on average, to be kept (0: CEM's own scene only)."""
     residual_min_gain: float = 0.01
     """A step keeps CEM's refinement only where CEM's mean beats the unrefined keypoint by this
     much on CEM's return (a refinement from a flat landscape does not carry over)."""
@@ -217,7 +220,8 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
                   f"({'kept' if entry['accepted'] else 'not kept'}, {entry['wall_time_s']:.0f} s)", flush=True)
 
         entries, _ = refine_task(env, steps, ccfg, reacher, cfg.seed, cfg.pixel_noise, cfg.sigma0,
-                                 cfg.residual_min_gain, pool, cfg.progress, on_step=done)
+                                 cfg.residual_min_gain, pool, cfg.progress, on_step=done,
+                                 validation_scenes=cfg.validation_scenes)
         _stage(report, "cem", t0, steps=len(steps), rollout_workers=pool.workers)
     finally:
         stack.close()

@@ -52,6 +52,8 @@ class CemCmd:
     """ik (scripted IK), auto (the actuator inside its training spaces, IK elsewhere) or actuator."""
     checkpoint: Path | None = None
     """Actuator checkpoint (default: the packaged one of --robot)."""
+    validation_scenes: int = 2
+    """Other scenes where the refinement must beat the unrefined keypoint too, to be kept."""
     rollout_workers: int = -1
     """Worker processes that share each iteration's rollouts with this one (the CPU simulator
     holds one env per process); -1: one per spare core, at most 3; 0: all in this process."""
@@ -91,7 +93,8 @@ def run_cem_cmd(cfg: CemCmd) -> dict:
         with RolloutPool(spec, auto_workers(cfg.rollout_workers, cfg.m * cfg.n)) as pool:
             # the earlier steps run unrefined (their nominal or noise-free perceived keypoints)
             entries, refs = refine_task(env, [cfg.step], cfg.cem_config(), reacher, cfg.seed, cfg.pixel_noise,
-                                        cfg.sigma0, pool=pool, progress=cfg.progress)
+                                        cfg.sigma0, pool=pool, progress=cfg.progress,
+                                        validation_scenes=cfg.validation_scenes)
             workers = pool.workers
     finally:
         env.close()

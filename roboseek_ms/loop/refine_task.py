@@ -69,13 +69,14 @@ def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher
 def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, pixel_noise: float = 4.0,
                 sigma0: float = 0.02, min_gain: float = 0.01, pool=None, progress: bool = True,
                 on_step=None, registration: bool = True,
-                validation_scenes: int = 2) -> tuple[dict, dict[str, StepRefinement]]:
+                validation_scenes: int = 5) -> tuple[dict, dict[str, StepRefinement]]:
     """Refine ``steps`` in order (module docstring); returns the attention file's ``steps`` and
     the refinements. ``on_step(name, refinement, entry)`` is told as each step is done. A
     refinement that beats the unrefined keypoint in CEM's scene is then checked in
     ``validation_scenes`` other scenes (seeds ``seed + 1``, ...) and kept only where it beats it
-    there too (measured: without this check, a grasp CEM moved 10 cm along the banana, to its tip,
-    and a place refined for that grasp, took sim success from 70 % to 5 %)."""
+    there too, on average (measured: without this check, a grasp CEM moved 10 cm along the banana,
+    to its tip, and a place refined for that grasp took sim success from 70 % to 5 %; with two
+    validation scenes both still passed, and sim success was 10 %)."""
     u = env.unwrapped
     # the basis: noise-free perception (registered, as the method does at trial time)
     source = nominal_source(env, sim_pointer(env, 0.0, 0.0, seed), registration)
