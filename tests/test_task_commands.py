@@ -156,9 +156,11 @@ def test_eval_command_reports_trials_keypoint_errors_and_renders_a_video(tmp_pat
 @pytest.mark.slow
 @pytest.mark.render
 def test_pipeline_on_a_tiny_budget(tmp_path, capsys):
-    """Captures, reconstruction, CEM on one step, one trial per world with videos (~4 min)."""
+    """Captures, reconstruction, CEM on one step, one trial per world with videos (~4 min). Twelve
+    views: with eight, the two-state articulation fit once took the drawer's slide for a hinge
+    (axis 2.6 degrees off) on a loaded machine; it is prismatic at 0.4-0.5 degrees with twelve."""
     out = tmp_path / "run"
-    rc = main(["pipeline", "--out", str(out), "--views", "8", "--capture-size", "320", "240",
+    rc = main(["pipeline", "--out", str(out), "--views", "12", "--capture-size", "320", "240",
                "--cem-steps", "grasp_handle", "--cem-m", "2", "--cem-k", "1", "--cem-iters", "1", "--trials", "1",
                "--no-progress"])
     assert rc == 0
@@ -182,3 +184,7 @@ def test_pipeline_on_a_tiny_budget(tmp_path, capsys):
         assert (out / "videos" / f"roboseek_{world}_trial_000.mp4").stat().st_size > 10_000
     sim = json.loads((out / "eval_sim.json").read_text())
     assert sim["world_params"]["packages"]["banana"] == str(out / "packages" / "banana"), "sim uses the reconstruction"
+    # the outcome, under the boundary: with the handle grasp refined in the reconstruction, the
+    # proxy-real trial (seed 10000) opens the drawer (measured: the whole task succeeded)
+    real = json.loads((out / "eval_proxy-real.json").read_text())
+    assert real["step_success"]["open_drawer"] == 1.0, real["trials"][0]["steps"]
