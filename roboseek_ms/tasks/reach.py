@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -21,6 +21,7 @@ from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.tasks.attention import AttentionSpace
 from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
 from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop, reset_robot_to_rest
+from roboseek_ms.utils.io import config_from_dict
 
 # Reachable tabletop regions in front of each robot, TCP pointing down (checked by IK in
 # tests/test_reach.py::test_default_attention_space_is_reachable).
@@ -73,10 +74,7 @@ class ReachRandomization:
         if isinstance(value, cls):
             return value
         if isinstance(value, dict):
-            known = {f.name for f in fields(cls)}
-            if set(value) - known:
-                raise ValueError(f"domain_randomization: unknown field(s) {sorted(set(value) - known)}; valid: {sorted(known)}")
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+            return config_from_dict(cls, value, "domain_randomization")
         raise TypeError(f"domain_randomization must be a bool, a dict or ReachRandomization, got {type(value).__name__}")
 
 

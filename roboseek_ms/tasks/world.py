@@ -18,6 +18,7 @@ from pathlib import Path
 
 from roboseek_ms.reconstruct.objects import write_library
 from roboseek_ms.reconstruct.package import read_package
+from roboseek_ms.utils.io import config_from_dict
 
 WORLDS = ("sim", "library", "proxy-real")
 
@@ -106,10 +107,7 @@ class RobotGap:
         if isinstance(value, cls):
             return value
         if isinstance(value, dict):
-            known = {f.name for f in fields(cls)}
-            if set(value) - known:
-                raise ValueError(f"robot_gap: unknown field(s) {sorted(set(value) - known)}; valid: {sorted(known)}")
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+            return config_from_dict(cls, value, "robot_gap")
         raise TypeError(f"robot_gap must be a bool, a dict or RobotGap, got {type(value).__name__}")
 
     def as_dict(self) -> dict:

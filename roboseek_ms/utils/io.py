@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import tempfile
+from dataclasses import fields
 from pathlib import Path
 
 
@@ -60,3 +61,12 @@ def atomic_dir(out: str | os.PathLike, overwrite: bool = True):
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def config_from_dict(cls, value: dict, what: str):
+    """A frozen dataclass config from a dict of its fields (lists become tuples); an unknown field
+    is an error naming ``what`` and the valid fields."""
+    known = {f.name for f in fields(cls)}
+    if set(value) - known:
+        raise ValueError(f"{what}: unknown field(s) {sorted(set(value) - known)}; valid: {sorted(known)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
