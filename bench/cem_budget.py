@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from roboseek_ms.cem.optimizer import CEMConfig, GaussianSpace, cross_entropy_method
+from roboseek_ms.cem.optimizer import CEMConfig, cross_entropy_method
+from roboseek_ms.keypoints.attention import GaussianSpace
 
 BUDGETS = [  # (m, k, T, noise_std, noise_decay, keep_elites)
     (8, 3, 4, 0.0, 0.8, 0), (8, 3, 4, 0.01, 0.8, 0), (8, 2, 4, 0.01, 0.8, 0), (16, 4, 2, 0.01, 0.8, 0),

@@ -9,18 +9,10 @@ import math
 import pytest
 import torch
 
-from roboseek_ms.cem import (
-    CEMConfig,
-    CEMResult,
-    GaussianSpace,
-    cross_entropy_method,
-    load_history,
-    plot_history,
-    pose_to_pose_vector,
-    pose_vector_to_pose,
-    save_history,
-)
+from roboseek_ms.cem import CEMConfig, CEMResult, cross_entropy_method, load_history, plot_history, save_history
 from roboseek_ms.cem import history as cem_history
+from roboseek_ms.keypoints.attention import GaussianSpace
+from roboseek_ms.keypoints.pose import pose_to_pose_vector, pose_vector_to_pose
 from roboseek_ms.utils.geometry import quat_angle, quat_mul
 
 X_STAR = torch.tensor([0.5, 0.1, 0.3], dtype=torch.float64)

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from roboseek_ms.tasks.attention import AttentionSpace
+from roboseek_ms.keypoints.attention import AttentionSpace
 from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
 from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_angle, quat_mul, quat_to_matrix
 

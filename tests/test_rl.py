@@ -10,7 +10,7 @@ from roboseek_ms.rl.curriculum import EARLY, LATE, RewardCurriculum
 from roboseek_ms.rl.gae import compute_gae
 from roboseek_ms.rl.ppo import PPO, PPOConfig
 from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig
-from roboseek_ms.rl.twin import KinematicReachEnv
+from roboseek_ms.tasks.reach_twin import KinematicReachEnv
 
 
 def col(*v):

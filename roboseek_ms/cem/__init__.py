@@ -1,25 +1,7 @@
-"""Attention-space optimizer: the cross-entropy method over a Gaussian N(mu, Sigma) of keypoint poses."""
+"""Attention-space optimizer: the cross-entropy method over a Gaussian N(mu, Sigma) of keypoint poses
+(the space and the pose convention live in :mod:`roboseek_ms.keypoints`)."""
 
 from roboseek_ms.cem.history import load_history, plot_history, save_history
-from roboseek_ms.cem.optimizer import (
-    DEFAULT_REF_QUAT,
-    CEMConfig,
-    CEMResult,
-    GaussianSpace,
-    cross_entropy_method,
-    pose_to_pose_vector,
-    pose_vector_to_pose,
-)
+from roboseek_ms.cem.optimizer import CEMConfig, CEMResult, cross_entropy_method
 
-__all__ = [
-    "DEFAULT_REF_QUAT",
-    "CEMConfig",
-    "CEMResult",
-    "GaussianSpace",
-    "cross_entropy_method",
-    "load_history",
-    "plot_history",
-    "pose_to_pose_vector",
-    "pose_vector_to_pose",
-    "save_history",
-]
+__all__ = ["CEMConfig", "CEMResult", "cross_entropy_method", "load_history", "plot_history", "save_history"]

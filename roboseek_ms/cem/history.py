@@ -9,7 +9,8 @@ from pathlib import Path
 
 import torch
 
-from roboseek_ms.cem.optimizer import CEMResult, GaussianSpace
+from roboseek_ms.cem.optimizer import CEMResult
+from roboseek_ms.keypoints.attention import GaussianSpace
 from roboseek_ms.utils.io import save_atomic
 
 def _write_text(path: str, text: str) -> None:

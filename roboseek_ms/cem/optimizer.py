@@ -11,8 +11,9 @@ Conventions
   base frame); the orientation then stays at a reference quaternion. Optionally
   ``[x, y, z, rx, ry, rz]`` (D=6): ``r`` is a rotation vector (axis * angle, radians) *relative to a
   reference quaternion, in the reference's own frame*: ``q = q_ref * exp(r)``, the same convention as
-  :class:`~roboseek_ms.tasks.attention.AttentionSpace`'s tilt and twist. Quaternions are wxyz.
-  :func:`pose_vector_to_pose` and :func:`pose_to_pose_vector` convert, batched, in torch.
+  :class:`~roboseek_ms.keypoints.attention.AttentionSpace`'s tilt and twist. Quaternions are wxyz.
+  :func:`~roboseek_ms.keypoints.pose.pose_vector_to_pose` and
+  :func:`~roboseek_ms.keypoints.pose.pose_to_pose_vector` convert, batched, in torch.
 * ||Sigma|| is the **Frobenius** norm. It bounds the spectral norm from above
   (||S||_2 <= ||S||_F <= sqrt(D) ||S||_2), so ``eps`` in Frobenius is the stricter stop. Sigma is in
   squared units (m^2 for positions; rad^2 for rotation-vector entries, which then dominate a 6-D norm).
@@ -40,12 +41,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from roboseek_ms.utils.geometry import quat_mul
-
-DEFAULT_REF_QUAT = (0.0, 1.0, 0.0, 0.0)
-"""The reference orientation (wxyz) when none is given: the TCP's approach axis straight down, as
-:class:`~roboseek_ms.tasks.attention.AttentionSpace`'s default centre."""
-
+from roboseek_ms.keypoints.attention import GaussianSpace
 
 # ----------------------------------------------------------------------------------------- config
 @dataclass(frozen=True)
@@ -101,167 +97,6 @@ class CEMConfig:
 
     def as_dict(self) -> dict:
         return asdict(self)
-
-
-# ---------------------------------------------------------------------------------- the space
-def _as_float64(x, name: str) -> torch.Tensor:
-    try:
-        t = torch.as_tensor(x, dtype=torch.float64).detach().to("cpu").clone()
-    except (TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"GaussianSpace: {name} must be numeric, got {x!r}") from e
-    if not torch.isfinite(t).all():
-        raise ValueError(f"GaussianSpace: {name} must be finite, got {t.tolist()}")
-    return t
-
-
-class GaussianSpace:
-    """The attention space N(mean, cov) over D-vector keypoint poses (see the module's conventions).
-
-    Stored as float64 CPU tensors. ``cov`` must be symmetric (to a relative 1e-6, then symmetrised)
-    and positive-definite.
-    """
-
-    def __init__(self, mean, cov):
-        mean = _as_float64(mean, "mean")
-        cov = _as_float64(cov, "cov")
-        if mean.ndim != 1 or mean.numel() == 0:
-            raise ValueError(f"GaussianSpace: mean must be a [D] vector, got shape {list(mean.shape)}")
-        d = mean.numel()
-        if cov.shape != (d, d):
-            raise ValueError(f"GaussianSpace: cov must be [D, D] = [{d}, {d}] for a mean of D={d}, "
-                             f"got shape {list(cov.shape)}")
-        asym = (cov - cov.T).abs().max().item()
-        scale = cov.abs().max().item()
-        if asym > 1e-6 * scale:
-            raise ValueError(f"GaussianSpace: cov must be symmetric, max |cov - cov^T| = {asym:.3g} "
-                             f"(max |cov| = {scale:.3g})")
-        cov = (cov + cov.T) / 2
-        chol, info = torch.linalg.cholesky_ex(cov)
-        if info.item() != 0:
-            eig = torch.linalg.eigvalsh(cov).min().item()
-            raise ValueError(f"GaussianSpace: cov must be positive-definite, its smallest eigenvalue is {eig:.3g}")
-        self.mean, self.cov, self._chol = mean, cov, chol
-
-    @classmethod
-    def diagonal(cls, mean, std) -> GaussianSpace:
-        """N(mean, diag(std**2)); ``std`` a number or one per dimension."""
-        mean = _as_float64(mean, "mean")
-        std = _as_float64(std, "std")
-        if mean.ndim != 1 or std.ndim > 1 or (std.ndim == 1 and std.shape != mean.shape):
-            raise ValueError(f"GaussianSpace.diagonal: std must be a number or [D={mean.numel()}] values, "
-                             f"got shape {list(std.shape)} for a mean of shape {list(mean.shape)}")
-        std = std.expand(mean.shape)
-        if (std <= 0).any():
-            raise ValueError(f"GaussianSpace: std must be > 0, got {std.tolist()}")
-        return cls(mean, torch.diag(std**2))
-
-    @property
-    def dim(self) -> int:
-        return self.mean.numel()
-
-    @property
-    def std(self) -> torch.Tensor:
-        """Per-dimension standard deviations, sqrt(diag(cov))."""
-        return self.cov.diagonal().sqrt()
-
-    def cov_norm(self) -> float:
-        """||cov||, Frobenius (the stop rule's norm)."""
-        return torch.linalg.matrix_norm(self.cov, ord="fro").item()
-
-    def sample(self, m: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """m draws, [m, D] float64 on the CPU: mean + L z with cov = L L^T, z ~ N(0, I)."""
-        z = torch.randn(m, self.dim, generator=generator, dtype=torch.float64)
-        return self.mean + z @ self._chol.T
-
-    def to_dict(self) -> dict:
-        return {"mean": self.mean.tolist(), "cov": self.cov.tolist()}
-
-    @classmethod
-    def from_dict(cls, d: Mapping) -> GaussianSpace:
-        missing = {"mean", "cov"} - set(d)
-        if missing:
-            raise ValueError(f"GaussianSpace.from_dict: missing field(s) {sorted(missing)}")
-        return cls(d["mean"], d["cov"])
-
-    def __repr__(self) -> str:
-        return f"GaussianSpace(mean={[round(v, 5) for v in self.mean.tolist()]}, std={[f'{v:.3g}' for v in self.std.tolist()]})"
-
-
-# ---------------------------------------------------------------------------- pose conversion
-def _rotvec_to_quat(r: torch.Tensor) -> torch.Tensor:
-    theta = r.norm(dim=-1, keepdim=True)
-    small = theta < 1e-8
-    safe = torch.where(small, torch.ones_like(theta), theta)
-    # sin(theta/2)/theta, -> 1/2 - theta^2/48 for tiny angles
-    k = torch.where(small, 0.5 - theta**2 / 48, torch.sin(safe / 2) / safe)
-    return torch.cat([torch.cos(theta / 2), r * k], -1)
-
-
-def _quat_to_rotvec(q: torch.Tensor) -> torch.Tensor:
-    q = torch.where(q[..., :1] < 0, -q, q)  # the short way round: angle in [0, pi]
-    w, v = q[..., :1], q[..., 1:]
-    s = v.norm(dim=-1, keepdim=True)
-    theta = 2 * torch.atan2(s, w)
-    small = s < 1e-8
-    safe = torch.where(small, torch.ones_like(s), s)
-    k = torch.where(small, 2 / w.clamp_min(1e-12), theta / safe)
-    return v * k
-
-
-def _conj(q: torch.Tensor) -> torch.Tensor:
-    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
-
-
-def _ref(ref_quat, n: int, like: torch.Tensor) -> torch.Tensor:
-    ref = torch.as_tensor(ref_quat, dtype=like.dtype, device=like.device)
-    if ref.shape[-1] != 4 or ref.ndim > 2 or (ref.ndim == 2 and ref.shape[0] not in (1, n)):
-        raise ValueError(f"ref_quat must be [4] or [N={n}, 4] (wxyz), got shape {list(ref.shape)}")
-    ref = ref / ref.norm(dim=-1, keepdim=True)
-    return ref.expand(n, 4)
-
-
-def pose_vector_to_pose(vec: torch.Tensor, ref_quat=DEFAULT_REF_QUAT) -> tuple[torch.Tensor, torch.Tensor]:
-    """D-vectors -> poses. ``vec`` [N, 3] (positions; quat = ref) or [N, 6] (positions and a rotation
-    vector r: quat = ref * exp(r)); a single [D] vector is taken as N=1. ``ref_quat`` [4] or [N, 4],
-    wxyz. Returns positions [N, 3] and unit quaternions [N, 4] (wxyz), in ``vec``'s dtype and device."""
-    vec = torch.as_tensor(vec)
-    if not vec.is_floating_point():
-        vec = vec.to(torch.get_default_dtype())
-    if vec.ndim == 1:
-        vec = vec[None]
-    if vec.ndim != 2 or vec.shape[-1] not in (3, 6):
-        raise ValueError(f"pose vectors must be [N, 3] or [N, 6], got shape {list(vec.shape)}")
-    n = vec.shape[0]
-    ref = _ref(ref_quat, n, vec)
-    pos = vec[:, :3]
-    if vec.shape[-1] == 3:
-        return pos.clone(), ref.clone()
-    q = quat_mul(ref, _rotvec_to_quat(vec[:, 3:]))
-    return pos.clone(), q / q.norm(dim=-1, keepdim=True)
-
-
-def pose_to_pose_vector(pos: torch.Tensor, quat: torch.Tensor | None = None,
-                        ref_quat=DEFAULT_REF_QUAT) -> torch.Tensor:
-    """Poses -> D-vectors, the inverse of :func:`pose_vector_to_pose`. ``pos`` [N, 3]; without
-    ``quat`` the vectors are positions only ([N, 3]); with ``quat`` [N, 4] (wxyz) they are
-    ``[pos, r]`` ([N, 6]) with r = log(ref^-1 * quat), |r| <= pi."""
-    pos = torch.as_tensor(pos)
-    if not pos.is_floating_point():
-        pos = pos.to(torch.get_default_dtype())
-    if pos.ndim == 1:
-        pos = pos[None]
-    if pos.ndim != 2 or pos.shape[-1] != 3:
-        raise ValueError(f"positions must be [N, 3], got shape {list(pos.shape)}")
-    if quat is None:
-        return pos.clone()
-    quat = torch.as_tensor(quat, dtype=pos.dtype, device=pos.device)
-    if quat.ndim == 1:
-        quat = quat[None]
-    if quat.shape != (pos.shape[0], 4):
-        raise ValueError(f"quaternions must be [N={pos.shape[0]}, 4] (wxyz), got shape {list(quat.shape)}")
-    ref = _ref(ref_quat, pos.shape[0], pos)
-    dq = quat_mul(_conj(ref), quat / quat.norm(dim=-1, keepdim=True))
-    return torch.cat([pos, _quat_to_rotvec(dq)], -1)
 
 
 # ------------------------------------------------------------------------------------ the loop
@@ -428,5 +263,4 @@ def cross_entropy_method(evaluate: Evaluate, space0: GaussianSpace, cfg: CEMConf
 # --------------------------------------------------------------------------------- outputs
 
 
-__all__ = ["DEFAULT_REF_QUAT", "CEMConfig", "CEMResult", "GaussianSpace", "cross_entropy_method", "pose_to_pose_vector",
-           "pose_vector_to_pose"]
+__all__ = ["CEMConfig", "CEMResult", "GaussianSpace", "cross_entropy_method"]

@@ -20,8 +20,9 @@ from dataclasses import dataclass
 import torch
 
 from roboseek_ms.cem.objective import StepStart, rollout_candidates
-from roboseek_ms.cem.optimizer import CEMConfig, CEMResult, GaussianSpace, cross_entropy_method
+from roboseek_ms.cem.optimizer import CEMConfig, CEMResult, cross_entropy_method
 from roboseek_ms.cem.pool import state_fingerprint
+from roboseek_ms.keypoints.attention import GaussianSpace
 from roboseek_ms.utils.geometry import quat_to_matrix
 
 

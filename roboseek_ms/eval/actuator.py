@@ -15,7 +15,7 @@ from roboseek_ms.policy.actor_critic import actuator_inputs
 from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 from roboseek_ms.rl.device import DeviceEnv
 from roboseek_ms.rl.imitation import ObsIKExpert
-from roboseek_ms.rl.twin import KinematicReachEnv
+from roboseek_ms.tasks.reach_twin import KinematicReachEnv
 from roboseek_ms.rl.vec_env import make_batched_env
 
 

@@ -18,7 +18,7 @@ from roboseek_ms.agents.kinematics import homogeneous, solve_ik
 from roboseek_ms.execute.robot import RobotFacts, RobotView, to_base
 from roboseek_ms.execute.scripted import IKReachPolicy
 from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
-from roboseek_ms.tasks.attention import AttentionSpace
+from roboseek_ms.keypoints.attention import AttentionSpace
 from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
 from roboseek_ms.utils.geometry import matrix_to_quat, quat_slerp, quat_to_matrix
 

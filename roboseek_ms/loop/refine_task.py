@@ -23,10 +23,11 @@ import numpy as np
 import torch
 
 from roboseek_ms.cem.objective import prepare_step_start, rollout_candidates
-from roboseek_ms.cem.optimizer import CEMConfig, GaussianSpace
+from roboseek_ms.cem.optimizer import CEMConfig
 from roboseek_ms.cem.refine import StepRefinement, refine_step
 from roboseek_ms.execute.episode import KeypointSource
 from roboseek_ms.execute.robot import robot_view, true_camera
+from roboseek_ms.keypoints.attention import GaussianSpace
 from roboseek_ms.perception.pointing import OraclePointer
 from roboseek_ms.perception.registration import PackageModel
 from roboseek_ms.tasks.steps import step_keypoint_pose

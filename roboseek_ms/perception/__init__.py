@@ -1,6 +1,7 @@
 """Perception: keypoint priors on a task camera's RGB-D image and their lifting to 3D (see
 :mod:`roboseek_ms.perception.priors` for the conventions)."""
 
+from roboseek_ms.perception.ground_truth import package_distractors, package_keypoints
 from roboseek_ms.perception.priors import (
     CameraView,
     FileProvider,
@@ -9,8 +10,6 @@ from roboseek_ms.perception.priors import (
     NoisyOracle,
     PerceptionError,
     lift,
-    package_distractors,
-    package_keypoints,
     parse_points,
     pixel_index,
     pose_from_vector,

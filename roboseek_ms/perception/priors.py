@@ -51,7 +51,8 @@ from roboseek_ms.perception.camera import (  # noqa: F401  (camera geometry, imp
     project,
     viewing_ray,
 )
-from roboseek_ms.reconstruct.package import link_poses
+from roboseek_ms.utils.geometry import wxyz_to_xyzw as _xyzw
+from roboseek_ms.utils.geometry import xyzw_to_wxyz as _wxyz
 
 
 @dataclass
@@ -89,58 +90,6 @@ def _vec3(p, what: str) -> np.ndarray:
     if p.shape != (3,) or not np.all(np.isfinite(p)):
         raise PerceptionError(f"{what}: position must be 3 finite numbers, got {np.asarray(p).tolist()!r}")
     return p
-
-
-def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
-    return np.asarray([q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0]])
-
-
-def _wxyz(q_xyzw: np.ndarray) -> np.ndarray:
-    q = np.asarray([q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2]])
-    return -q if q[0] < 0 else q
-
-
-def package_keypoints(pkg: dict, root_pose=None, qpos: dict | None = None) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
-    """World semantic keypoints ``{name: (position [3], quat wxyz [4] | None)}`` of a package (dict
-    from ``read_package``) placed at ``root_pose`` (4x4) with joint values ``qpos``."""
-    from scipy.spatial.transform import Rotation
-
-
-    poses = link_poses(pkg, root_pose, qpos)
-    out = {}
-    for name, kp in pkg.get("keypoints", {}).items():
-        T = poses[kp["link"]]
-        pos = T[:3, :3] @ np.asarray(kp["position"], float) + T[:3, 3]
-        quat = None
-        if kp.get("orientation") is not None:
-            R = Rotation.from_matrix(T[:3, :3]) * Rotation.from_quat(_xyzw(np.asarray(kp["orientation"], float)))
-            quat = _wxyz(R.as_quat())
-        out[name] = (pos, quat)
-    return out
-
-
-def package_distractors(pkg: dict, root_pose=None, qpos: dict | None = None,
-                        min_distance: float = 0.02) -> dict[str, list[np.ndarray]]:
-    """Other parts of the object, per keypoint: the other keypoints and the centres of the collision
-    parts, world frame, leaving out those within ``min_distance`` of the keypoint itself. The oracle
-    projects and lifts them, so an interior part centre becomes the surface point in front of it,
-    as a VLM pointing at the wrong part would give."""
-    import trimesh
-
-
-    poses = link_poses(pkg, root_pose, qpos)
-    centres = []
-    for link in pkg["links"]:
-        T = poses[link["name"]]
-        for rel in link["collision_parts"]:
-            c = trimesh.load(os.path.join(pkg["root"], rel), force="mesh").bounds.mean(0)
-            centres.append(T[:3, :3] @ c + T[:3, 3])
-    kps = package_keypoints(pkg, root_pose, qpos)
-    out = {}
-    for name, (pos, _) in kps.items():
-        cands = [p for n, (p, _) in kps.items() if n != name] + centres
-        out[name] = [p for p in cands if np.linalg.norm(p - pos) >= min_distance]
-    return out
 
 
 class NoisyOracle(KeypointPrior):

@@ -17,43 +17,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, write_package
-
-DOWN_QUAT = [0.0, 1.0, 0.0, 0.0]  # a top-down grasp: TCP z pointing down, fingers closing along y
-FRONT_QUAT = [0.5, 0.5, 0.5, 0.5]  # approach along +x (from the robot), fingers closing along z
-FRONT_QUAT_Y = [math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0]  # approach along +x, fingers closing along y
-
-
-def _colored(mesh: trimesh.Trimesh, rgba) -> trimesh.Trimesh:
-    m = mesh.copy()
-    m.visual = trimesh.visual.ColorVisuals(m, face_colors=np.tile(np.asarray(rgba) * 255, (len(m.faces), 1)).astype(np.uint8))
-    return m
-
-
-def _box(center, extents) -> trimesh.Trimesh:
-    m = trimesh.creation.box(extents=extents)
-    m.apply_translation(center)
-    return m
-
-
-def _mass_props(parts: list[trimesh.Trimesh], mass: float):
-    """Centre of mass and principal inertia (axes of the link) of the union of convex parts with
-    total ``mass`` (uniform density)."""
-    vols = np.array([p.volume for p in parts])
-    density = mass / vols.sum()
-    com = sum(p.center_mass * v for p, v in zip(parts, vols)) / vols.sum()
-    inertia = np.zeros((3, 3))
-    for p, v in zip(parts, vols):
-        m = density * v
-        d = p.center_mass - com
-        inertia += p.moment_inertia * density + m * (np.dot(d, d) * np.eye(3) - np.outer(d, d))
-    return tuple(com), tuple(np.maximum(np.diag(inertia), 1e-10))  # granular pieces: ~1e-9
-
-
-def _link(name, parts, mass, rgba=None, visual_parts=None) -> LinkSpec:
-    com, inertia = _mass_props(parts, mass)
-    vis = visual_parts or [_colored(p, rgba) for p in parts]
-    return LinkSpec(name=name, visual_meshes=vis, parts=parts, mass=mass, com=com, inertia=inertia)
+from roboseek_ms.reconstruct.appliances import drawer_cabinet, grill, microwave, oven
+from roboseek_ms.reconstruct.package import AssetSpec, write_package
+from roboseek_ms.reconstruct.shapes import DOWN_QUAT, FRONT_QUAT_Y, box, colored, hull, link, ring, slab_x
 
 
 def banana(seed: int = 0) -> AssetSpec:
@@ -81,35 +47,22 @@ def banana(seed: int = 0) -> AssetSpec:
         p.apply_translation([0, 0, lift])
     mid = pts[n // 2] + [0, 0, lift]
     kp = {"grasp": {"link": "banana", "position": [float(mid[0]), 0.0, float(mid[2])], "orientation": DOWN_QUAT}}
-    return AssetSpec(f"banana_{seed}", "banana", [_link("banana", parts, 0.12, (0.95, 0.85, 0.2, 1))],
+    return AssetSpec(f"banana_{seed}", "banana", [link("banana", parts, 0.12, (0.95, 0.85, 0.2, 1))],
                      keypoints=kp, friction=(0.9, 0.7), provenance={"kind": "procedural", "seed": seed})
 
 
 def bread(seed: int = 0) -> AssetSpec:
     rng = np.random.default_rng(seed)
     lx, ly, lz = rng.uniform(0.12, 0.15), rng.uniform(0.07, 0.08), rng.uniform(0.05, 0.06)
-    body = _box([0, 0, lz * 0.4], [lx, ly, lz * 0.8])
+    body = box([0, 0, lz * 0.4], [lx, ly, lz * 0.8])
     top = trimesh.creation.cylinder(radius=ly / 2, height=lx, sections=24)
     top.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [0, 1, 0]))
     top.apply_scale([1, 1, 0.5])
     top.apply_translation([0, 0, lz * 0.8])
     parts = [body, top.convex_hull]
     kp = {"grasp": {"link": "bread", "position": [0.0, 0.0, float(lz * 0.8 + ly / 4)], "orientation": DOWN_QUAT}}
-    return AssetSpec(f"bread_{seed}", "bread", [_link("bread", parts, 0.15, (0.82, 0.58, 0.3, 1))], keypoints=kp,
+    return AssetSpec(f"bread_{seed}", "bread", [link("bread", parts, 0.15, (0.82, 0.58, 0.3, 1))], keypoints=kp,
                      friction=(1.0, 0.8), provenance={"kind": "procedural", "seed": seed})
-
-
-def _ring(radius, wall, height, z0, segments) -> list[trimesh.Trimesh]:
-    parts = []
-    for i in range(segments):
-        a0, a1 = 2 * math.pi * i / segments, 2 * math.pi * (i + 1) / segments
-        pts = []
-        for a in (a0, a1):
-            for r in (radius - wall, radius):
-                for z in (z0, z0 + height):
-                    pts.append([r * math.cos(a), r * math.sin(a), z])
-        parts.append(trimesh.convex.convex_hull(np.array(pts)))
-    return parts
 
 
 def cup(seed: int = 0) -> AssetSpec:
@@ -118,57 +71,11 @@ def cup(seed: int = 0) -> AssetSpec:
     wall = 0.004
     bottom = trimesh.creation.cylinder(radius=r, height=0.006, sections=24)
     bottom.apply_translation([0, 0, 0.003])
-    parts = [bottom] + _ring(r, wall, h - 0.006, 0.006, 12)
+    parts = [bottom] + ring(r, wall, h - 0.006, 0.006, 12)
     kp = {"grasp": {"link": "cup", "position": [0.0, 0.0, float(h * 0.6)], "orientation": [0.5, 0.5, 0.5, 0.5]},
           "rim": {"link": "cup", "position": [float(r), 0.0, float(h)]}}
-    return AssetSpec(f"cup_{seed}", "cup", [_link("cup", parts, 0.2, (0.9, 0.92, 0.95, 1))], keypoints=kp,
+    return AssetSpec(f"cup_{seed}", "cup", [link("cup", parts, 0.2, (0.9, 0.92, 0.95, 1))], keypoints=kp,
                      provenance={"kind": "procedural", "seed": seed})
-
-
-def drawer_cabinet(seed: int = 0) -> AssetSpec:
-    """A box carcass open at the front (-x, facing the robot) with a sliding drawer and handle."""
-    rng = np.random.default_rng(seed)
-    D, W, H = rng.uniform(0.32, 0.36), rng.uniform(0.38, 0.42), rng.uniform(0.18, 0.22)
-    t = 0.012  # board thickness
-    gap = 0.004
-    carcass = [
-        _box([0, 0, t / 2], [D, W, t]),  # bottom
-        _box([0, 0, H - t / 2], [D, W, t]),  # top
-        _box([0, -W / 2 + t / 2, H / 2], [D, t, H]),  # sides
-        _box([0, W / 2 - t / 2, H / 2], [D, t, H]),
-        _box([D / 2 - t / 2, 0, H / 2], [t, W, H]),  # back
-    ]
-    dd, dw, dh = D - 2 * t - gap, W - 2 * t - 2 * gap, H - 2 * t - 2 * gap
-    # drawer frame: origin at the drawer's front face centre when closed
-    x0 = -D / 2
-    drawer = [
-        _box([dd / 2, 0, -dh / 2 + t / 2], [dd, dw, t]),  # tray bottom
-        _box([t / 2, 0, 0], [t, W - 2 * gap, H - 2 * gap]),  # front panel (covers the opening)
-        _box([dd - t / 2, 0, -dh / 2 + dh * 0.35], [t, dw, dh * 0.7]),  # back
-        _box([dd / 2, -dw / 2 + t / 2, -dh / 2 + dh * 0.35], [dd, t, dh * 0.7]),  # sides
-        _box([dd / 2, dw / 2 - t / 2, -dh / 2 + dh * 0.35], [dd, t, dh * 0.7]),
-    ]
-    handle_len, handle_off = 0.12, 0.03
-    handle = [
-        _box([-handle_off, 0, 0], [0.012, handle_len, 0.012]),  # the bar
-        _box([-handle_off / 2, -handle_len / 2 + 0.006, 0], [handle_off, 0.012, 0.012]),  # posts
-        _box([-handle_off / 2, handle_len / 2 - 0.006, 0], [handle_off, 0.012, 0.012]),
-    ]
-    wood, dark = (0.62, 0.45, 0.3, 1), (0.2, 0.2, 0.22, 1)
-    drawer_vis = [_colored(p, wood) for p in drawer] + [_colored(p, dark) for p in handle]
-    travel = dd * 0.8
-    links = [_link("carcass", carcass, 6.0, wood), _link("drawer", drawer + handle, 1.2, visual_parts=drawer_vis)]
-    joints = [{"name": "drawer_joint", "type": "prismatic", "parent": "carcass", "child": "drawer",
-               "axis": [-1.0, 0.0, 0.0], "origin": {"xyz": [x0, 0.0, H / 2], "rpy": [0.0, 0.0, 0.0]},
-               "limits": [0.0, float(travel)], "damping": 20.0, "friction": 0.05}]  # a damped slide
-    # grasp the bar from the front: approach along +x (TCP z), fingers closing along z
-    kp = {
-        "handle": {"link": "drawer", "position": [-handle_off, 0.0, 0.0], "orientation": [0.5, 0.5, 0.5, 0.5]},
-        "inside": {"link": "drawer", "position": [float(dd / 2), 0.0, float(-dh / 2 + t + 0.03)], "orientation": DOWN_QUAT},
-    }
-    return AssetSpec(f"drawer_cabinet_{seed}", "drawer_cabinet", links, keypoints=kp, joints=joints,
-                     friction=(0.6, 0.5), provenance={"kind": "procedural", "seed": seed},
-                     extra={"size": [float(D), float(W), float(H)]})
 
 
 def bowl(seed: int = 0) -> AssetSpec:
@@ -188,7 +95,7 @@ def bowl(seed: int = 0) -> AssetSpec:
             parts.append(trimesh.convex.convex_hull(np.array(pts)))
     kp = {"inside": {"link": "bowl", "position": [0.0, 0.0, float(h * 0.6)], "orientation": DOWN_QUAT},
           "rim": {"link": "bowl", "position": [float(r), 0.0, float(h)]}}
-    return AssetSpec(f"bowl_{seed}", "bowl", [_link("bowl", parts, 0.3, (0.85, 0.88, 0.9, 1))], keypoints=kp,
+    return AssetSpec(f"bowl_{seed}", "bowl", [link("bowl", parts, 0.3, (0.85, 0.88, 0.9, 1))], keypoints=kp,
                      provenance={"kind": "procedural", "seed": seed})
 
 
@@ -204,20 +111,20 @@ def plate(seed: int = 0) -> AssetSpec:
                for rr, z in ((r * 0.8, 0.0), (r * 0.8, 0.008), (r, 0.015), (r, 0.02))]
         parts.append(trimesh.convex.convex_hull(np.array(pts)))
     kp = {"center": {"link": "plate", "position": [0.0, 0.0, 0.02], "orientation": DOWN_QUAT}}
-    return AssetSpec(f"plate_{seed}", "plate", [_link("plate", parts, 0.4, (0.95, 0.95, 0.95, 1))], keypoints=kp,
+    return AssetSpec(f"plate_{seed}", "plate", [link("plate", parts, 0.4, (0.95, 0.95, 0.95, 1))], keypoints=kp,
                      provenance={"kind": "procedural", "seed": seed})
 
 
 def milk_carton(seed: int = 0) -> AssetSpec:
     rng = np.random.default_rng(seed)
     a, h = rng.uniform(0.065, 0.075), rng.uniform(0.19, 0.21)
-    body = _box([0, 0, h * 0.4], [a, a, h * 0.8])
+    body = box([0, 0, h * 0.4], [a, a, h * 0.8])
     roof = trimesh.convex.convex_hull(np.array([[x, y, h * 0.8] for x in (-a / 2, a / 2) for y in (-a / 2, a / 2)]
                                                + [[x, 0.0, h] for x in (-a / 2, a / 2)]))
     parts = [body, roof]
     kp = {"grasp": {"link": "milk_carton", "position": [0.0, 0.0, float(h * 0.5)], "orientation": [0.5, 0.5, 0.5, 0.5]},
           "spout": {"link": "milk_carton", "position": [float(a / 2), 0.0, float(h * 0.9)]}}
-    return AssetSpec(f"milk_carton_{seed}", "milk_carton", [_link("milk_carton", parts, 1.0, (0.95, 0.95, 0.98, 1))],
+    return AssetSpec(f"milk_carton_{seed}", "milk_carton", [link("milk_carton", parts, 1.0, (0.95, 0.95, 0.98, 1))],
                      keypoints=kp, provenance={"kind": "procedural", "seed": seed})
 
 
@@ -228,114 +135,11 @@ def onigiri(seed: int = 0) -> AssetSpec:
            for y, z in ((-s / 2, 0.0), (s / 2, 0.0), (0.0, s * 0.87))]
     tri = trimesh.convex.convex_hull(np.array(pts))
     kp = {"grasp": {"link": "onigiri", "position": [0.0, 0.0, float(s * 0.45)], "orientation": [0.5, 0.5, 0.5, 0.5]}}
-    return AssetSpec(f"onigiri_{seed}", "onigiri", [_link("onigiri", [tri], 0.11, (0.97, 0.97, 0.95, 1))],
+    return AssetSpec(f"onigiri_{seed}", "onigiri", [link("onigiri", [tri], 0.11, (0.97, 0.97, 0.95, 1))],
                      keypoints=kp, provenance={"kind": "procedural", "seed": seed})
 
 
 # ---------------------------------------------------------------------------------- kitchen set
-
-
-def _hull(points) -> trimesh.Trimesh:
-    return trimesh.convex.convex_hull(np.asarray(points, dtype=float))
-
-
-def _slab_x(stations) -> trimesh.Trimesh:
-    """The convex hull of rectangles across x: ``stations`` = [(x, width along y, z_bottom, thickness)]."""
-    return _hull([[x, sy * w / 2, z] for x, w, zb, th in stations for sy in (-1, 1) for z in (zb, zb + th)])
-
-
-def _feet(D, W, h, inset=0.03, size=0.03) -> list[trimesh.Trimesh]:
-    return [_box([sx * (D / 2 - inset), sy * (W / 2 - inset), h / 2], [size, size, h]) for sx in (-1, 1) for sy in (-1, 1)]
-
-
-def _handle_bar(along: str, length: float, off: float, at) -> list[trimesh.Trimesh]:
-    """A bar handle ``off`` in front (-x) of a door face at x = 0: the bar along y or z, centred at
-    ``at`` (y, z), and two posts back to the face."""
-    y, z = at
-    s, b = 0.012, np.array([-off, y, z])
-    ext, step = ([s, length, s], [0, 1, 0]) if along == "y" else ([s, s, length], [0, 0, 1])
-    posts = [_box(b + [off / 2, 0, 0] + np.multiply(step, k * (length / 2 - s / 2)), [off, s, s]) for k in (-1, 1)]
-    return [_box(b, ext)] + posts
-
-
-def oven(seed: int = 0) -> AssetSpec:
-    """A countertop toaster oven: a box carcass on feet, open at the front (-x, facing the robot),
-    its door hinged at the bottom front edge (axis along y) swinging down toward -x, with a
-    handle bar near the door's top edge. The door is inset in the opening, its outer face flush
-    with the front; its centre of mass behind the hinge keeps it shut until pulled."""
-    rng = np.random.default_rng(seed)
-    D, W, H = rng.uniform(0.33, 0.37), rng.uniform(0.43, 0.47), rng.uniform(0.26, 0.30)
-    t, gap, foot, td = 0.01, 0.003, 0.03, 0.02  # board, door gap, feet height, door thickness
-    zc = (foot + H) / 2
-    carcass = [
-        _box([0, 0, foot + t / 2], [D, W, t]),  # floor
-        _box([0, 0, H - t / 2], [D, W, t]),  # top
-        _box([0, -W / 2 + t / 2, zc], [D, t, H - foot]),  # sides
-        _box([0, W / 2 - t / 2, zc], [D, t, H - foot]),
-        _box([D / 2 - t / 2, 0, zc], [t, W, H - foot]),  # back
-    ] + _feet(D, W, foot)
-    hinge_z = foot + t + gap
-    Wd, Hd = W - 2 * t - 2 * gap, H - foot - 2 * t - 2 * gap
-    off, bar_z = 0.03, Hd - 0.035
-    door = [_box([td / 2, 0, Hd / 2], [td, Wd, Hd])]  # door frame: origin on the hinge line
-    handle = _handle_bar("y", 0.6 * Wd, off, (0.0, bar_z))
-    steel, glass, dark = (0.75, 0.75, 0.77, 1), (0.1, 0.1, 0.12, 1), (0.15, 0.15, 0.16, 1)
-    window = _box([-0.0005, 0, Hd * 0.45], [0.001, Wd * 0.8, Hd * 0.55])
-    door_vis = [_colored(door[0], steel), _colored(window, glass)] + [_colored(p, dark) for p in handle]
-    links = [_link("carcass", carcass, 6.0, steel), _link("door", door + handle, 0.9, visual_parts=door_vis)]
-    joints = [{"name": "door_joint", "type": "revolute", "parent": "carcass", "child": "door",
-               # about -y, a positive angle turns the door's top toward -x (down and out)
-               "axis": [0.0, -1.0, 0.0], "origin": {"xyz": [-D / 2, 0.0, hinge_z], "rpy": [0.0, 0.0, 0.0]},
-               "limits": [0.0, math.pi / 2], "damping": 0.3, "friction": 0.05}]
-    kp = {
-        "handle": {"link": "door", "position": [-off, 0.0, float(bar_z)], "orientation": FRONT_QUAT},
-        "inside": {"link": "carcass", "position": [float((td - t) / 2), 0.0, float(foot + t + 0.03)],
-                   "orientation": DOWN_QUAT},
-    }
-    return AssetSpec(f"oven_{seed}", "oven", links, keypoints=kp, joints=joints, friction=(0.6, 0.5),
-                     provenance={"kind": "procedural", "seed": seed}, extra={"size": [float(D), float(W), float(H)]})
-
-
-def microwave(seed: int = 0) -> AssetSpec:
-    """A countertop microwave: a box carcass open at the front (-x), a control panel on the right
-    (-y, seen from the robot) and the door over the cavity hinged at the left edge (+y, axis along
-    z) swinging open toward -x, a vertical handle bar near its free edge."""
-    rng = np.random.default_rng(seed)
-    D, W, H = rng.uniform(0.33, 0.37), rng.uniform(0.43, 0.47), rng.uniform(0.25, 0.29)
-    Wp = rng.uniform(0.09, 0.11)  # control panel width
-    t, gap, foot, td = 0.01, 0.003, 0.01, 0.02
-    zc = (foot + H) / 2
-    y_div = -W / 2 + t + Wp  # the cavity runs from the divider to the left side
-    carcass = [
-        _box([0, 0, foot + t / 2], [D, W, t]),  # floor
-        _box([0, 0, H - t / 2], [D, W, t]),  # top
-        _box([0, -W / 2 + t / 2, zc], [D, t, H - foot]),  # sides
-        _box([0, W / 2 - t / 2, zc], [D, t, H - foot]),
-        _box([D / 2 - t / 2, 0, zc], [t, W, H - foot]),  # back
-        _box([t / 2, y_div - t / 2, zc], [D - t, t, H - foot - 2 * t]),  # divider (cavity | electronics)
-        _box([-D / 2 + t / 2, (y_div - W / 2 + t) / 2, zc], [t, Wp, H - foot - 2 * t]),  # control panel
-    ] + _feet(D, W, foot)
-    hinge_y, hinge_z = W / 2 - t - gap, foot + t + gap
-    Wd, Hd = hinge_y - (y_div + gap), H - foot - 2 * t - 2 * gap
-    off, bar_y = 0.03, -Wd + 0.035
-    door = [_box([td / 2, -Wd / 2, Hd / 2], [td, Wd, Hd])]  # door frame: origin on the hinge line
-    handle = _handle_bar("z", 0.6 * Hd, off, (bar_y, Hd / 2))
-    white, glass, dark = (0.92, 0.92, 0.9, 1), (0.1, 0.1, 0.12, 1), (0.2, 0.2, 0.22, 1)
-    window = _box([-0.0005, -Wd * 0.45, Hd / 2], [0.001, Wd * 0.65, Hd * 0.7])
-    door_vis = [_colored(door[0], white), _colored(window, glass)] + [_colored(p, dark) for p in handle]
-    links = [_link("carcass", carcass, 11.0, white), _link("door", door + handle, 1.5, visual_parts=door_vis)]
-    joints = [{"name": "door_joint", "type": "revolute", "parent": "carcass", "child": "door",
-               # about -z, a positive angle swings the free edge (-y) toward -x
-               "axis": [0.0, 0.0, -1.0], "origin": {"xyz": [-D / 2, hinge_y, hinge_z], "rpy": [0.0, 0.0, 0.0]},
-               "limits": [0.0, 1.75], "damping": 0.3, "friction": 0.05}]
-    kp = {
-        # the bar is vertical: approach along +x with the fingers closing across it (along y)
-        "handle": {"link": "door", "position": [-off, float(bar_y), float(Hd / 2)], "orientation": FRONT_QUAT_Y},
-        "inside": {"link": "carcass", "position": [float((td - t) / 2), float((y_div + W / 2 - t) / 2),
-                                                   float(foot + t + 0.03)], "orientation": DOWN_QUAT},
-    }
-    return AssetSpec(f"microwave_{seed}", "microwave", links, keypoints=kp, joints=joints, friction=(0.6, 0.5),
-                     provenance={"kind": "procedural", "seed": seed}, extra={"size": [float(D), float(W), float(H)]})
 
 
 def spoon(seed: int = 0) -> AssetSpec:
@@ -351,11 +155,11 @@ def spoon(seed: int = 0) -> AssetSpec:
         return [xb + s * a * math.cos(ang), s * b * math.sin(ang), z]
 
     angs = np.linspace(0, 2 * math.pi, 25)[:-1]
-    parts = [_hull([ring(0.5, z, g) for g in angs for z in (0.0, w)])]  # the flat bottom
+    parts = [hull([ring(0.5, z, g) for g in angs for z in (0.0, w)])]  # the flat bottom
     ds = 0.002 / b  # wall thickness, as a fraction of the radii
     for i in range(n):
         a0, a1 = 2 * math.pi * i / n, 2 * math.pi * (i + 1) / n
-        parts.append(_hull([ring(s, z, g) for g in (a0, a1)
+        parts.append(hull([ring(s, z, g) for g in (a0, a1)
                             for s, z in ((0.5 - ds, w), (0.5, 0.0), (1.0 - ds, d), (1.0, d - w))]))
     th = 0.0025  # handle thickness; its underside slopes from the bowl's rim down to the tip at z = 0
     x0, x1, xm = xb - a + 0.004, -L / 2, xb - a - 0.045
@@ -363,12 +167,12 @@ def spoon(seed: int = 0) -> AssetSpec:
     def zb(x):
         return (d - th) * (x - x1) / (x0 - x1)
 
-    parts.append(_slab_x([(x0, 0.008, zb(x0), th), (xm, 0.012, zb(xm), th)]))  # neck
-    parts.append(_slab_x([(xm, 0.012, zb(xm), th), (x1 + 0.008, 0.023, zb(x1 + 0.008), th), (x1, 0.015, 0.0, th)]))
+    parts.append(slab_x([(x0, 0.008, zb(x0), th), (xm, 0.012, zb(xm), th)]))  # neck
+    parts.append(slab_x([(xm, 0.012, zb(xm), th), (x1 + 0.008, 0.023, zb(x1 + 0.008), th), (x1, 0.015, 0.0, th)]))
     xg = (xm + x1) / 2
     kp = {"grasp": {"link": "spoon", "position": [float(xg), 0.0, float(zb(xg) + th / 2)], "orientation": DOWN_QUAT},
           "scoop": {"link": "spoon", "position": [float(xb), 0.0, float(w + 0.003)]}}
-    return AssetSpec(f"spoon_{seed}", "spoon", [_link("spoon", parts, 0.045, (0.8, 0.8, 0.83, 1))], keypoints=kp,
+    return AssetSpec(f"spoon_{seed}", "spoon", [link("spoon", parts, 0.045, (0.8, 0.8, 0.83, 1))], keypoints=kp,
                      friction=(0.5, 0.4), provenance={"kind": "procedural", "seed": seed})
 
 
@@ -385,46 +189,19 @@ def basting_brush(seed: int = 0) -> AssetSpec:
         return [[x, sy * yz[0], yz[1]] for sy in (-1, 1)
                 for yz in ((wid / 2 - c, 0.0), (wid / 2, c), (wid / 2, h - c), (wid / 2 - c, h))]
 
-    handle = _hull(chamfered(-L / 2, hw, ht) + chamfered(xf0 + 0.004, 0.75 * hw, ht))
-    ferrule = _box([(xf0 + xb0) / 2, 0, 0.0055], [fl, 0.9 * head_w, 0.011])
-    bristles = _hull([[x, sy * wid / 2, z]
+    handle = hull(chamfered(-L / 2, hw, ht) + chamfered(xf0 + 0.004, 0.75 * hw, ht))
+    ferrule = box([(xf0 + xb0) / 2, 0, 0.0055], [fl, 0.9 * head_w, 0.011])
+    bristles = hull([[x, sy * wid / 2, z]
                       for x, wid, zs in ((xb0, 0.88 * head_w, (0.001, 0.01)), (L / 2, head_w, (0.003, 0.008)))
                       for sy in (-1, 1) for z in zs])
     wood, steel, red = (0.6, 0.42, 0.26, 1), (0.75, 0.75, 0.77, 1), (0.85, 0.2, 0.15, 1)
     parts = [handle, ferrule, bristles]
-    vis = [_colored(handle, wood), _colored(ferrule, steel), _colored(bristles, red)]
+    vis = [colored(handle, wood), colored(ferrule, steel), colored(bristles, red)]
     kp = {"grasp": {"link": "basting_brush", "position": [float((-L / 2 + xf0) / 2), 0.0, ht / 2],
                     "orientation": DOWN_QUAT},
           "bristles": {"link": "basting_brush", "position": [float((xb0 + L / 2) / 2), 0.0, 0.0055]}}
-    return AssetSpec(f"basting_brush_{seed}", "basting_brush", [_link("basting_brush", parts, 0.05, visual_parts=vis)],
+    return AssetSpec(f"basting_brush_{seed}", "basting_brush", [link("basting_brush", parts, 0.05, visual_parts=vis)],
                      keypoints=kp, friction=(0.8, 0.6), provenance={"kind": "procedural", "seed": seed})
-
-
-def grill(seed: int = 0) -> AssetSpec:
-    """A low tabletop charcoal grill: a steel tray on short legs with a rack of bars along y across
-    its top (the skewers lie across them along x). Heavy: it stays put."""
-    rng = np.random.default_rng(seed)
-    D, W, Hb = rng.uniform(0.24, 0.27), rng.uniform(0.38, 0.42), rng.uniform(0.08, 0.1)
-    leg, t, bar = 0.02, 0.004, 0.005
-    zw, zt = leg + Hb / 2, leg + Hb  # wall centre, wall top
-    tray = [
-        _box([0, 0, leg + t / 2], [D, W, t]),  # bottom
-        _box([-D / 2 + t / 2, 0, zw], [t, W, Hb]),  # front and back walls
-        _box([D / 2 - t / 2, 0, zw], [t, W, Hb]),
-        _box([0, -W / 2 + t / 2, zw], [D - 2 * t, t, Hb]),  # side walls
-        _box([0, W / 2 - t / 2, zw], [D - 2 * t, t, Hb]),
-    ]
-    legs = _feet(D, W, leg, inset=0.02, size=0.02)
-    nb = int((D - 0.03) / 0.022) + 1
-    rack = [_box([0, sy * (W / 2 - 0.012), zt + bar / 2], [D - 0.01, bar, bar]) for sy in (-1, 1)]  # rails
-    rack += [_box([x, 0, zt + bar / 2], [bar, W - 0.024, bar]) for x in np.linspace(-D / 2 + 0.015, D / 2 - 0.015, nb)]
-    black, steel = (0.12, 0.12, 0.13, 1), (0.7, 0.7, 0.72, 1)
-    parts = tray + legs + rack
-    vis = [_colored(p, black) for p in tray + legs] + [_colored(p, steel) for p in rack]
-    kp = {"rack": {"link": "grill", "position": [0.0, 0.0, float(zt + bar)], "orientation": DOWN_QUAT}}
-    return AssetSpec(f"grill_{seed}", "grill", [_link("grill", parts, 3.0, visual_parts=vis)], keypoints=kp,
-                     friction=(0.8, 0.6), provenance={"kind": "procedural", "seed": seed},
-                     extra={"size": [float(D), float(W), float(zt + bar)]})
 
 
 def skewers(seed: int = 0) -> AssetSpec:
@@ -439,20 +216,20 @@ def skewers(seed: int = 0) -> AssetSpec:
     x_food0 = -L / 2 + 0.09  # the stick's free end (the grasp) is 9 cm long
     sticks, food = [], []
     for y in ys:
-        sticks.append(_box([0, y, s / 2], [L, stick, stick]))
+        sticks.append(box([0, y, s / 2], [L, stick, stick]))
         x = x_food0
         for li in lengths:
-            food.append(_box([x + li / 2, y, s / 2], [li, s, s]))
+            food.append(box([x + li / 2, y, s / 2], [li, s, s]))
             x += li + gap
     x_food1 = x - gap
     colors = [(0.55, 0.27, 0.15, 1), (0.3, 0.6, 0.2, 1), (0.55, 0.27, 0.15, 1), (0.9, 0.85, 0.7, 1)]
-    vis = [_colored(p, (0.85, 0.75, 0.55, 1)) for p in sticks]
-    vis += [_colored(p, colors[i % 4]) for i, p in enumerate(food)]
+    vis = [colored(p, (0.85, 0.75, 0.55, 1)) for p in sticks]
+    vis += [colored(p, colors[i % 4]) for i, p in enumerate(food)]
     mass = 950.0 * sum(p.volume for p in food) + 0.002 * n  # food ~ water; a bamboo stick ~ 2 g
     kp = {"grasp": {"link": "skewers", "position": [float(-L / 2 + 0.025), float(ys[0]), float(s / 2)],
                     "orientation": DOWN_QUAT},
           "food": {"link": "skewers", "position": [float((x_food0 + x_food1) / 2), 0.0, float(s / 2)]}}
-    return AssetSpec(f"skewers_{seed}", "skewers", [_link("skewers", sticks + food, float(mass), visual_parts=vis)],
+    return AssetSpec(f"skewers_{seed}", "skewers", [link("skewers", sticks + food, float(mass), visual_parts=vis)],
                      keypoints=kp, friction=(0.9, 0.7), provenance={"kind": "procedural", "seed": seed})
 
 
@@ -475,21 +252,21 @@ def pan(seed: int = 0) -> AssetSpec:
     tb = 0.005
     bottom = trimesh.creation.cylinder(radius=r, height=tb, sections=32)
     bottom.apply_translation([0, 0, tb / 2])
-    body = [bottom] + _ring(r, wall, h - tb, tb, 16)
+    body = [bottom] + ring(r, wall, h - tb, tb, 16)
     rise, z0 = math.radians(12), 0.75 * h  # the handle's axis: from the wall at z0, rising 12 degrees
 
     def station(sd, wid, th):
         x, z = -r - sd * math.cos(rise), z0 + sd * math.sin(rise)
         return (x, wid, z - th / 2, th)
 
-    handle = [_slab_x([station(-0.003, 0.02, 0.012), station(0.05, 0.02, 0.012)]),
-              _slab_x([station(0.05, 0.024, 0.014), station(hl, 0.03, 0.014)])]
+    handle = [slab_x([station(-0.003, 0.02, 0.012), station(0.05, 0.02, 0.012)]),
+              slab_x([station(0.05, 0.024, 0.014), station(hl, 0.03, 0.014)])]
     g = station(0.6 * hl, 0.0, 0.0)
-    vis = [_colored(p, (0.2, 0.2, 0.22, 1)) for p in body] + [_colored(p, (0.1, 0.08, 0.07, 1)) for p in handle]
+    vis = [colored(p, (0.2, 0.2, 0.22, 1)) for p in body] + [colored(p, (0.1, 0.08, 0.07, 1)) for p in handle]
     kp = {"handle": {"link": "pan", "position": [float(g[0]), 0.0, float(g[2])], "orientation": DOWN_QUAT},
           "inside": {"link": "pan", "position": [0.0, 0.0, float(tb + 0.02)], "orientation": DOWN_QUAT},
           "rim": {"link": "pan", "position": [float(r), 0.0, float(h)]}}
-    return AssetSpec(f"pan_{seed}", "pan", [_link("pan", body + handle, 1.0, visual_parts=vis)], keypoints=kp,
+    return AssetSpec(f"pan_{seed}", "pan", [link("pan", body + handle, 1.0, visual_parts=vis)], keypoints=kp,
                      friction=(0.7, 0.5), provenance={"kind": "procedural", "seed": seed})
 
 
@@ -505,12 +282,12 @@ def pan_lid(seed: int = 0) -> AssetSpec:
     stem.apply_translation([0, 0, lip_h + t + 0.008])
     cap = trimesh.creation.cylinder(radius=0.018, height=0.012, sections=16)
     cap.apply_translation([0, 0, lip_h + t + 0.016 + 0.006])
-    lip = _ring(r_lip, 0.003, lip_h, 0.0, 16)
+    lip = ring(r_lip, 0.003, lip_h, 0.0, 16)
     parts = [disc, stem, cap] + lip
-    vis = ([_colored(disc, (0.6, 0.65, 0.7, 0.6))] + [_colored(p, (0.1, 0.08, 0.07, 1)) for p in (stem, cap)]
-           + [_colored(p, (0.7, 0.7, 0.72, 1)) for p in lip])
+    vis = ([colored(disc, (0.6, 0.65, 0.7, 0.6))] + [colored(p, (0.1, 0.08, 0.07, 1)) for p in (stem, cap)]
+           + [colored(p, (0.7, 0.7, 0.72, 1)) for p in lip])
     kp = {"knob": {"link": "pan_lid", "position": [0.0, 0.0, float(lip_h + t + 0.022)], "orientation": DOWN_QUAT}}
-    return AssetSpec(f"pan_lid_{seed}", "pan_lid", [_link("pan_lid", parts, 0.45, visual_parts=vis)], keypoints=kp,
+    return AssetSpec(f"pan_lid_{seed}", "pan_lid", [link("pan_lid", parts, 0.45, visual_parts=vis)], keypoints=kp,
                      friction=(0.6, 0.5), provenance={"kind": "procedural", "seed": seed},
                      extra={"lip_height": float(lip_h)})
 
@@ -522,17 +299,17 @@ def cereal_container(seed: int = 0) -> AssetSpec:
     D, W, H = rng.uniform(0.11, 0.13), rng.uniform(0.065, 0.075), rng.uniform(0.23, 0.27)
     w, tb = 0.003, 0.004
     parts = [
-        _box([0, 0, tb / 2], [D, W, tb]),  # bottom
-        _box([-D / 2 + w / 2, 0, H / 2], [w, W, H]),  # front and back
-        _box([D / 2 - w / 2, 0, H / 2], [w, W, H]),
-        _box([0, -W / 2 + w / 2, H / 2], [D - 2 * w, w, H]),  # sides
-        _box([0, W / 2 - w / 2, H / 2], [D - 2 * w, w, H]),
+        box([0, 0, tb / 2], [D, W, tb]),  # bottom
+        box([-D / 2 + w / 2, 0, H / 2], [w, W, H]),  # front and back
+        box([D / 2 - w / 2, 0, H / 2], [w, W, H]),
+        box([0, -W / 2 + w / 2, H / 2], [D - 2 * w, w, H]),  # sides
+        box([0, W / 2 - w / 2, H / 2], [D - 2 * w, w, H]),
     ]
     kp = {"grasp": {"link": "cereal_container", "position": [float(-D / 2 + 0.02), 0.0, float(H * 0.55)],
                     "orientation": FRONT_QUAT_Y},
           "opening": {"link": "cereal_container", "position": [0.0, 0.0, float(H)], "orientation": DOWN_QUAT}}
     return AssetSpec(f"cereal_container_{seed}", "cereal_container",
-                     [_link("cereal_container", parts, 0.25, (0.85, 0.9, 0.95, 0.7))], keypoints=kp,
+                     [link("cereal_container", parts, 0.25, (0.85, 0.9, 0.95, 0.7))], keypoints=kp,
                      friction=(0.5, 0.4), provenance={"kind": "procedural", "seed": seed},
                      extra={"size": [float(D), float(W), float(H)]})
 
@@ -550,7 +327,7 @@ def _granule(category: str, seed: int, radius_range, mass: float, count: int, rg
     lift = -piece.bounds[0, 2]
     piece.apply_translation([0, 0, lift])
     kp = {"center": {"link": category, "position": [0.0, 0.0, float(lift)]}}
-    return AssetSpec(f"{category}_{seed}", category, [_link(category, [piece], mass, rgba)], keypoints=kp,
+    return AssetSpec(f"{category}_{seed}", category, [link(category, [piece], mass, rgba)], keypoints=kp,
                      friction=friction, provenance={"kind": "procedural", "seed": seed},
                      extra={"granular": {"count": count, "radius": r}})
 

@@ -19,7 +19,7 @@ from roboseek_ms.agents.kinematics import homogeneous, solve_ik
 from roboseek_ms.agents.model import robot_model
 from roboseek_ms.policy.actor_critic import ActorCritic, actuator_inputs
 from roboseek_ms.rl.device import DeviceEnv
-from roboseek_ms.rl.twin import KinematicReachEnv
+from roboseek_ms.tasks.reach_twin import KinematicReachEnv
 from roboseek_ms.utils.geometry import quat_to_matrix
 
 

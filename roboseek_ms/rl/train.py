@@ -16,7 +16,7 @@ from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
 from roboseek_ms.rl.ppo import PPOConfig
 from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig
-from roboseek_ms.rl.twin import KinematicReachEnv, TwinRandomization
+from roboseek_ms.tasks.reach_twin import KinematicReachEnv, TwinRandomization
 from roboseek_ms.rl.vec_env import make_batched_env
 from roboseek_ms.utils.io import save_atomic
 

@@ -18,7 +18,7 @@ from mani_skill.utils.structs.types import SimConfig
 
 from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.base import CONTROL_FREQ
-from roboseek_ms.tasks.attention import AttentionSpace
+from roboseek_ms.keypoints.attention import AttentionSpace
 from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
 from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop, reset_robot_to_rest
 from roboseek_ms.utils.io import config_from_dict

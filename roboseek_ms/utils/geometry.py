@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 
@@ -102,3 +103,14 @@ def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     """Rotations about the world z axis by ``yaw`` [N] (rad) -> quaternions [N, 4] (wxyz)."""
     z = torch.zeros_like(yaw)
     return torch.stack([torch.cos(yaw / 2), z, z, torch.sin(yaw / 2)], -1)
+
+
+def wxyz_to_xyzw(q_wxyz) -> np.ndarray:
+    """A quaternion from SAPIEN's order (wxyz) to scipy's (xyzw). [4] -> [4]."""
+    return np.asarray([q_wxyz[1], q_wxyz[2], q_wxyz[3], q_wxyz[0]])
+
+
+def xyzw_to_wxyz(q_xyzw) -> np.ndarray:
+    """scipy's order (xyzw) to wxyz, with w >= 0 (the same rotation). [4] -> [4]."""
+    q = np.asarray([q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2]])
+    return -q if q[0] < 0 else q

@@ -18,7 +18,7 @@ import torch
 from roboseek_ms.agents import agent_class
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.agents.model import robot_model
-from roboseek_ms.tasks.attention import AttentionSpace
+from roboseek_ms.keypoints.attention import AttentionSpace
 from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
 from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
 from roboseek_ms.utils.geometry import matrix_to_quat

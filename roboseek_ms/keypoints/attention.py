@@ -1,9 +1,10 @@
-"""The keypoint region that Reach samples targets from.
+"""Attention spaces: RoboSeek's distributions over keypoint poses.
 
-RoboSeek's attention space is a distribution over keypoint poses. For training the actuator the
-region is uniform: a centre pose, half-extents in position (a box around the centre) and, in
-orientation, a cone around the centre's approach axis (the TCP's z) plus a twist about it.
-The CEM issue narrows it to a Gaussian around a perception prior.
+- :class:`AttentionSpace`, uniform: the region Reach samples the actuator's targets from, a centre
+  pose, half-extents in position (a box around the centre) and, in orientation, a cone around the
+  centre's approach axis (the TCP's z) plus a twist about it.
+- :class:`GaussianSpace`, N(mean, cov) over pose vectors (:mod:`roboseek_ms.keypoints.pose`): what
+  CEM refines per step from a perception prior (Algorithm 1).
 """
 
 from __future__ import annotations
@@ -88,3 +89,87 @@ class AttentionSpace:
         z = quat_to_matrix(quat)[..., :, 2]
         tilt = torch.acos((z @ z0).clamp(-1, 1))
         return in_box & (tilt <= self.cone_half_angle + 1e-4)
+
+
+# ---------------------------------------------------------------------------------- the space
+def _as_float64(x, name: str) -> torch.Tensor:
+    try:
+        t = torch.as_tensor(x, dtype=torch.float64).detach().to("cpu").clone()
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"GaussianSpace: {name} must be numeric, got {x!r}") from e
+    if not torch.isfinite(t).all():
+        raise ValueError(f"GaussianSpace: {name} must be finite, got {t.tolist()}")
+    return t
+
+
+class GaussianSpace:
+    """The attention space N(mean, cov) over D-vector keypoint poses (see the module's conventions).
+
+    Stored as float64 CPU tensors. ``cov`` must be symmetric (to a relative 1e-6, then symmetrised)
+    and positive-definite.
+    """
+
+    def __init__(self, mean, cov):
+        mean = _as_float64(mean, "mean")
+        cov = _as_float64(cov, "cov")
+        if mean.ndim != 1 or mean.numel() == 0:
+            raise ValueError(f"GaussianSpace: mean must be a [D] vector, got shape {list(mean.shape)}")
+        d = mean.numel()
+        if cov.shape != (d, d):
+            raise ValueError(f"GaussianSpace: cov must be [D, D] = [{d}, {d}] for a mean of D={d}, "
+                             f"got shape {list(cov.shape)}")
+        asym = (cov - cov.T).abs().max().item()
+        scale = cov.abs().max().item()
+        if asym > 1e-6 * scale:
+            raise ValueError(f"GaussianSpace: cov must be symmetric, max |cov - cov^T| = {asym:.3g} "
+                             f"(max |cov| = {scale:.3g})")
+        cov = (cov + cov.T) / 2
+        chol, info = torch.linalg.cholesky_ex(cov)
+        if info.item() != 0:
+            eig = torch.linalg.eigvalsh(cov).min().item()
+            raise ValueError(f"GaussianSpace: cov must be positive-definite, its smallest eigenvalue is {eig:.3g}")
+        self.mean, self.cov, self._chol = mean, cov, chol
+
+    @classmethod
+    def diagonal(cls, mean, std) -> GaussianSpace:
+        """N(mean, diag(std**2)); ``std`` a number or one per dimension."""
+        mean = _as_float64(mean, "mean")
+        std = _as_float64(std, "std")
+        if mean.ndim != 1 or std.ndim > 1 or (std.ndim == 1 and std.shape != mean.shape):
+            raise ValueError(f"GaussianSpace.diagonal: std must be a number or [D={mean.numel()}] values, "
+                             f"got shape {list(std.shape)} for a mean of shape {list(mean.shape)}")
+        std = std.expand(mean.shape)
+        if (std <= 0).any():
+            raise ValueError(f"GaussianSpace: std must be > 0, got {std.tolist()}")
+        return cls(mean, torch.diag(std**2))
+
+    @property
+    def dim(self) -> int:
+        return self.mean.numel()
+
+    @property
+    def std(self) -> torch.Tensor:
+        """Per-dimension standard deviations, sqrt(diag(cov))."""
+        return self.cov.diagonal().sqrt()
+
+    def cov_norm(self) -> float:
+        """||cov||, Frobenius (the stop rule's norm)."""
+        return torch.linalg.matrix_norm(self.cov, ord="fro").item()
+
+    def sample(self, m: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """m draws, [m, D] float64 on the CPU: mean + L z with cov = L L^T, z ~ N(0, I)."""
+        z = torch.randn(m, self.dim, generator=generator, dtype=torch.float64)
+        return self.mean + z @ self._chol.T
+
+    def to_dict(self) -> dict:
+        return {"mean": self.mean.tolist(), "cov": self.cov.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> GaussianSpace:
+        missing = {"mean", "cov"} - set(d)
+        if missing:
+            raise ValueError(f"GaussianSpace.from_dict: missing field(s) {sorted(missing)}")
+        return cls(d["mean"], d["cov"])
+
+    def __repr__(self) -> str:
+        return f"GaussianSpace(mean={[round(v, 5) for v in self.mean.tolist()]}, std={[f'{v:.3g}' for v in self.std.tolist()]})"
