@@ -244,6 +244,22 @@ def test_sim_world_loads_given_packages(tmp_path):
         assert u.step_names == STEPS
     finally:
         env.close()
+    # the sim world's domain randomisation (the method's): draws per episode, recorded, seeded
+    dr = make("sim", packages=dict(pk), domain_randomization=True)
+    try:
+        draws = []
+        for seed in (0, 1, 0):
+            dr.reset(seed=seed)
+            wp = dr.unwrapped.world_params
+            assert wp["domain_randomization"] and wp["physics"]["latency_steps"][0] in (1, 2, 3)
+            j = dr.unwrapped.agent.robot.active_joints_map["joint_1"]._objs[0]
+            assert j.friction == pytest.approx(wp["robot"]["joint_friction"][0][0], rel=1e-4)
+            draws.append(wp["physics"]["pd_gain_scale"][0])
+        assert draws[0] != draws[1] and draws[0] == draws[2]
+    finally:
+        dr.close()
+    with pytest.raises(ValueError, match="domain_randomization is the sim world's"):
+        make("library", domain_randomization=True)
     with pytest.raises(KeyError, match=r"unknown package key.*'oven'.*drawer_cabinet"):
         make("sim", packages={"oven": tmp_path})
     with pytest.raises(ValueError, match=r"sim world is built from reconstructed packages.*\['banana'\]"):

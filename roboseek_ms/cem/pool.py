@@ -50,6 +50,7 @@ class EnvSpec:
     reacher: str = "ik"
     checkpoint: Path | None = None
     extra_spaces: list = field(default_factory=list)
+    domain_randomization: bool = False
 
 
 def state_fingerprint(env) -> torch.Tensor:
@@ -70,7 +71,8 @@ def state_fingerprint(env) -> torch.Tensor:
 
 def _serve(conn, spec: EnvSpec) -> None:
     torch.set_num_threads(1)
-    env = make_task_env(spec.env, spec.robot, spec.world, spec.packages_dir)
+    env = make_task_env(spec.env, spec.robot, spec.world, spec.packages_dir,
+                        domain_randomization=spec.domain_randomization or None)
     try:
         reacher = load_reacher(robot_view(env).facts, spec.reacher, spec.checkpoint, spec.extra_spaces)
         conn.send(("ok", None))

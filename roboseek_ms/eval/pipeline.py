@@ -91,6 +91,9 @@ class PipelineCmd:
     validation_scenes: int = 5
     """Scenes (seeds --seed + 1, ...) where a step's refinement must beat the unrefined keypoint too,
     on average, to be kept (0: CEM's own scene only)."""
+    domain_randomization: bool = False
+    """CEM's sim world draws the robot's dynamics and sensing and the objects' physics anew per
+    scene (``roboseek cem --help``), so a refinement must survive them in the validation scenes."""
     residual_min_gain: float = 0.01
     """A step keeps CEM's refinement only where CEM's mean beats the unrefined keypoint by this
     much on CEM's return (a refinement from a flat landscape does not carry over)."""
@@ -194,7 +197,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
     pk = capture_and_reconstruct(cfg, report)
 
     # 3: CEM per step, in the sim world of the reconstructed packages
-    env = make_task_env(env_id, cfg.robot, "sim", pk)
+    env = make_task_env(env_id, cfg.robot, "sim", pk, domain_randomization=cfg.domain_randomization or None)
     stack = contextlib.ExitStack()
     try:
         u = env.unwrapped
@@ -209,7 +212,9 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         t0 = time.time()
         cem_dir = out / "cem"
         cem_dir.mkdir(exist_ok=True)
-        pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher), auto_workers(cfg.rollout_workers, cfg.cem_m))
+        pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher,
+                                   domain_randomization=cfg.domain_randomization),
+                           auto_workers(cfg.rollout_workers, cfg.cem_m))
         stack.callback(pool.close)
 
         def done(name, ref, entry):

@@ -54,6 +54,11 @@ class CemCmd:
     """Actuator checkpoint (default: the packaged one of --robot)."""
     validation_scenes: int = 2
     """Other scenes where the refinement must beat the unrefined keypoint too, to be kept."""
+    domain_randomization: bool = False
+    """Draw the robot's dynamics and sensing (latency, PD gains, joint friction, encoder, camera
+    and depth errors) and the objects' friction and masses anew in each scene of the sim world
+    (``RobotGap``'s and ``ObjectGap``'s default ranges), so that the validation scenes ask whether a
+    refinement survives a robot that is not the model."""
     rollout_workers: int = -1
     """Worker processes that share each iteration's rollouts with this one (the CPU simulator
     holds one env per process); -1: one per spare core, at most 3; 0: all in this process."""
@@ -83,13 +88,17 @@ class CemCmd:
 
 def run_cem_cmd(cfg: CemCmd) -> dict:
     check_env_id(cfg.env)
-    env = make_task_env(cfg.env, cfg.robot, cfg.world, cfg.packages_dir)
+    if cfg.domain_randomization and cfg.world != "sim":
+        raise ValueError(f"--domain-randomization is the sim world's; --world {cfg.world} has its own physics")
+    env = make_task_env(cfg.env, cfg.robot, cfg.world, cfg.packages_dir,
+                        domain_randomization=cfg.domain_randomization or None)
     try:
         u = env.unwrapped
         u.step_by_name(cfg.step)
         names = u.step_names[: u.step_names.index(cfg.step) + 1]
         reacher = load_reacher(robot_view(env).facts, cfg.reacher, cfg.checkpoint)
-        spec = EnvSpec(cfg.env, cfg.robot, cfg.world, cfg.packages_dir, cfg.reacher, cfg.checkpoint)
+        spec = EnvSpec(cfg.env, cfg.robot, cfg.world, cfg.packages_dir, cfg.reacher, cfg.checkpoint,
+                       domain_randomization=cfg.domain_randomization)
         with RolloutPool(spec, auto_workers(cfg.rollout_workers, cfg.m * cfg.n)) as pool:
             # the earlier steps run unrefined (their nominal or noise-free perceived keypoints)
             entries, refs = refine_task(env, [cfg.step], cfg.cem_config(), reacher, cfg.seed, cfg.pixel_noise,

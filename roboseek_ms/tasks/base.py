@@ -9,6 +9,9 @@ table, derived keypoints and success (ManiSkill's own tasks are 150-250 lines fo
   (:class:`RobotGap`: joint friction, damping and armature, PD gain scale, actuation latency; the
   sensor side of the gap, encoder, camera and depth errors, is applied by the robot's sensors,
   :class:`roboseek_ms.execute.robot.RobotView`, from the same draw in ``world_params``);
+- the sim world's domain randomisation (``domain_randomization=True`` or a ``RobotGap`` / dict of
+  ranges): the same kinds of draws in the reconstructed scene, over ranges the *method* picks, so
+  that CEM's validation scenes ask whether a refinement survives a robot that is not the model;
 - a per-step memo of keypoint poses and grasp checks;
 - the step machine: ``step_index`` advances when the current step's predicate holds (the judge's
   bookkeeping; no method reads it), ``step_success/<name>``, the dense reward
@@ -78,7 +81,7 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
     def __init__(self, *args, robot_uids: str | None = None, world: str = "sim", packages: dict | None = None,
                  robot_init_qpos_noise: float = 0.02, task_camera_size: tuple[int, int] = (320, 240),
                  robot_gap: Any = None, object_gap: ObjectGap | None = None, control_delay: int | None = None,
-                 **kwargs):
+                 domain_randomization: Any = None, **kwargs):
         spec = self.SPEC
         robot_uids = robot_uids or spec.robots[0]
         if robot_uids not in spec.robots:
@@ -90,15 +93,26 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         self.packages = {k: read_package(p) for k, p in self.package_dirs.items()}
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.task_camera_size = tuple(map(int, task_camera_size))
-        gap = RobotGap.coerce(robot_gap) if proxy else RobotGap.none()
+        # the sim world's domain randomisation (the method's choice): the same kinds of draws as
+        # proxy-real's gap, over ranges the method picks (True: RobotGap's and ObjectGap's defaults)
+        dr = world == "sim" and domain_randomization not in (None, False)
+        if domain_randomization not in (None, False) and world != "sim":
+            raise ValueError(f"{spec.env_id}: domain_randomization is the sim world's (the method's); "
+                             f"world {world!r} has its own physics (robot_gap, object_gap)")
+        if proxy:
+            gap = RobotGap.coerce(robot_gap)
+        elif dr:
+            gap = RobotGap.coerce(None if domain_randomization is True else domain_randomization)
+        else:
+            gap = RobotGap.none()
         if control_delay is not None:  # the spelling of the first stage: a fixed latency
             if int(control_delay) < 0:
                 raise ValueError(f"control_delay must be >= 0 control steps, got {control_delay}")
             gap = RobotGap(**{**gap.as_dict(), "latency_steps": (int(control_delay), int(control_delay))})
         self.robot_gap = gap
-        self.object_gap = (object_gap or ObjectGap()) if proxy else None
+        self.object_gap = (object_gap or ObjectGap()) if (proxy or dr) else None
         self.world_params: dict[str, Any] = {
-            "world": world, "packages": {k: str(v) for k, v in self.package_dirs.items()},
+            "world": world, "domain_randomization": dr, "packages": {k: str(v) for k, v in self.package_dirs.items()},
             "robot_gap": gap.as_dict(), "object_gap": self.object_gap.as_dict() if self.object_gap else {},
             "physics": {}, "robot": {},
         }
@@ -183,13 +197,14 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
             reset_robot_to_rest(self.agent, b, self.robot_init_qpos_noise)
             rng = self._batched_episode_rng[env_idx]
             self._place(env_idx, rng)
-            if self.world == "proxy-real" and not self.gpu_sim_enabled:
+            if self.object_gap is not None and not self.gpu_sim_enabled:  # proxy-real, or the sim world's DR
                 self._draw_physics(env_idx, rng)
             self.step_index[env_idx] = 0
             self._queue = []
 
     def _draw_physics(self, env_idx, rng) -> None:
-        """Proxy-real's objects and robot for the episode (CPU simulator: per sub-scene)."""
+        """Proxy-real's objects and robot for the episode, or the sim world's domain randomisation
+        (CPU simulator: per sub-scene)."""
         og, rg = self.object_gap, self.robot_gap
         agent = self.agent
         if self._nominal is None:
@@ -268,10 +283,10 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         return memo[key]
 
     def _step_action_delayed(self, action):
-        """Proxy-real: the action of control step t is applied at step t + L (L the episode's
+        """Proxy-real (and the sim world's DR): the action of control step t is applied at step t + L (L the episode's
         latency draw, per env); until an env's first action arrives it holds the joint targets of
         its reset state."""
-        lat = self._latency if self.world == "proxy-real" else torch.zeros(1, dtype=torch.long)
+        lat = self._latency  # zero unless the episode drew a latency (proxy-real, the sim world's DR)
         if int(lat.max()) == 0 or action is None or isinstance(action, dict):
             return super()._step_action(action)
         a = common.to_tensor(action, device=self.device).float()
