@@ -78,11 +78,9 @@ class PipelineCmd:
     cem_m: int = DEFAULT_BUDGET.m
     cem_k: int = DEFAULT_BUDGET.k
     cem_iters: int = DEFAULT_BUDGET.max_iters
-    """72 rollouts a step, ``roboseek cem``'s budget: with the noise and kept elite below it
-    brought grasp_handle and grasp_banana within 1 cm on 4 of 4 held-out seeds each in physics
-    (``bench/drawer_placing.py``); on a model of a grasp step's reward (``bench/cem_budget.py``,
-    3 cm prior) 95 % of runs end within 1 cm. A rollout costs 0.1-2.2 s here
-    (``bench/executor_rollout.py``)."""
+    """72 rollouts a step, ``roboseek cem``'s budget: on a model of a grasp step's reward
+    (``bench/cem_budget.py``, 3 cm prior) 95 % of runs end within 1 cm. A rollout costs 0.1-2.2 s
+    on a 2-core CPU machine."""
     cem_noise_std: float = CemCmd.noise_std
     """Noisy CEM's extra std (m) and its decay per iteration (``roboseek cem``'s defaults)."""
     cem_noise_decay: float = CemCmd.noise_decay
