@@ -49,10 +49,11 @@ def nominal_source(env, pointer, registration: bool = False) -> KeypointSource:
                           models=models, aliases=u.KEYPOINT_ALIASES)
 
 
-def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher, seeds) -> tuple[float, float]:
+def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher, seeds) -> tuple[list, list]:
     """CEM's return of the unrefined (``source``) and the refined keypoint of ``step`` in other
-    scenes (``seeds``: each reset, its earlier steps run by ``source``), averaged over them: a
-    refinement CEM found in one scene is kept only where it carries over to others."""
+    scenes (``seeds``: each reset, its earlier steps run by ``source``), one per scene: a
+    refinement CEM found in one scene is kept only where it carries over to others
+    (:func:`carries_over`)."""
     weight = 1.0 if step.gripper == "open_then_close" else 0.0
     base, final = [], []
     for v in seeds:
@@ -62,9 +63,21 @@ def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher
         p0, _ = source(robot, step, start.memory)
         p1, _ = refined(robot, step, start.memory)
         (r0, _, g0), (r1, _, g1) = rollout_candidates(env, start, reacher, torch.cat([p0, p1]), [0, 1], 0.0, v)
-        base.append(r0 - weight * g0)
-        final.append(r1 - weight * g1)
-    return float(np.mean(base)), float(np.mean(final))
+        base.append(float(r0 - weight * g0))
+        final.append(float(r1 - weight * g1))
+    return base, final
+
+
+def carries_over(base: list[float], final: list[float], min_gain: float, z: float = 2.0) -> bool:
+    """Whether a refinement beats the unrefined keypoint over the validation scenes: the paired
+    gains' mean is at least ``min_gain`` and at least ``z`` standard errors. A mean alone let a
+    banana grasp 7 cm off its centre through (+0.02 on a return of 1.45, within the scenes'
+    spread); it grasped the real banana near its end and the place then failed in 3 of 20 trials."""
+    d = np.asarray(final, dtype=float) - np.asarray(base, dtype=float)
+    if d.size == 0:
+        return False
+    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
+    return float(d.mean()) >= min_gain and float(d.mean()) >= z * se
 
 
 def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, pixel_noise: float = 4.0,
@@ -75,9 +88,9 @@ def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, p
     the refinements. ``on_step(name, refinement, entry)`` is told as each step is done. A
     refinement that beats the unrefined keypoint in CEM's scene is then checked in
     ``validation_scenes`` other scenes (seeds ``seed + 1``, ...) and kept only where it beats it
-    there too, on average (measured: without this check, a grasp CEM moved 10 cm along the banana,
-    to its tip, and a place refined for that grasp took sim success from 70 % to 5 %; with two
-    validation scenes both still passed, and sim success was 10 %)."""
+    there too (:func:`carries_over`; measured: without this check, a grasp CEM moved 10 cm along the
+    banana, to its tip, and a place refined for that grasp took sim success from 70 % to 5 %; with
+    two validation scenes both still passed, and sim success was 10 %)."""
     u = env.unwrapped
     # the basis: noise-free perception (registered, as the method does at trial time)
     source = nominal_source(env, sim_pointer(env, 0.0, 0.0, seed), registration)
@@ -120,8 +133,10 @@ def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, p
                 refined.offsets[name] = (entry["offset"]["position"], entry["offset"]["quat"])
             seeds = [seed + 1 + j for j in range(validation_scenes)]
             b, f = validate(env, step, source, refined, reacher, seeds)
-            validation = {"seeds": seeds, "return_unrefined": b, "return_refined": f}
-            if f < b + min_gain:
+            validation = {"seeds": seeds, "return_unrefined": float(np.mean(b)), "return_refined": float(np.mean(f)),
+                          "per_scene_unrefined": b, "per_scene_refined": f,
+                          "rule": "mean paired gain >= min_gain and >= 2 standard errors"}
+            if not carries_over(b, f, min_gain):
                 accepted = False
                 if entry["source"] == "perceived":
                     entry["residual_in_keypoint_frame"] = [0.0, 0.0, 0.0]
