@@ -444,3 +444,17 @@ def test_rollout_worker_count_is_checked_and_capped(monkeypatch):
     assert pool.auto_workers(5, 2) == 5, "a count given is kept"
     monkeypatch.setattr(pool.os, "cpu_count", lambda: 1)
     assert pool.auto_workers(-1, 72) == 0, "one core: all in this process"
+
+
+def test_a_refinement_carries_over_only_where_its_gain_stands_out_of_the_scenes_spread():
+    from roboseek_ms.loop.refine_task import carries_over
+
+    base = [1.43, 1.40, 1.45, 1.47, 1.41]
+    # the handle grasp's depth: a large gain in every scene
+    assert carries_over([0.16, 0.17, 0.15, 0.18, 0.16], [1.46] * 5, 0.01)
+    # the banana grasp 7 cm off centre: +0.02 on average, one scene much worse
+    assert not carries_over(base, [1.50, 1.47, 1.52, 1.54, 1.25], 0.01)
+    # a steady small gain above min_gain carries over; below it, not
+    assert carries_over(base, [b + 0.03 for b in base], 0.01)
+    assert not carries_over(base, [b + 0.005 for b in base], 0.01)
+    assert not carries_over([], [], 0.01)
