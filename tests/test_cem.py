@@ -458,3 +458,7 @@ def test_a_refinement_carries_over_only_where_its_gain_stands_out_of_the_scenes_
     assert carries_over(base, [b + 0.03 for b in base], 0.01)
     assert not carries_over(base, [b + 0.005 for b in base], 0.01)
     assert not carries_over([], [], 0.01)
+    # the default asks for a twentieth of a grasp: +0.02 in every scene (the TCP 2 mm nearer the
+    # banana's surface, both grasps holding) is not kept
+    assert not carries_over(base, [b + 0.02 for b in base])
+    assert carries_over(base, [b + 0.06 for b in base])

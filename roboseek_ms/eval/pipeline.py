@@ -34,7 +34,7 @@ from roboseek_ms.execute.reachers import REACHERS, load_reacher
 from roboseek_ms.execute.robot import robot_view
 from roboseek_ms.keypoints.attention_file import write_attention
 from roboseek_ms.loop.commands import DEFAULT_BUDGET, CemCmd
-from roboseek_ms.loop.refine_task import refine_task
+from roboseek_ms.loop.refine_task import MIN_GAIN, refine_task
 from roboseek_ms.reconstruct.articulation import ArticulationConfig, build_articulated_package, ground_truth_joint
 from roboseek_ms.reconstruct.build import reconstruct_capture
 from roboseek_ms.reconstruct.capture import CaptureConfig, library_scene, render_capture
@@ -92,9 +92,10 @@ class PipelineCmd:
     domain_randomization: bool = False
     """CEM's sim world draws the robot's dynamics and sensing and the objects' physics anew per
     scene (``roboseek cem --help``), so a refinement must survive them in the validation scenes."""
-    residual_min_gain: float = 0.01
+    residual_min_gain: float = MIN_GAIN
     """A step keeps CEM's refinement only where CEM's mean beats the unrefined keypoint by this
-    much on CEM's return (a refinement from a flat landscape does not carry over)."""
+    much on CEM's return, in its scene and in the validation scenes (a twentieth of a grasp: a
+    refinement from a flat landscape does not carry over)."""
     no_finetune: bool = False
     """Kept for scripts of the first stage: actuator fine-tuning per step is not part of the
     pipeline under the boundary yet (the actuator issue builds it); the packaged actuator is used

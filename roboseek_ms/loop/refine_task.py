@@ -11,8 +11,9 @@ For each step, from where the refined earlier steps leave the scene (``seed``'s 
   centre line, into later scenes, not this scene's noise);
 - a *derived* step: mu0 is the task's nominal offset in its frame step's end TCP frame, and the
   refined mean is kept as the new offset.
-A step keeps its refinement only where CEM's mean beats the basis by ``min_gain`` on CEM's return
-(a residual from a flat landscape does not carry over to other scenes).
+A step keeps its refinement only where CEM's mean beats the basis by ``min_gain`` on CEM's return,
+in CEM's scene and then in validation scenes (:func:`carries_over`): a residual from a flat
+landscape does not carry over to other scenes, or to the real robot.
 """
 
 from __future__ import annotations
@@ -68,11 +69,18 @@ def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher
     return base, final
 
 
-def carries_over(base: list[float], final: list[float], min_gain: float, z: float = 2.0) -> bool:
-    """Whether a refinement beats the unrefined keypoint over the validation scenes: the paired
-    gains' mean is at least ``min_gain`` and at least ``z`` standard errors. A mean alone let a
-    banana grasp 7 cm off its centre through (+0.02 on a return of 1.45, within the scenes'
-    spread); it grasped the real banana near its end and the place then failed in 3 of 20 trials."""
+MIN_GAIN = 0.05
+"""The least gain on CEM's return that keeps a refinement: a twentieth of a grasp. Two grasps that
+both hold differ by about 0.02 in the surface-shaping term (the TCP 2 mm nearer the surface). With
+0.01, a banana grasp 7 cm off the banana's centre was kept on +0.02 in each of five validation
+scenes; Drawer Placing in proxy-real (robot gap on, seeds 20000-20019) then succeeded in 75 % of
+trials, and in 95 % with that refinement left out (the handle grasp's, +1.3, kept)."""
+
+
+def carries_over(base: list[float], final: list[float], min_gain: float = MIN_GAIN, z: float = 2.0) -> bool:
+    """Whether a refinement beats the unrefined keypoint over the validation scenes (paired, one
+    return each): the gains' mean is at least ``min_gain`` and at least ``z`` standard errors, so
+    that one scene's large gain does not hide losses in the others."""
     d = np.asarray(final, dtype=float) - np.asarray(base, dtype=float)
     if d.size == 0:
         return False
@@ -81,7 +89,7 @@ def carries_over(base: list[float], final: list[float], min_gain: float, z: floa
 
 
 def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, pixel_noise: float = 4.0,
-                sigma0: float = 0.02, min_gain: float = 0.01, pool=None, progress: bool = True,
+                sigma0: float = 0.02, min_gain: float = MIN_GAIN, pool=None, progress: bool = True,
                 on_step=None, registration: bool = True,
                 validation_scenes: int = 5) -> tuple[dict, dict[str, StepRefinement]]:
     """Refine ``steps`` in order (module docstring); returns the attention file's ``steps`` and
