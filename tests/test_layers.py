@@ -4,7 +4,7 @@ import ast
 import pathlib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "roboseek_ms"
-LAYERS = {"_no_prompt": 0, "utils": 0, "agents": 1, "reconstruct": 1, "keypoints": 2, "perception": 3, "tasks": 3,
+LAYERS = {"_no_prompt": 0, "utils": 0, "agents": 1, "reconstruct": 1, "keypoints": 2, "rewardgen": 2, "perception": 3, "tasks": 3,
           "policy": 4, "rl": 4, "execute": 5, "cem": 6, "loop": 7, "eval": 8, "cli": 9}
 
 

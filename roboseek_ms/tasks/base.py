@@ -72,6 +72,9 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
     STEP_BONUS = 2.0  # dense reward per completed step
     KEYPOINT_ALIASES: dict[str, dict[str, tuple[str, ...]]] = {}
     DERIVED_KEYPOINTS: dict[str, tuple[str, ...]] = {}
+    REWARD_STATE: tuple = ()
+    """The quantities a step's reward may read (:class:`roboseek_ms.rewardgen.runtime.Quantity`):
+    the hand-written rewards' view of the sim world, and generated rewards'."""
     TASK_CAMERA = ([0.05, -0.45, 0.8], [0.5, -0.12, 0.05])  # eye, target
     RENDER_CAMERA = ([0.15, -1.05, 0.8], [0.5, -0.05, 0.1])
 

@@ -61,6 +61,8 @@ class TaskStep:
     offset: tuple | None = None
     """For a derived keypoint: the task's nominal ((x, y, z) m, (w, x, y, z)) in ``frame``'s end TCP
     frame, what a method starts from (the task designer's plan: "pull 15 cm back")."""
+    doc: str = ""
+    """What completing the step means, in words (the prompt of :mod:`roboseek_ms.rewardgen`)."""
 
     def __post_init__(self):
         if self.gripper not in GRIPPER_MODES:

@@ -8,6 +8,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from roboseek_ms.rewardgen.runtime import Quantity, state_reward
 from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, Waypoint, approach_axis, line
@@ -49,6 +50,65 @@ def push_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Way
             Waypoint(end, quat, CLOSED, 0.005, 50)]
 
 
+def _part(e, which: str):
+    return e.drawer_link if which == "drawer" else e.banana
+
+
+PARTS = ("drawer", "banana")
+REWARD_STATE = (
+    Quantity("drawer_opening", "[N]", "m", "how far the drawer is pulled out of its cabinet (0: closed)",
+             read=lambda e, _: e.drawer_opening),
+    Quantity("drawer_target", "scalar", "m", "the opening the task pulls the drawer to",
+             read=lambda e, _: e.drawer_target),
+    Quantity("grasped", "[N]", "bool", "the gripper holds the part (the drawer's moving link, or the banana)",
+             PARTS, read=lambda e, a: e.grasped(_part(e, a))),
+    Quantity("tcp_to_surface", "[N]", "m", "from the TCP (between the fingertips) to the nearest point of the "
+             "part's surface", PARTS, read=lambda e, a: e.tcp_to_surface(a)),
+    Quantity("banana_in_drawer", "[N]", "bool", "the banana's centre line inside the drawer's tray",
+             read=lambda e, _: e.banana_in_drawer),
+    Quantity("banana_to_tray", "[N]", "m", "from the banana's centre line to the tray's box (0 inside)",
+             read=lambda e, _: e.banana_to_tray()),
+    Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
+             read=lambda e, _: e.agent.tcp_pose.p),
+    Quantity("part_pos", "[N, 3]", "m", "the part's origin in the world frame", PARTS,
+             read=lambda e, a: _part(e, a).pose.p),
+)
+"""What a reward of Drawer Placing may read (:mod:`roboseek_ms.rewardgen.runtime`): the
+hand-written rewards below, and generated ones."""
+
+
+# The hand-written task-completion rewards, over REWARD_STATE (the examples a language model is
+# shown for the other steps, :mod:`roboseek_ms.rewardgen.prompt`).
+@state_reward(REWARD_STATE)
+def reward_grasp_handle(s):
+    """Held, plus a kernel of the fingers' distance to the drawer."""
+    return s.grasped("drawer").float() + 0.5 * (1 - torch.tanh(s.tcp_to_surface("drawer") / 0.05))
+
+
+@state_reward(REWARD_STATE)
+def reward_open_drawer(s):
+    """The drawer's opening (m)."""
+    return s.drawer_opening
+
+
+@state_reward(REWARD_STATE)
+def reward_grasp_banana(s):
+    """Held, plus a kernel of the fingers' distance to the banana."""
+    return s.grasped("banana").float() + 0.5 * (1 - torch.tanh(s.tcp_to_surface("banana") / 0.05))
+
+
+@state_reward(REWARD_STATE)
+def reward_place_banana(s):
+    """In the tray, less the distance to it."""
+    return s.banana_in_drawer.float() - s.banana_to_tray
+
+
+@state_reward(REWARD_STATE)
+def reward_close_drawer(s):
+    """The drawer pushed in: minus its opening."""
+    return -s.drawer_opening
+
+
 @register_env(ENV_ID, max_episode_steps=1200)
 class DrawerPlacingEnv(RoboSeekTaskEnv):
     """
@@ -76,6 +136,7 @@ class DrawerPlacingEnv(RoboSeekTaskEnv):
     """
 
     SPEC = SPEC
+    REWARD_STATE = REWARD_STATE
     SUPPORTED_ROBOTS = list(SPEC.robots)
     PUSH_HEIGHT = PUSH_HEIGHT
     KEYPOINT_ALIASES = {"drawer_cabinet": {"handle": HANDLE_ALIASES}, "banana": {"grasp": ("grasp", "top")}}
@@ -93,23 +154,26 @@ class DrawerPlacingEnv(RoboSeekTaskEnv):
         self.drawer_target = float(min(self._drawer_target, self.drawer_model.limits[1]))
         return (
             TaskStep("grasp_handle", "drawer_cabinet", "handle", "open_then_close", orient="front",
-                     reward=lambda e: e.grasped(e.drawer_link).float() + 0.5 * (1 - torch.tanh(e.tcp_to_surface("drawer") / 0.05)),
-                     success=lambda e: e.handle_grasped_at_handle(), budget=170),
+                     reward=reward_grasp_handle,
+                     success=lambda e: e.handle_grasped_at_handle(), budget=170,
+                     doc="the fingers closed on the drawer's handle, holding the drawer"),
             TaskStep("open_drawer", "drawer_cabinet", "handle_open", "closed", frame="grasp_handle",
                      offset=((0.0, 0.0, -self.drawer_target), IDENTITY),
-                     reward=lambda e: e.drawer_opening, success=lambda e: e.drawer_opening >= e.drawer_target - 0.01,
-                     budget=80),
+                     reward=reward_open_drawer, success=lambda e: e.drawer_opening >= e.drawer_target - 0.01,
+                     budget=80, doc="the drawer pulled open to drawer_target (within 1 cm)"),
             TaskStep("grasp_banana", "banana", "grasp", "open_then_close", orient="top_down_across",
-                     reward=lambda e: e.grasped(e.banana).float() + 0.5 * (1 - torch.tanh(e.tcp_to_surface("banana") / 0.05)),
-                     success=lambda e: e.grasped(e.banana), budget=170),
+                     reward=reward_grasp_banana,
+                     success=lambda e: e.grasped(e.banana), budget=170,
+                     doc="the banana held in the gripper"),
             TaskStep("place_banana", "drawer_cabinet", "above_inside", "release", frame="open_drawer",
                      offset=((0.0, 0.067, 0.105), _DOWN_QUARTER_IN_GRASP),
-                     reward=lambda e: e.banana_in_drawer.float() - e.banana_to_tray(),
-                     success=lambda e: e.banana_in_drawer & ~e.grasped(e.banana), budget=130),
+                     reward=reward_place_banana,
+                     success=lambda e: e.banana_in_drawer & ~e.grasped(e.banana), budget=130,
+                     doc="the banana let go inside the drawer's tray"),
             TaskStep("close_drawer", "drawer_cabinet", "front_closed", "closed", frame="grasp_handle",
                      offset=((0.0, PUSH_HEIGHT, 0.03), _DOWN_IN_GRASP),
-                     reward=lambda e: -e.drawer_opening, success=lambda e: e.drawer_opening < 0.01, budget=160,
-                     motion=push_motion),
+                     reward=reward_close_drawer, success=lambda e: e.drawer_opening < 0.01, budget=160,
+                     motion=push_motion, doc="the drawer pushed shut (opening below 1 cm)"),
         )
 
     # ------------------------------------------------------------------ scene
