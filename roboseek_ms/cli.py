@@ -115,6 +115,15 @@ def run_cem(cfg) -> int:
     return 0
 
 
+def run_reward_gen(cfg) -> int:
+    from roboseek_ms.loop.reward_gen import run_reward_gen as generate
+    from roboseek_ms.loop.reward_gen import summary
+
+    rep = generate(cfg)
+    print(summary(rep))
+    return 0 if not rep["refused"] else 1
+
+
 def run_eval(cfg) -> int:
     from roboseek_ms.eval.task import run_eval_cmd, summary
 
@@ -154,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.eval.replay import ReplayCmd
     from roboseek_ms.eval.task import EvalCmd
     from roboseek_ms.loop.commands import CemCmd
+    from roboseek_ms.loop.reward_gen import RewardGenCmd
     from roboseek_ms.policy.package import PackageActuator
     from roboseek_ms.reconstruct.commands import COMMANDS as REAL2SIM
     from roboseek_ms.rl.train import TrainConfig
@@ -168,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             "eval-actuator": EvalActuatorConfig,
             "package-actuator": PackageActuator,
             "cem": CemCmd,
+            "reward-gen": RewardGenCmd,
             "eval": EvalCmd,
             "pipeline": PipelineCmd,
             "replay": ReplayCmd,
@@ -181,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
 
     handlers = {Render: run_render, Demo: run_demo, Check: run_check, TrainConfig: run_train,
                 EvalActuatorConfig: run_eval_actuator, PackageActuator: run_package,
-                CemCmd: run_cem, EvalCmd: run_eval, PipelineCmd: run_pipeline, ReplayCmd: run_replay,
+                CemCmd: run_cem, RewardGenCmd: run_reward_gen, EvalCmd: run_eval, PipelineCmd: run_pipeline, ReplayCmd: run_replay,
                 **{c: run for c, run in REAL2SIM.values()}}
     try:
         return handlers[type(cmd)](cmd)

@@ -88,9 +88,10 @@ def hold_test(robot, reacher, distance: float = HOLD_TEST, steps: int = 15) -> N
 
 
 def rollout_candidates(env, start: StepStart, reacher, rows: torch.Tensor, ids: list[int], qpos_noise: float,
-                       seed: int) -> list[tuple[float, bool, float]]:
+                       seed: int, at_end=None) -> list[tuple[float, bool, float]]:
     """Each row [3] (a keypoint position) rolled out from ``start``: (reward, success, reach gap).
-    Rollout ``ids[i]`` draws its qpos noise from its own stream, wherever it runs."""
+    Rollout ``ids[i]`` draws its qpos noise from its own stream, wherever it runs. ``at_end(env)``
+    is told where each rollout's step ends (to record the state its reward reads)."""
     u = env.unwrapped
     step: TaskStep = u.step_by_name(start.step_name)
     previous = u.step_by_name(start.previous) if start.previous else None
@@ -113,5 +114,7 @@ def rollout_candidates(env, start: StepStart, reacher, rows: torch.Tensor, ids: 
             hold_test(robot, reacher)
         if grasp:  # how far the object was shoved: a keypoint off a banana gets it pushed into the hand
             gap = max(gap, float(torch.linalg.norm(step_keypoint_pose(u, step)[0] - held_from, dim=-1)[0]))
+        if at_end is not None:
+            at_end(u)
         out.append((float(step.reward(u)[0]), bool(step.success(u)[0]), gap))
     return out

@@ -27,6 +27,7 @@ import torch
 from roboseek_ms.cem.objective import StepStart, restore_step_start, rollout_candidates
 from roboseek_ms.execute.reachers import load_reacher
 from roboseek_ms.execute.robot import robot_view
+from roboseek_ms.rewardgen.reward_file import use_reward_file
 from roboseek_ms.tasks.registry import make_task_env
 
 
@@ -50,6 +51,9 @@ class EnvSpec:
     reacher: str = "ik"
     checkpoint: Path | None = None
     extra_spaces: list = field(default_factory=list)
+    rewards: Path | None = None
+    """A reward file (:mod:`roboseek_ms.rewardgen.reward_file`) the worker's env uses, as this
+    process's does; None: the hand-written rewards."""
 
 
 def state_fingerprint(env) -> torch.Tensor:
@@ -72,6 +76,7 @@ def _serve(conn, spec: EnvSpec) -> None:
     torch.set_num_threads(1)
     env = make_task_env(spec.env, spec.robot, spec.world, spec.packages_dir)
     try:
+        use_reward_file(env, spec.rewards)
         reacher = load_reacher(robot_view(env).facts, spec.reacher, spec.checkpoint, spec.extra_spaces)
         conn.send(("ok", None))
         start = None

@@ -39,6 +39,7 @@ from roboseek_ms.reconstruct.articulation import ArticulationConfig, build_artic
 from roboseek_ms.reconstruct.build import reconstruct_capture
 from roboseek_ms.reconstruct.capture import CaptureConfig, library_scene, render_capture
 from roboseek_ms.reconstruct.metrics import joint_errors
+from roboseek_ms.rewardgen.reward_file import use_reward_file
 from roboseek_ms.tasks.registry import make_task_env, task_class, task_ids
 from roboseek_ms.utils.io import save_atomic
 
@@ -103,6 +104,9 @@ class PipelineCmd:
     """ik (the default), auto or actuator: what drives the TCP in CEM's rollouts and the trials."""
     rollout_workers: int = -1
     """Processes that share CEM's rollouts with this one (``roboseek cem --help``); -1: auto."""
+    rewards: Path | None = None
+    """A reward file from ``roboseek reward-gen`` for CEM's rollouts (default: the hand-written
+    rewards); its provenance goes into the report and the attention file."""
     trials: int = 10
     eval_seed: int = 10_000
     video: bool = True
@@ -198,6 +202,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
     stack = contextlib.ExitStack()
     try:
         u = env.unwrapped
+        report["rewards"] = use_reward_file(env, cfg.rewards)
         steps = list(cfg.cem_steps) or u.step_names
         for s in steps:
             u.step_by_name(s)  # unknown names fail before any work
@@ -209,7 +214,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         t0 = time.time()
         cem_dir = out / "cem"
         cem_dir.mkdir(exist_ok=True)
-        pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher), auto_workers(cfg.rollout_workers, cfg.cem_m))
+        pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher, rewards=cfg.rewards), auto_workers(cfg.rollout_workers, cfg.cem_m))
         stack.callback(pool.close)
 
         def done(name, ref, entry):
@@ -228,7 +233,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         env.close()
     write_attention(out / "attention.json", {"env": env_id, "robot": cfg.robot, "packages": pk.name,
                                              "prior": {"kind": "oracle", "pixel_noise_px": cfg.pixel_noise},
-                                             "sigma0_m": cfg.sigma0}, entries)
+                                             "sigma0_m": cfg.sigma0, "rewards": report["rewards"]}, entries)
     report["cem"] = entries
 
     # 4: both worlds, under the boundary

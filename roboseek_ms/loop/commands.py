@@ -11,6 +11,7 @@ from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
 from roboseek_ms.execute.reachers import REACHERS, load_reacher
 from roboseek_ms.execute.robot import robot_view
 from roboseek_ms.loop.refine_task import refine_task
+from roboseek_ms.rewardgen.reward_file import use_reward_file
 from roboseek_ms.tasks.registry import check_env_id, make_task_env
 from roboseek_ms.tasks.world import check_world
 from roboseek_ms.utils.io import save_atomic
@@ -57,6 +58,9 @@ class CemCmd:
     rollout_workers: int = -1
     """Worker processes that share each iteration's rollouts with this one (the CPU simulator
     holds one env per process); -1: one per spare core, at most 3; 0: all in this process."""
+    rewards: Path | None = None
+    """A reward file from ``roboseek reward-gen``: its steps' generated rewards replace the
+    hand-written ones (the default); its provenance goes into the report."""
     report: Path | None = None
     """JSON report; the history goes beside it (``<report>.history.json`` and ``.png``)."""
     progress: bool = True
@@ -87,9 +91,10 @@ def run_cem_cmd(cfg: CemCmd) -> dict:
     try:
         u = env.unwrapped
         u.step_by_name(cfg.step)
+        rewards = use_reward_file(env, cfg.rewards)
         names = u.step_names[: u.step_names.index(cfg.step) + 1]
         reacher = load_reacher(robot_view(env).facts, cfg.reacher, cfg.checkpoint)
-        spec = EnvSpec(cfg.env, cfg.robot, cfg.world, cfg.packages_dir, cfg.reacher, cfg.checkpoint)
+        spec = EnvSpec(cfg.env, cfg.robot, cfg.world, cfg.packages_dir, cfg.reacher, cfg.checkpoint, rewards=cfg.rewards)
         with RolloutPool(spec, auto_workers(cfg.rollout_workers, cfg.m * cfg.n)) as pool:
             # the earlier steps run unrefined (their nominal or noise-free perceived keypoints)
             entries, refs = refine_task(env, [cfg.step], cfg.cem_config(), reacher, cfg.seed, cfg.pixel_noise,
@@ -100,7 +105,7 @@ def run_cem_cmd(cfg: CemCmd) -> dict:
         env.close()
     ref = refs[cfg.step]
     rep = {"command": "cem", **ref.report, **entries[cfg.step], "env": cfg.env, "robot": cfg.robot, "world": cfg.world,
-           "reacher": cfg.reacher, "rollout_workers": workers, "steps_before": names[:-1],
+           "reacher": cfg.reacher, "rollout_workers": workers, "steps_before": names[:-1], "rewards": rewards,
            "cem_config": cfg.cem_config().as_dict(),
            "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}}
     if cfg.report is not None:
