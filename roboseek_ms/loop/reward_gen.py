@@ -73,9 +73,9 @@ def record_step_rollouts(env, step_name: str, seeds, perturbations, reacher, see
         g = torch.Generator().manual_seed(1_000_003 * seed + v)
         dirs = torch.nn.functional.normalize(torch.randn(len(perturbations), 3, generator=g), dim=-1)
         rows = p0[0].float() + dirs * torch.tensor(perturbations, dtype=torch.float32)[:, None]
-        states = []
+        states: list[dict] = []
         res = rollout_candidates(env, start, reacher, rows, list(range(len(rows))), 0.0, v,
-                                 at_end=lambda e: states.append(record_state(e, u.REWARD_STATE)))
+                                 at_end=lambda e, into=states: into.append(record_state(e, u.REWARD_STATE)))
         state = {k: (torch.cat([s[k] for s in states]) if isinstance(states[0][k], torch.Tensor) else states[0][k])
                  for k in states[0]}
         parts.append(StepRollouts(state, torch.tensor([r[1] for r in res]), torch.tensor([r[0] for r in res],

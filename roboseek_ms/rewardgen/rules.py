@@ -105,6 +105,26 @@ def _check_range(call: ast.Call) -> None:
         raise RewardRejected("unbounded-loop", f"range of more than {MAX_LOOP} iterations", call.lineno)
 
 
+def _check_attribute(node: ast.Attribute, state_arg, state_names, reject) -> None:
+    if node.attr.startswith("_"):
+        reject("private-attribute", f"attribute {node.attr!r} starts with '_'", node)
+    v = node.value
+    if isinstance(v, ast.Name) and v.id == "torch":
+        if node.attr not in TORCH_FUNCTIONS and node.attr not in TORCH_NAMESPACES:
+            reject("torch-function", f"torch.{node.attr} is not among the allowed torch functions", node)
+    elif isinstance(v, ast.Attribute) and isinstance(v.value, ast.Name) and v.value.id == "torch":
+        if node.attr not in TORCH_NAMESPACES.get(v.attr, ()):
+            reject("torch-function", f"torch.{v.attr}.{node.attr} is not allowed", node)
+    elif isinstance(v, ast.Name) and v.id == "math":
+        if node.attr not in MATH_NAMES:
+            reject("math-function", f"math.{node.attr} is not among the allowed math functions", node)
+    elif isinstance(v, ast.Name) and v.id == state_arg:
+        if node.attr not in state_names:
+            reject("unknown-quantity", f"the reward state has no {node.attr!r}; valid: {sorted(state_names)}", node)
+    elif node.attr not in TENSOR_ATTRIBUTES:
+        reject("attribute-not-allowed", f"attribute {node.attr!r} is not an allowed tensor method", node)
+
+
 def check_program(code: str, quantities, where: str = "reward code") -> ast.Module:
     """Parse ``code`` and check it (module docstring) for a reward over ``quantities``;
     raises :class:`RewardRejected` naming the rule and the line."""
@@ -148,13 +168,17 @@ def check_program(code: str, quantities, where: str = "reward code") -> ast.Modu
     if len(entries[0].args.args) != 1:
         reject("entry", f"{ENTRY}() takes one argument, the reward state", entries[0])
 
-    for node in ast.walk(tree):
+    nodes = sorted(ast.walk(tree), key=lambda n: (getattr(n, "lineno", 0), getattr(n, "col_offset", 0)))
+    for node in nodes:  # what the program is made of, then the names it reaches, then the rest
         t = type(node)
         if t in _NODE_RULES:
             what = "imports" if _NODE_RULES[t] == "no-import" else f"{t.__name__} statements"
             reject(_NODE_RULES[t], f"{what} are not allowed", node)
         if not isinstance(node, _NODES):
             reject("node-not-allowed", f"{t.__name__} is not allowed in a reward", node)
+        if isinstance(node, ast.Constant) and isinstance(node.value, (bytes, complex)):
+            reject("node-not-allowed", f"{type(node.value).__name__} constants are not allowed", node)
+    for node in nodes:
         if isinstance(node, ast.Name):
             if node.id.startswith("_"):
                 reject("private-name", f"name {node.id!r} starts with '_'", node)
@@ -165,25 +189,9 @@ def check_program(code: str, quantities, where: str = "reward code") -> ast.Modu
                        node)
         elif isinstance(node, ast.arg) and node.arg.startswith("_"):
             reject("private-name", f"argument {node.arg!r} starts with '_'", node)
-        elif isinstance(node, ast.Attribute):
-            if node.attr.startswith("_"):
-                reject("private-attribute", f"attribute {node.attr!r} starts with '_'", node)
-            v = node.value
-            if isinstance(v, ast.Name) and v.id == "torch":
-                if node.attr not in TORCH_FUNCTIONS and node.attr not in TORCH_NAMESPACES:
-                    reject("torch-function", f"torch.{node.attr} is not among the allowed torch functions", node)
-            elif isinstance(v, ast.Attribute) and isinstance(v.value, ast.Name) and v.value.id == "torch":
-                if node.attr not in TORCH_NAMESPACES.get(v.attr, ()):
-                    reject("torch-function", f"torch.{v.attr}.{node.attr} is not allowed", node)
-            elif isinstance(v, ast.Name) and v.id == "math":
-                if node.attr not in MATH_NAMES:
-                    reject("math-function", f"math.{node.attr} is not among the allowed math functions", node)
-            elif isinstance(v, ast.Name) and v.id == state_arg:
-                if node.attr not in state_names:
-                    reject("unknown-quantity", f"the reward state has no {node.attr!r}; valid: {sorted(state_names)}",
-                           node)
-            elif node.attr not in TENSOR_ATTRIBUTES:
-                reject("attribute-not-allowed", f"attribute {node.attr!r} is not an allowed tensor method", node)
+    for node in nodes:
+        if isinstance(node, ast.Attribute):
+            _check_attribute(node, state_arg, state_names, reject)
         elif isinstance(node, ast.For):
             if not isinstance(node.iter, ast.Call) or not (isinstance(node.iter.func, ast.Name)
                                                           and node.iter.func.id == "range"):
@@ -199,6 +207,4 @@ def check_program(code: str, quantities, where: str = "reward code") -> ast.Modu
             if v is not None and abs(v) > MAX_CONSTANT:
                 reject("size-limit", f"a constant of {v:.3g} > {MAX_CONSTANT} (a reward needs no tensors that large)",
                        node)
-        if isinstance(node, ast.Constant) and isinstance(node.value, (bytes, complex)):
-            reject("node-not-allowed", f"{type(node.value).__name__} constants are not allowed", node)
     return tree

@@ -188,7 +188,9 @@ class StateReward:
     def code(self) -> str:
         """The function's source (hand-written: read from its module), named ``reward``."""
         if self._code is None:
-            src = inspect.getsource(self.fn)
+            lines = inspect.getsource(self.fn).splitlines(keepends=True)
+            start = next(i for i, ln in enumerate(lines) if ln.lstrip().startswith("def "))  # past decorators
+            src = "".join(lines[start:])
             self._code = src.replace(f"def {self.fn.__name__}(", f"def {ENTRY}(", 1)
         return self._code
 
