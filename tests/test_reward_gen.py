@@ -257,14 +257,20 @@ def test_reward_gen_accepts_the_good_programs_and_writes_their_provenance(genera
     assert rep["accepted"] == sorted(STEPS) and set(rep["validation"]) == set(STEPS)
 
 
-def test_a_rerun_needs_no_model(generated, capsys):
-    rc, d = generated
-    # the same command string, its answers cached: the stub is gone and nothing asks it
-    moved = d / "gone"
-    rc = main(["reward-gen", "--llm-command", f"{STUB} good", "--rollouts", str(d / "rollouts.json"),
-               "--out", str(moved / "rewards.json"), "--cache-dir", str(d / "cache"), "--step", "open_drawer"])
-    assert rc == 0
-    assert read_reward_file(moved / "rewards.json")["steps"]["open_drawer"]["from_cache"] is True
+def test_a_rerun_needs_no_model(generated, tmp_path):
+    """The answers are cached by prompt hash and model: with the model gone, a rerun still works."""
+    _, d = generated
+    stub = tmp_path / "stub_copy.py"
+    shutil.copy(HERE / "stub_llm.py", stub)
+    args = ["reward-gen", "--llm-command", f"{sys.executable} {stub} good", "--rollouts", str(d / "rollouts.json"),
+            "--cache-dir", str(tmp_path / "cache"), "--step", "open_drawer"]
+    assert main([*args, "--out", str(tmp_path / "first.json")]) == 0
+    stub.unlink()
+    assert main([*args, "--out", str(tmp_path / "again.json")]) == 0
+    first, again = (read_reward_file(tmp_path / f)["steps"]["open_drawer"] for f in ("first.json", "again.json"))
+    assert (first["from_cache"], again["from_cache"]) == (False, True)
+    assert first["code"] == again["code"] and first["prompt_sha256"] == again["prompt_sha256"]
+    assert main([*args, "--out", str(tmp_path / "none.json"), "--no-cache"]) == 2  # asked: the model is gone
 
 
 def test_reward_gen_refuses_a_hostile_answer_and_says_which_rule(generated, capsys):
