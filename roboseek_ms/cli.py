@@ -119,7 +119,13 @@ def run_reward_gen(cfg) -> int:
     from roboseek_ms.loop.reward_gen import run_reward_gen as generate
     from roboseek_ms.loop.reward_gen import summary
 
-    rep = generate(cfg)
+    from roboseek_ms.rewardgen.llm import ModelError
+
+    try:
+        rep = generate(cfg)
+    except ModelError as e:
+        print(f"roboseek: error: {e}", file=sys.stderr)
+        return 2
     print(summary(rep))
     return 0 if not rep["refused"] else 1
 

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from roboseek_ms.cli import main
-from roboseek_ms.rewardgen.llm import AnswerCache, ChatModel, CommandModel, ask, extract_code
+from roboseek_ms.rewardgen.llm import AnswerCache, ChatModel, CommandModel, ModelError, ask, extract_code
 from roboseek_ms.rewardgen.prompt import STEP_HEADER, prompt_hash
 from roboseek_ms.rewardgen.recordings import StepRollouts, read_rollouts
 from roboseek_ms.rewardgen.reward_file import code_hash, install_rewards, load_rewards, read_reward_file
@@ -200,7 +200,7 @@ def test_answers_are_cached_by_prompt_hash_and_model(tmp_path):
     broken = CommandModel("false")  # a model that cannot answer: the cache answers for it
     assert cache.get(prompt_hash(prompt), broken.model_id) is None
     assert ask(CommandModel(f"{STUB} good"), prompt, prompt_hash(prompt), cache) == (answer, True)
-    with pytest.raises(RuntimeError, match="exited with 1"):
+    with pytest.raises(ModelError, match="exited with 1"):
         ask(broken, prompt, prompt_hash(prompt), cache)
 
 

@@ -24,6 +24,10 @@ from roboseek_ms.rewardgen.rules import RewardRejected
 from roboseek_ms.rewardgen.runtime import ENTRY
 from roboseek_ms.utils.io import save_atomic
 
+class ModelError(RuntimeError):
+    """The model could not be asked or gave no usable answer (the command, URL and why)."""
+
+
 SYSTEM = "You write short, correct PyTorch reward functions. Answer with one Python code block."
 
 
@@ -45,10 +49,10 @@ class CommandModel:
         except FileNotFoundError as e:
             raise FileNotFoundError(f"--llm-command {self.command!r}: {e.strerror}: {e.filename}") from None
         except subprocess.TimeoutExpired:
-            raise RuntimeError(f"--llm-command {self.command!r} gave no answer within {self.timeout_s:g} s") from None
+            raise ModelError(f"--llm-command {self.command!r} gave no answer within {self.timeout_s:g} s") from None
         if proc.returncode != 0:
             tail = "\n".join(proc.stderr.strip().splitlines()[-5:])
-            raise RuntimeError(f"--llm-command {self.command!r} exited with {proc.returncode}: {tail}")
+            raise ModelError(f"--llm-command {self.command!r} exited with {proc.returncode}: {tail}")
         return proc.stdout
 
 
@@ -85,13 +89,13 @@ class ChatModel:
                 data = json.loads(r.read().decode())
         except urllib.error.HTTPError as e:
             detail = e.read().decode(errors="replace")[:300]
-            raise RuntimeError(f"--llm-url {self.endpoint}: HTTP {e.code} {e.reason}: {detail}") from None
+            raise ModelError(f"--llm-url {self.endpoint}: HTTP {e.code} {e.reason}: {detail}") from None
         except urllib.error.URLError as e:
-            raise RuntimeError(f"--llm-url {self.endpoint}: {e.reason}") from None
+            raise ModelError(f"--llm-url {self.endpoint}: {e.reason}") from None
         try:
             return data["choices"][0]["message"]["content"]
         except (KeyError, IndexError, TypeError):
-            raise RuntimeError(f"--llm-url {self.endpoint}: no choices[0].message.content in the answer "
+            raise ModelError(f"--llm-url {self.endpoint}: no choices[0].message.content in the answer "
                                f"({str(data)[:200]})") from None
 
 
