@@ -21,6 +21,7 @@ import torch
 from roboseek_ms.eval.methods import TrialHooks, load_method, method_names
 from roboseek_ms.eval.video import write_video
 from roboseek_ms.execute.robot import robot_view, true_camera
+from roboseek_ms.keypoints.attention_file import read_attention_rewards
 from roboseek_ms.perception.camera import PerceptionFailure
 from roboseek_ms.perception.pointing import FilePointer, OraclePointer
 from roboseek_ms.tasks.registry import check_env_id, make_task_env
@@ -166,6 +167,7 @@ def evaluate_task(cfg: EvalCmd) -> dict:
         "step_success": {n: float(np.mean([t["step_success"].get(n, False) for t in trials])) for n in names},
         "keypoint_error_m": {n: {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))} for n, v in errs.items() if v},
         "prior": prior, "method_prepared": prepared, "world_params": world_params, "videos": videos,
+        "rewards": read_attention_rewards(cfg.attention),
         "wall_time_s": time.time() - t0,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
         "trials": trials,

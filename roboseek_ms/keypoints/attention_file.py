@@ -83,3 +83,12 @@ def read_attention_packages(path: Path | None) -> str | None:
     if not folder.is_dir():
         raise FileNotFoundError(f"{path}: field 'packages' names {str(folder)!r}, which is not a folder")
     return str(folder)
+
+
+def read_attention_rewards(path: Path | None) -> dict | None:
+    """The provenance of the rewards an attention file (or a ``roboseek cem`` report) was refined
+    with (``roboseek reward-gen``'s file, or the hand-written ones: files that name none); None
+    without a file."""
+    if path is None:
+        return None
+    return read_json(Path(path)).get("rewards", {"source": "hand-written"})
