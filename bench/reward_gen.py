@@ -3,7 +3,8 @@
 1. For each of Drawer Placing's steps, on recorded rollouts (``--rollouts``, default the tests'
    ``tests/data/drawer_placing_rollouts.json``): the hand-written reward replayed as generated code
    and a sound alternative (the tests' stub's ``good`` program) through the whole validation (AST,
-   sandboxed run, result checks, AUC), with the time of each stage; the hostile programs of the
+   sandboxed run, result checks, AUC), with the time of each stage; the AUC of a naive reward that
+   measures the wrong thing or only part of it (``NAIVE``); the hostile programs of the
    tests with the rule that refused each and the time it took. The reference: the hand-written
    reward's AUC on the same rollouts.
 2. With ``--cem``: ``roboseek cem`` on ``--step`` twice from the same seed, once with the
@@ -29,12 +30,18 @@ from roboseek_ms.loop.commands import CemCmd, run_cem_cmd
 from roboseek_ms.rewardgen.recordings import read_rollouts
 from roboseek_ms.rewardgen.reward_file import code_hash, write_reward_file
 from roboseek_ms.rewardgen.rules import RewardRejected
-from roboseek_ms.rewardgen.sandbox import validate_reward
+from roboseek_ms.rewardgen.sandbox import run_in_sandbox, validate_reward
+from roboseek_ms.rewardgen.score import ranking_auc
 from roboseek_ms.tasks.kinova_gen3 import drawer_placing as dp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 import stub_llm  # noqa: E402
+
+NAIVE = {"grasp_handle": "-s.tcp_to_surface('drawer')", "open_drawer": "s.grasped('drawer').float()",
+         "grasp_banana": "-s.tcp_to_surface('banana')", "place_banana": "-s.banana_to_tray",
+         "close_drawer": "-s.tcp_to_surface('drawer')"}
+"""Plausible rewards that measure the wrong thing or part of it: what the AUC can and cannot tell."""
 
 
 def validation_figures(rollouts: Path) -> dict:
@@ -48,12 +55,14 @@ def validation_figures(rollouts: Path) -> dict:
             fig = validate_reward(code, dp.REWARD_STATE, r, where=f"step {step}")
             row[who] = {"auc": fig["auc"], "ast_s": fig["ast_s"], "sandbox_s": fig["sandbox_s"],
                         "total_s": round(time.perf_counter() - t0, 3)}
+        naive = f"def reward(s):\n    return {NAIVE[step]}\n"
+        row["naive"] = {"code": NAIVE[step], "auc": ranking_auc(run_in_sandbox(naive, dp.REWARD_STATE, r), r.success)}
         row["auc_hand_written_reference"] = fig["auc_hand_written"]
         row["rollouts"], row["successes"] = r.num_envs, int(r.success.sum())
         out["steps"][step] = row
         print(f"{step:14s} {r.num_envs} rollouts ({row['successes']} successes)  AUC replayed "
               f"{row['replayed']['auc']:.3f} (hand-written {row['auc_hand_written_reference']:.3f}), good "
-              f"{row['good']['auc']:.3f}; validation {row['replayed']['total_s']:.2f} s / {row['good']['total_s']:.2f} s "
+              f"{row['good']['auc']:.3f}, naive {row['naive']['auc']:.3f} ({NAIVE[step]}); validation {row['replayed']['total_s']:.2f} s / {row['good']['total_s']:.2f} s "
               f"(AST {1000 * row['good']['ast_s']:.1f} ms, sandbox {row['good']['sandbox_s']:.2f} s)")
     r = recorded["open_drawer"]
     for name, code in stub_llm.HOSTILE.items():

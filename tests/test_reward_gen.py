@@ -235,6 +235,24 @@ def test_the_chat_endpoint_is_asked_with_the_key_from_the_environment(monkeypatc
 
 
 # ------------------------------------------------------------------------- the command and the file
+@pytest.mark.parametrize("kwargs, message", [
+    ({}, "give one model"), ({"llm_command": "x", "llm_url": "http://h"}, "give one model"),
+    ({"llm_url": "http://h"}, "needs --model"), ({"llm_command": "x", "out": Path("r.txt")}, ".json"),
+    ({"llm_command": "x", "auc_threshold": 1.5}, "auc-threshold"), ({"llm_command": "x", "cpu_s": 0.0}, "limits"),
+    ({"llm_command": "x", "world": "proxy-real"}, "proxy-real"), ({"llm_command": "x", "task": "Oven"}, None),
+])
+def test_reward_gen_config_errors_name_the_flag(kwargs, message):
+    from roboseek_ms.loop.reward_gen import RewardGenCmd, resolve_task
+
+    if message is None:
+        with pytest.raises(ValueError, match="unknown task 'Oven'.*DrawerPlacing"):
+            resolve_task(RewardGenCmd(**kwargs).task)
+        assert resolve_task("RoboSeek-DrawerPlacing-v1") == resolve_task("DrawerPlacing") == dp.ENV_ID
+        return
+    with pytest.raises(ValueError, match=message):
+        RewardGenCmd(**kwargs)
+
+
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
     """``roboseek reward-gen`` over the recorded rollouts with the good stub: every step."""
