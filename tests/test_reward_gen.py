@@ -136,6 +136,22 @@ def test_validation_refuses_bad_results_and_rankings(name, rule):
     assert e.rule == rule, str(e)
 
 
+@pytest.mark.parametrize("body, ok", [
+    ("torch.zeros(s.num_envs) + s.drawer_opening", False), ("torch.ones(s.num_envs)", False),
+    ("torch.zeros(s.num_envs, device=s.device) + s.drawer_opening", True),
+    ("s.drawer_opening * float(s.drawer_opening.max() > 0.1)", True),  # needs the data: no verdict on meta
+    ("torch.where(s.grasped('drawer'), torch.tensor(1.0), torch.tensor(0.0)) * s.drawer_opening", True),
+])
+def test_tensors_built_off_the_states_device_are_refused(body, ok):
+    """A second run on states on torch's meta device finds tensors built on a fixed device (they
+    would break on the GPU simulator's states) without a GPU."""
+    code = f"def reward(s):\n    return {body}\n"
+    if ok:
+        validate_reward(code, Q, tiny(), threshold=0.0)
+    else:
+        assert rejected(validate_reward, code, Q, tiny(), threshold=0.0).rule == "result-device"
+
+
 def test_result_checks_name_type_shape_dtype_device_and_finiteness():
     assert check_result(1.0, 4, "cpu")[0] == "result-type"
     assert check_result(torch.zeros(4, 1), 4, "cpu")[0] == "result-shape"

@@ -44,6 +44,15 @@ pow prod relu reshape shape sigmoid sign sin size sqrt square squeeze std sum ta
 indices view dtype device T expand expand_as masked_fill where square sub add mul div
 """.split())
 """Tensor methods and attributes a reward may use (``x.float()``, ``x.sum(-1)``, ``x.shape``)."""
+def _torch_only_import(name, globals=None, locals=None, fromlist=(), level=0):
+    """``__import__`` for torch's C code alone: some tensor operations import a torch module lazily
+    through the calling frame's builtins (``PyImport_Import``), which are the program's. The
+    program itself cannot reach it (the AST rules refuse imports and names starting with ``_``)."""
+    if level != 0 or name.split(".")[0] != "torch":
+        raise ImportError(f"reward code imports nothing ({name!r})")
+    return __import__(name, globals, locals, fromlist, level)
+
+
 BUILTINS = {"abs": abs, "min": min, "max": max, "float": float, "int": int, "bool": bool, "len": len,
             "range": range, "sum": sum, "round": round, "True": True, "False": False, "None": None}
 """The only builtins generated code sees."""
@@ -167,7 +176,7 @@ ENTRY = "reward"
 def compile_reward(code: str) -> Callable[[RewardState], torch.Tensor]:
     """``code``'s ``reward`` function, defined with the allowed builtins, torch and math only.
     Check the code first (:func:`roboseek_ms.rewardgen.rules.check_program`)."""
-    scope = {"__builtins__": dict(BUILTINS), "torch": SAFE_TORCH, "math": SAFE_MATH}
+    scope = {"__builtins__": {**BUILTINS, "__import__": _torch_only_import}, "torch": SAFE_TORCH, "math": SAFE_MATH}
     exec(compile(code, FILENAME, "exec"), scope)
     fn = scope.get(ENTRY)
     if not callable(fn):
@@ -229,6 +238,23 @@ def check_result(out, num_envs: int, device) -> tuple[str, str] | None:
     return None
 
 
+def _check_device(fn, values: dict, quantities, n: int) -> tuple[str, str] | None:
+    """The program again on states on the ``meta`` device (shapes, no data): a result that is not
+    on it was built on a fixed device, not ``s.device`` (it would fail on the GPU simulator's
+    states). Programs that need the data (``.item()``, ``if`` on a tensor) cannot run there: no verdict."""
+    meta = {k: (torch.empty_like(v, device="meta") if isinstance(v, torch.Tensor) else v) for k, v in values.items()}
+    try:
+        out = fn(recorded_state(meta, quantities, n, torch.device("meta")))
+    except Exception as e:
+        if "expected device" in str(e) or "same device" in str(e):
+            return "result-device", ("the reward mixes the states' tensors with tensors built on a fixed device "
+                                     f"({str(e).splitlines()[0][:120]}): build them on s.device")
+        return None
+    if isinstance(out, torch.Tensor) and out.device != torch.device("meta"):
+        return "result-device", f"the reward is on {out.device} whatever the states' device: build tensors on s.device"
+    return None
+
+
 def _child() -> None:
     """Read {code, states, quantities, num_envs, cpu_s, memory_mb} (JSON) on stdin, set the
     limits, run the reward on the states and print {ok, values} or {ok: false, rule, message, line}."""
@@ -253,7 +279,7 @@ def _child() -> None:
     try:
         fn = compile_reward(job["code"])
         out = fn(recorded_state(values, quantities, n))
-        bad = check_result(out, n, "cpu")
+        bad = check_result(out, n, "cpu") or _check_device(fn, values, quantities, n)
         if bad:
             result = {"ok": False, "rule": bad[0], "message": bad[1], "line": None}
         else:

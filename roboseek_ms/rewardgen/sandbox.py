@@ -5,7 +5,8 @@
 2. a run in a separate process (``python -I``, an empty environment: no API key reaches it) with a
    CPU-time limit (``RLIMIT_CPU``), an address-space limit (``RLIMIT_AS``) set in the child once
    torch is imported, and a wall-clock timeout, on the step's recorded batched states;
-3. the result a finite ``[N]`` float tensor on the states' device;
+3. the result a finite ``[N]`` float tensor on the states' device (and, run again on states on
+   torch's ``meta`` device, on that one: tensors built on a fixed device would break on the GPU);
 4. its ranking of the recorded rollouts: the AUC of successes over failures, kept only at or above
    a threshold (default 0.9).
 """
@@ -13,6 +14,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -48,6 +50,11 @@ def _quantity_json(quantities) -> list[dict]:
     return [{"name": q.name, "shape": q.shape, "unit": q.unit, "args": list(q.args)} for q in quantities]
 
 
+def _child_env() -> dict:
+    """Nothing of this process's environment (no API keys) but what loading torch may need."""
+    return {"OMP_NUM_THREADS": "1", **{k: os.environ[k] for k in ("LD_LIBRARY_PATH",) if k in os.environ}}
+
+
 def run_in_sandbox(code: str, quantities, rollouts: StepRollouts, limits: SandboxLimits = SandboxLimits(),
                    where: str = "reward code") -> torch.Tensor:
     """The reward's values on the recorded states, computed in a child process under ``limits``
@@ -57,7 +64,7 @@ def run_in_sandbox(code: str, quantities, rollouts: StepRollouts, limits: Sandbo
            "cpu_s": limits.cpu_s, "memory_mb": limits.memory_mb}
     try:
         proc = subprocess.run([sys.executable, "-I", str(Path(runtime.__file__).resolve())], input=json.dumps(job),
-                              capture_output=True, text=True, timeout=limits.wall_s, env={"OMP_NUM_THREADS": "1"})
+                              capture_output=True, text=True, timeout=limits.wall_s, env=_child_env())
     except subprocess.TimeoutExpired:
         raise RewardRejected("time-limit", f"the program ran past the sandbox's {limits.wall_s:g} s", None,
                              where) from None
