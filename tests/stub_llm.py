@@ -4,6 +4,7 @@ finds the step it asks for, prints a canned answer.
     python tests/stub_llm.py good          # a sound reward for each of Drawer Placing's steps
     python tests/stub_llm.py replay FILE   # FILE: {step: code} (the hand-written rewards, say)
     python tests/stub_llm.py <hostile>     # one of HOSTILE below, whatever the step
+    python tests/stub_llm.py learns        # class_bases first; good once shown why it was refused
 """
 
 import json
@@ -35,6 +36,8 @@ def main() -> None:
     prompt = sys.stdin.read()
     step = next((ln[len(STEP_HEADER):].strip() for ln in prompt.splitlines() if ln.startswith(STEP_HEADER)), None)
     which = sys.argv[1]
+    if which == "learns":
+        which = "good" if "## Your previous answer was refused" in prompt else "class_bases"
     if which == "good":
         code = f"def reward(s):\n    {GOOD[step]}\n"
     elif which == "replay":

@@ -318,6 +318,20 @@ def test_reward_gen_refuses_a_hostile_answer_and_says_which_rule(generated, caps
     assert data["steps"] == {} and data["refused"]["open_drawer"]["rule"] == "private-attribute"
 
 
+def test_a_refused_answer_goes_back_to_the_model_with_its_rule(generated, tmp_path):
+    _, d = generated
+    rc = main(["reward-gen", "--llm-command", f"{STUB} learns", "--rollouts", str(d / "rollouts.json"),
+               "--out", str(tmp_path / "r.json"), "--no-cache", "--step", "open_drawer", "--attempts", "2"])
+    assert rc == 0
+    e = read_reward_file(tmp_path / "r.json")["steps"]["open_drawer"]
+    assert e["attempts"] == 2 and [r["rule"] for r in e["refused_before"]] == ["private-attribute"]
+    assert e["prompt_sha256"] != e["refused_before"][0]["prompt_sha256"]
+    rc = main(["reward-gen", "--llm-command", f"{STUB} class_bases", "--rollouts", str(d / "rollouts.json"),
+               "--out", str(tmp_path / "r2.json"), "--no-cache", "--step", "open_drawer", "--attempts", "2"])
+    r = read_reward_file(tmp_path / "r2.json")["refused"]["open_drawer"]
+    assert rc == 1 and r["attempts"] == 2 and r["rule"] == "private-attribute" and len(r["refused_before"]) == 1
+
+
 def test_the_prompt_shows_the_state_and_the_other_steps_but_not_the_step_itself(tmp_path):
     import gymnasium as gym
 

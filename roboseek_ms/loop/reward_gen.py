@@ -13,6 +13,7 @@ For each step asked (default: all of the task's):
    the hand-written rewards of the other steps (and tasks) as examples; the step's own hand-written
    reward is never shown;
 3. **the model** (``--llm-command`` or ``--llm-url``/``--model``), its answer cached by prompt hash;
+   with ``--attempts K``, a refused answer goes back to it with the rule that refused it;
 4. **validation** (:mod:`roboseek_ms.rewardgen.sandbox`): the AST allow-list, a run in a limited
    child process on the recorded states, the result's type, and its AUC over the rollouts;
 5. the accepted code with its provenance (model, prompt hash, validation figures) into ``--out``,
@@ -150,6 +151,9 @@ class RewardGenCmd:
     perturbations: tuple[float, ...] = PERTURBATIONS
     """m from the nominal keypoint, one rollout each per seed."""
     reacher: str = "ik"
+    attempts: int = 1
+    """Answers asked per step: after a refusal the model is asked again, shown its answer and the
+    rule that refused it."""
     auc_threshold: float = AUC_THRESHOLD
     """A reward is kept only where its AUC (successes over failures) reaches this."""
     cpu_s: float = SandboxLimits.cpu_s
@@ -166,6 +170,8 @@ class RewardGenCmd:
             raise ValueError(f"--out and --report must name .json files, got {str(self.out)!r}, {self.report}")
         if self.rollouts is not None and Path(self.rollouts).suffix != ".json":
             raise ValueError(f"--rollouts must name a .json file, got {str(self.rollouts)!r}")
+        if self.attempts < 1:
+            raise ValueError(f"--attempts must be >= 1, got {self.attempts}")
         if not 0.0 <= self.auc_threshold <= 1.0:
             raise ValueError(f"--auc-threshold must be in [0, 1], got {self.auc_threshold}")
         if not self.seeds or not self.perturbations or min(self.perturbations) < 0:
@@ -210,6 +216,40 @@ def _rollouts_for(cfg: RewardGenCmd, env, env_id: str, steps: list[str]) -> dict
     return have
 
 
+def feedback_prompt(prompt: str, code: str | None, e: RewardRejected) -> str:
+    """The prompt again with the refused answer and why (Eureka's reward reflection, reduced to
+    the validator's verdict)."""
+    at = f", line {e.line}" if e.line else ""
+    shown = f"```python\n{code.strip()}\n```\n" if code else ""
+    return (f"{prompt}\n## Your previous answer was refused\n{shown}Rule '{e.rule}'{at}: {e.detail}\n"
+            "Answer again, keeping to the rules.\n")
+
+
+def generate_step(model, cache, prompt: str, quantities, rollouts: StepRollouts, cfg: RewardGenCmd,
+                  where: str) -> dict:
+    """Ask, extract, validate, up to ``cfg.attempts`` times (each refusal fed back); the reward
+    file's entry: accepted (``code``, ``validation``) or refused (``rule``, ``line``, ``message``)."""
+    history = []
+    for attempt in range(1, cfg.attempts + 1):
+        h = prompt_hash(prompt)
+        t0 = time.time()
+        answer, cached = ask(model, prompt, h, cache)
+        entry = {"model": model.model_id, "prompt_sha256": h, "from_cache": cached,
+                 "answer_s": round(time.time() - t0, 3), "attempts": attempt}
+        code = None
+        try:
+            code = extract_code(answer)
+            figures = validate_reward(code, quantities, rollouts, cfg.auc_threshold, cfg.limits(), where=where)
+        except RewardRejected as e:
+            history.append({"prompt_sha256": h, "rule": e.rule, "line": e.line, "message": e.detail})
+            prompt = feedback_prompt(prompt, code, e)
+            refused = {**entry, "rule": e.rule, "line": e.line, "message": e.detail, "code": code}
+            continue
+        return {**entry, "code": code, "code_sha256": code_hash(code), "validation": figures,
+                "refused_before": history}
+    return {**refused, "refused_before": history[:-1]}
+
+
 def run_reward_gen(cfg: RewardGenCmd) -> dict:
     t_all = time.time()
     env_id = resolve_task(cfg.task)
@@ -229,24 +269,16 @@ def run_reward_gen(cfg: RewardGenCmd) -> dict:
         env.close()
     accepted, refused = {}, {}
     for s in steps:
-        prompt = prompts[s]
-        h = prompt_hash(prompt)
-        t0 = time.time()
-        answer, cached = ask(model, prompt, h, cache)
-        ask_s = time.time() - t0
-        entry = {"model": model.model_id, "prompt_sha256": h, "from_cache": cached, "answer_s": round(ask_s, 3)}
-        code = None
-        try:
-            code = extract_code(answer)
-            figures = validate_reward(code, u.REWARD_STATE, recorded[s], cfg.auc_threshold, cfg.limits(),
-                                      where=f"step {s}")
-        except RewardRejected as e:
-            refused[s] = {**entry, "rule": e.rule, "line": e.line, "message": e.detail, "code": code}
-            print(f"[reward-gen] {s}: refused: {e}", flush=True)
+        result = generate_step(model, cache, prompts[s], u.REWARD_STATE, recorded[s], cfg, where=f"step {s}")
+        if "rule" in result:
+            refused[s] = result
+            print(f"[reward-gen] {s}: refused after {result['attempts']} attempt(s): rule '{result['rule']}'"
+                  + (f" line {result['line']}" if result["line"] else "") + f": {result['message']}", flush=True)
             continue
-        accepted[s] = {**entry, "code": code, "code_sha256": code_hash(code), "validation": figures}
-        print(f"[reward-gen] {s}: accepted, AUC {figures['auc']:.3f} (hand-written "
-              f"{figures.get('auc_hand_written', float('nan')):.3f}), validated in {figures['validation_s']:.2f} s",
+        accepted[s] = result
+        fig = result["validation"]
+        print(f"[reward-gen] {s}: accepted, AUC {fig['auc']:.3f} (hand-written "
+              f"{fig.get('auc_hand_written', float('nan')):.3f}), validated in {fig['validation_s']:.2f} s",
               flush=True)
     header = {"env": env_id, "robot": cfg.robot, "model": model.model_id, "rollouts": str(cfg.rollouts) if cfg.rollouts
               else None, "world": cfg.world}
