@@ -96,7 +96,7 @@ def hand_written_examples(env, exclude_step: str) -> list[Example]:
     out, seen = [], set()
     for s in u.task_steps:
         if s.name != exclude_step and isinstance(s.reward, StateReward) and s.reward.provenance is None:
-            out.append(Example(f"{u.spec.id}, step {s.name}: done when {s.doc}", s.reward.code))
+            out.append(Example(f"{u.spec.id}, step {s.name} (done: {s.doc})", s.reward.code))
             seen.add(id(s.reward.fn))
     for env_id in task_ids():
         if env_id == u.spec.id:

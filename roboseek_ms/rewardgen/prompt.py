@@ -37,7 +37,7 @@ def _steps_table(steps) -> str:
     rows = []
     for s in steps:
         kp = f"{s.object}/{s.keypoint}" + (" (perceived)" if s.frame is None else f" (derived in {s.frame}'s frame)")
-        rows.append(f"- {s.name}: keypoint {kp}, gripper {s.gripper}" + (f" -- done when {s.doc}" if s.doc else ""))
+        rows.append(f"- {s.name}: keypoint {kp}, gripper {s.gripper}" + (f" -- done: {s.doc}" if s.doc else ""))
     return "\n".join(rows)
 
 
@@ -53,7 +53,7 @@ def build_prompt(env_id: str, task_doc: str, steps, step_name: str, quantities, 
         f"## Task {env_id}\n{inspect.cleandoc(task_doc or '')}",
         f"## Steps, in order\n{_steps_table(steps)}",
         f"{STEP_HEADER}{step.name}\nIt acts on {step.object}/{step.keypoint} with the gripper {step.gripper}"
-        + (f"; it is done when {step.doc}." if step.doc else "."),
+        + (f". Done: {step.doc}." if step.doc else "."),
         "## The reward state `s` (N environments at once; read-only)\n"
         + "\n".join(f"- {q.describe()}" for q in quantities)
         + "\n- s.num_envs: int N; s.device: the tensors' device",
