@@ -208,3 +208,18 @@ def check_program(code: str, quantities, where: str = "reward code") -> ast.Modu
                 reject("size-limit", f"a constant of {v:.3g} > {MAX_CONSTANT} (a reward needs no tensors that large)",
                        node)
     return tree
+
+
+TENSOR_CONSTRUCTORS = frozenset({"zeros", "ones", "full", "tensor", "as_tensor", "arange", "linspace", "eye"})
+
+
+def builds_tensors(tree: ast.Module) -> bool:
+    """Whether the program makes tensors of its own (``torch.zeros(...)``, ``x.to(...)``), which
+    may land off the states' device; the others only compute on the states' tensors."""
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute):
+            f = n.func
+            if f.attr == "to" or (isinstance(f.value, ast.Name) and f.value.id == "torch"
+                                  and f.attr in TENSOR_CONSTRUCTORS):
+                return True
+    return False

@@ -256,7 +256,7 @@ def _check_device(fn, values: dict, quantities, n: int) -> tuple[str, str] | Non
 
 
 def _child() -> None:
-    """Read {code, states, quantities, num_envs, cpu_s, memory_mb} (JSON) on stdin, set the
+    """Read {code, states, quantities, num_envs, cpu_s, memory_mb, device_check} (JSON) on stdin, set the
     limits, run the reward on the states and print {ok, values} or {ok: false, rule, message, line}."""
     import json
     import resource
@@ -279,7 +279,8 @@ def _child() -> None:
     try:
         fn = compile_reward(job["code"])
         out = fn(recorded_state(values, quantities, n))
-        bad = check_result(out, n, "cpu") or _check_device(fn, values, quantities, n)
+        bad = check_result(out, n, "cpu") or (_check_device(fn, values, quantities, n) if job["device_check"]
+                                              else None)
         if bad:
             result = {"ok": False, "rule": bad[0], "message": bad[1], "line": None}
         else:

@@ -5,8 +5,9 @@
 2. a run in a separate process (``python -I``, an empty environment: no API key reaches it) with a
    CPU-time limit (``RLIMIT_CPU``), an address-space limit (``RLIMIT_AS``) set in the child once
    torch is imported, and a wall-clock timeout, on the step's recorded batched states;
-3. the result a finite ``[N]`` float tensor on the states' device (and, run again on states on
-   torch's ``meta`` device, on that one: tensors built on a fixed device would break on the GPU);
+3. the result a finite ``[N]`` float tensor on the states' device (and, where the program makes
+   tensors of its own, run again on states on torch's ``meta`` device, on that one: tensors built
+   on a fixed device would break on the GPU simulator's states);
 4. its ranking of the recorded rollouts: the AUC of successes over failures, kept only at or above
    a threshold (default 0.9).
 """
@@ -26,7 +27,7 @@ import torch
 
 from roboseek_ms.rewardgen import runtime
 from roboseek_ms.rewardgen.recordings import StepRollouts
-from roboseek_ms.rewardgen.rules import RewardRejected, check_program
+from roboseek_ms.rewardgen.rules import RewardRejected, builds_tensors, check_program
 from roboseek_ms.rewardgen.score import ranking_auc
 
 AUC_THRESHOLD = 0.9
@@ -56,10 +57,13 @@ def _child_env() -> dict:
 
 
 def run_in_sandbox(code: str, quantities, rollouts: StepRollouts, limits: SandboxLimits = SandboxLimits(),
-                   where: str = "reward code") -> torch.Tensor:
+                   where: str = "reward code", device_check: bool = True) -> torch.Tensor:
     """The reward's values on the recorded states, computed in a child process under ``limits``
-    (no AST check here: :func:`validate_reward` does that first). Raises :class:`RewardRejected`."""
+    (no AST check here: :func:`validate_reward` does that first); ``device_check``: the second run
+    on meta-device states (its first operation loads torch's meta kernels, about 1.5 s here).
+    Raises :class:`RewardRejected`."""
     job = {"code": code, "quantities": _quantity_json(quantities), "num_envs": rollouts.num_envs,
+           "device_check": device_check,
            "states": {k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in rollouts.state.items()},
            "cpu_s": limits.cpu_s, "memory_mb": limits.memory_mb}
     try:
@@ -87,9 +91,9 @@ def validate_reward(code: str, quantities, rollouts: StepRollouts, threshold: fl
     """The four checks of the module docstring; returns the validation figures (AUC, counts, the
     time of each stage) or raises :class:`RewardRejected`."""
     t0 = time.perf_counter()
-    check_program(code, quantities, where)
+    tree = check_program(code, quantities, where)
     t1 = time.perf_counter()
-    values = run_in_sandbox(code, quantities, rollouts, limits, where)
+    values = run_in_sandbox(code, quantities, rollouts, limits, where, device_check=builds_tensors(tree))
     t2 = time.perf_counter()
     auc = ranking_auc(values, rollouts.success)
     figures = {"auc": auc, "auc_threshold": threshold, "rollouts": rollouts.num_envs,
