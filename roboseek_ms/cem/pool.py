@@ -51,6 +51,7 @@ class EnvSpec:
     reacher: str = "ik"
     checkpoint: Path | None = None
     extra_spaces: list = field(default_factory=list)
+    domain_randomization: bool = False
     rewards: Path | None = None
     """A reward file (:mod:`roboseek_ms.rewardgen.reward_file`) the worker's env uses, as this
     process's does; None: the hand-written rewards."""
@@ -74,7 +75,8 @@ def state_fingerprint(env) -> torch.Tensor:
 
 def _serve(conn, spec: EnvSpec) -> None:
     torch.set_num_threads(1)
-    env = make_task_env(spec.env, spec.robot, spec.world, spec.packages_dir)
+    env = make_task_env(spec.env, spec.robot, spec.world, spec.packages_dir,
+                        domain_randomization=spec.domain_randomization or None)
     try:
         use_reward_file(env, spec.rewards)
         reacher = load_reacher(robot_view(env).facts, spec.reacher, spec.checkpoint, spec.extra_spaces)

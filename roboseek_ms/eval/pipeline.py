@@ -79,11 +79,9 @@ class PipelineCmd:
     cem_m: int = DEFAULT_BUDGET.m
     cem_k: int = DEFAULT_BUDGET.k
     cem_iters: int = DEFAULT_BUDGET.max_iters
-    """72 rollouts a step, ``roboseek cem``'s budget: with the noise and kept elite below it
-    brought grasp_handle and grasp_banana within 1 cm on 4 of 4 held-out seeds each in physics
-    (``bench/drawer_placing.py``); on a model of a grasp step's reward (``bench/cem_budget.py``,
-    3 cm prior) 95 % of runs end within 1 cm. A rollout costs 0.1-2.2 s here
-    (``bench/executor_rollout.py``)."""
+    """72 rollouts a step, ``roboseek cem``'s budget: on a model of a grasp step's reward
+    (``bench/cem_budget.py``, 3 cm prior) 95 % of runs end within 1 cm. A rollout costs 0.1-2.2 s
+    on a 2-core CPU machine."""
     cem_noise_std: float = CemCmd.noise_std
     """Noisy CEM's extra std (m) and its decay per iteration (``roboseek cem``'s defaults)."""
     cem_noise_decay: float = CemCmd.noise_decay
@@ -92,6 +90,9 @@ class PipelineCmd:
     validation_scenes: int = 5
     """Scenes (seeds --seed + 1, ...) where a step's refinement must beat the unrefined keypoint too,
     on average, to be kept (0: CEM's own scene only)."""
+    domain_randomization: bool = False
+    """CEM's sim world draws the robot's dynamics and sensing and the objects' physics anew per
+    scene (``roboseek cem --help``), so a refinement must survive them in the validation scenes."""
     residual_min_gain: float = 0.01
     """A step keeps CEM's refinement only where CEM's mean beats the unrefined keypoint by this
     much on CEM's return (a refinement from a flat landscape does not carry over)."""
@@ -198,7 +199,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
     pk = capture_and_reconstruct(cfg, report)
 
     # 3: CEM per step, in the sim world of the reconstructed packages
-    env = make_task_env(env_id, cfg.robot, "sim", pk)
+    env = make_task_env(env_id, cfg.robot, "sim", pk, domain_randomization=cfg.domain_randomization or None)
     stack = contextlib.ExitStack()
     try:
         u = env.unwrapped
@@ -214,7 +215,9 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         t0 = time.time()
         cem_dir = out / "cem"
         cem_dir.mkdir(exist_ok=True)
-        pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher, rewards=cfg.rewards), auto_workers(cfg.rollout_workers, cfg.cem_m))
+        pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher,
+                                   domain_randomization=cfg.domain_randomization, rewards=cfg.rewards),
+                           auto_workers(cfg.rollout_workers, cfg.cem_m))
         stack.callback(pool.close)
 
         def done(name, ref, entry):
