@@ -13,10 +13,12 @@ import sys
 import threading
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 import torch
 
 from roboseek_ms.cli import main
+from roboseek_ms.loop.reward_gen import RewardGenCmd, generate_step, resolve_task, step_prompt
 from roboseek_ms.rewardgen.llm import AnswerCache, ChatModel, CommandModel, ModelError, ask, extract_code
 from roboseek_ms.rewardgen.prompt import STEP_HEADER, prompt_hash
 from roboseek_ms.rewardgen.recordings import StepRollouts, read_rollouts
@@ -258,8 +260,6 @@ def test_the_chat_endpoint_is_asked_with_the_key_from_the_environment(monkeypatc
     ({"llm_command": "x", "world": "proxy-real"}, "proxy-real"), ({"llm_command": "x", "task": "Oven"}, None),
 ])
 def test_reward_gen_config_errors_name_the_flag(kwargs, message):
-    from roboseek_ms.loop.reward_gen import RewardGenCmd, resolve_task
-
     if message is None:
         with pytest.raises(ValueError, match="unknown task 'Oven'.*DrawerPlacing"):
             resolve_task(RewardGenCmd(**kwargs).task)
@@ -307,6 +307,19 @@ def test_a_rerun_needs_no_model(generated, tmp_path):
     assert main([*args, "--out", str(tmp_path / "none.json"), "--no-cache"]) == 2  # asked: the model is gone
 
 
+@pytest.mark.parametrize("name, rule", [
+    ("import_os", "no-import"), ("open_passwd", "forbidden-name"), ("dunder_import", "private-name"),
+    ("class_bases", "private-attribute"), ("infinite_loop", "unbounded-loop"), ("alloc_10gb", "size-limit"),
+    ("nan", "result-finite"), ("wrong_shape", "result-shape"), ("failures_first", "auc-threshold"),
+])
+def test_each_hostile_answer_of_the_stub_model_is_refused_with_its_rule(recorded, name, rule):
+    """The whole chain of one step (ask the stub, extract, validate on open_drawer's recordings)."""
+    cfg = RewardGenCmd(llm_command=f"{STUB} {name}")
+    prompt = f"{STEP_HEADER}open_drawer\n"
+    out = generate_step(cfg.language_model(), None, prompt, Q, recorded["open_drawer"], cfg, "step open_drawer")
+    assert out["rule"] == rule and out["code"] == stub_llm.HOSTILE[name] and out["attempts"] == 1, out
+
+
 def test_reward_gen_refuses_a_hostile_answer_and_says_which_rule(generated, capsys):
     _, d = generated
     rc = main(["reward-gen", "--llm-command", f"{STUB} class_bases", "--rollouts", str(d / "rollouts.json"),
@@ -333,10 +346,6 @@ def test_a_refused_answer_goes_back_to_the_model_with_its_rule(generated, tmp_pa
 
 
 def test_the_prompt_shows_the_state_and_the_other_steps_but_not_the_step_itself(tmp_path):
-    import gymnasium as gym
-
-    from roboseek_ms.loop.reward_gen import step_prompt
-
     env = gym.make(dp.ENV_ID, obs_mode="state_dict", world="library", sim_backend="physx_cpu")
     try:
         p = step_prompt(env, "grasp_banana")
