@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from roboseek_ms.cli import main
+from roboseek_ms.keypoints.attention_file import read_attention_rewards, write_attention
 from roboseek_ms.loop.reward_gen import RewardGenCmd, generate_step, resolve_task, step_prompt
 from roboseek_ms.rewardgen.llm import AnswerCache, ChatModel, CommandModel, ModelError, ask, extract_code
 from roboseek_ms.rewardgen.prompt import STEP_HEADER, prompt_hash
@@ -401,6 +402,15 @@ def test_cem_runs_with_generated_rewards_in_this_process_and_its_workers(generat
     assert rep["rewards"]["source"] == "generated" and rep["rollout_workers"] == 1
     assert rep["rewards"]["steps"]["open_drawer"]["validation"]["auc"] >= 0.9
     assert rep["reward_prior"] > 0.9 and rep["reward_final"] > 0.9
+
+
+def test_an_attention_file_says_which_rewards_refined_it(tmp_path):
+    prov = {"source": "generated", "file": "rewards.json", "steps": {"open_drawer": {"model": "m"}}}
+    write_attention(tmp_path / "a.json", {"env": dp.ENV_ID, "rewards": prov}, {})
+    write_attention(tmp_path / "old.json", {"env": dp.ENV_ID}, {})
+    assert read_attention_rewards(tmp_path / "a.json") == prov
+    assert read_attention_rewards(tmp_path / "old.json") == {"source": "hand-written"}
+    assert read_attention_rewards(None) is None
 
 
 @pytest.mark.slow
