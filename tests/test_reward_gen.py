@@ -121,6 +121,10 @@ def test_the_sandbox_stops_an_endless_program_at_its_cpu_limit():
     code = "def reward(s):\n    x = 0\n    for i in range(10**12):\n        x += i\n    return s.drawer_opening\n"
     e = rejected(run_in_sandbox, code, Q, tiny(), SandboxLimits(cpu_s=1.0))  # past the AST check
     assert e.rule == "cpu-limit"
+    # bounded loops the AST check lets through, 10^9 iterations in all: the same limit stops them
+    nested = ("def reward(s):\n    x = 0\n    for i in range(1000):\n        for j in range(1000):\n"
+              "            for k in range(1000):\n                x += 1\n    return s.drawer_opening\n")
+    assert rejected(validate_reward, nested, Q, tiny(), limits=SandboxLimits(cpu_s=1.0)).rule == "cpu-limit"
 
 
 def test_the_sandbox_stops_a_10_gb_allocation_at_its_memory_limit():
