@@ -25,12 +25,12 @@ def test_train_on_the_twin_then_resume_then_eval(tmp_path):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["git_revision"] and cfg["runner"]["total_steps"] == 256
     assert list(out.glob("events.out.tfevents.*")), "no TensorBoard log"
-    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 2 and state["global_step"] == 256
     assert "reward_terms/dist" in state["history"][-1] and "curriculum/w_ori" in state["history"][-1]
     r = run(common + ["--total-steps", "512", "--resume"])
     assert r.returncode == 0, r.stderr[-3000:]
-    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 4 and state["global_step"] == 512
     report = tmp_path / "eval.json"
     r = run(["eval-actuator", "--robot", "piper", "--checkpoint", str(out / "checkpoint.pt"), "--backend", "twin",

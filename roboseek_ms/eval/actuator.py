@@ -63,7 +63,7 @@ def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:
         ckpt, policy, meta = None, None, {}
     else:
         ckpt = Path(cfg.checkpoint) if cfg.checkpoint is not None else packaged_checkpoint(cfg.robot)
-        policy, meta = load_actuator(ckpt)
+        policy, meta = load_actuator(ckpt, robot=cfg.robot)
         if policy.cfg.num_joints != n:
             raise ValueError(f"checkpoint {ckpt}: {policy.cfg.num_joints} arm joints, robot {cfg.robot} has {n}")
     num_envs = min(cfg.num_envs, cfg.episodes)

@@ -82,7 +82,7 @@ def record_episode(
             ik = actuator = None
             if policy == "actuator":
 
-                actuator, _ = load_actuator(checkpoint or packaged_checkpoint(robot))
+                actuator, _ = load_actuator(checkpoint or packaged_checkpoint(robot), robot=robot)
             if policy == "ik":
 
                 ik = IKReachPolicy(robot, u.agent.arm_delta_limit)

@@ -236,6 +236,9 @@ def load_reacher(facts: RobotFacts, kind: str, checkpoint: Path | None = None, e
         return make_reacher(facts, "ik")
     if kind not in REACHERS:
         raise ValueError(f"unknown reacher {kind!r}; valid: {list(REACHERS)}")
-    policy, meta = load_actuator(checkpoint or packaged_checkpoint(facts.uid))
+    path = checkpoint or packaged_checkpoint(facts.uid)
+    policy, meta = load_actuator(path, robot=facts.uid)
+    if policy.cfg.num_joints != facts.dof:
+        raise ValueError(f"checkpoint {path}: {policy.cfg.num_joints} arm joints, robot {facts.uid} has {facts.dof}")
     spaces = [DEFAULT_ATTENTION_SPACES[facts.uid]] + list(extra_spaces)
     return make_reacher(facts, kind, policy, spaces)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from roboseek_ms.policy.actor_critic import ActorCritic, ActuatorConfig, actuator_inputs
-from roboseek_ms.policy.checkpoint import load_weights
+from roboseek_ms.policy.checkpoint import check_checkpoint, checkpoint_weights, load_weights, read_checkpoint
 from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.device import DeviceEnv, resolve_device, tree_to
 from roboseek_ms.rl.ppo import PPO, PPOConfig
@@ -38,6 +38,21 @@ def git_revision(path: str | os.PathLike | None = None) -> str:
         return (rev + ("-dirty" if dirty else "")) if rev else "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def numpy_rng_state() -> dict:
+    """NumPy's global RNG state as tensors and plain values (a checkpoint loads weights-only)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
+
+
+def set_numpy_rng_state(state) -> None:
+    """From :func:`numpy_rng_state`, or the tuple older checkpoints hold."""
+    if isinstance(state, dict):
+        state = (state["name"], state["keys"].numpy().astype(np.uint32), state["pos"], state["has_gauss"],
+                 state["cached_gaussian"])
+    np.random.set_state(state)
 
 
 def step_terms(info: dict) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
@@ -96,6 +111,7 @@ class OnPolicyRunner:
     def state_dict(self) -> dict:
         state = {
             "format": "roboseek-actuator/1",
+            "robot": self.cfg.extra_config.get("robot"),
             "actuator_config": self.actuator_cfg.as_dict(),
             "ppo_config": self.ppo_cfg.as_dict(),
             "ppo": self.ppo.state_dict(),
@@ -105,7 +121,7 @@ class OnPolicyRunner:
             "history": self.history,
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
-            "numpy_rng": np.random.get_state(),
+            "numpy_rng": numpy_rng_state(),
             "git_revision": git_revision(),
             "runner_config": {k: v for k, v in self.cfg.__dict__.items()},
             "obs": self._obs,
@@ -117,23 +133,37 @@ class OnPolicyRunner:
     def save(self, path: str | os.PathLike) -> None:
         save_atomic(self.state_dict(), path)
 
-    def load(self, path: str | os.PathLike, resume: bool = True) -> None:
-        """Load a checkpoint; ``resume`` restores the loop state too (RNGs, counters, and the env's
-        state where the env can hold it: the twin can, simulators start new episodes)."""
-        state = torch.load(path, map_location="cpu", weights_only=False)
+    def load(self, path: str | os.PathLike, resume: bool = True, state: dict | None = None) -> None:
+        """Load a checkpoint (``state``: already read from ``path``); ``resume`` restores the loop
+        state too (RNGs, counters, and the env's state where the env can hold it: the twin can,
+        simulators start new episodes). The file is read weights-only, and its robot and network
+        shape are checked against this runner's before anything is loaded."""
+        state = read_checkpoint(path) if state is None else state
+        check_checkpoint(state, path, robot=self.cfg.extra_config.get("robot"),
+                         num_joints=self.actuator_cfg.num_joints, actuator=self.actuator_cfg)
         if resume:
-            self.ppo.load_state_dict(state["ppo"])
+            missing = [k for k in ("ppo", "iteration", "global_step", "wall_time", "history", "torch_rng", "numpy_rng")
+                       if k not in state]
+            if missing:
+                raise ValueError(f"checkpoint {path}: field(s) {missing} missing; --resume needs a training "
+                                 f"checkpoint (use --finetune-from for weights only)")
+            load_weights(self.policy, checkpoint_weights(state), path)
+            try:
+                self.ppo.load_state_dict(state["ppo"])
+            except (KeyError, RuntimeError, ValueError) as e:
+                raise ValueError(f"checkpoint {path}: field 'ppo' does not fit this run ({type(e).__name__}: "
+                                 f"{str(e)[:300]})") from e
             self.iteration, self.global_step = state["iteration"], state["global_step"]
             self.wall_time, self.history = state["wall_time"], state["history"]
             torch.set_rng_state(state["torch_rng"])
             if state.get("cuda_rng") is not None and self.device.type == "cuda":
                 torch.cuda.set_rng_state(state["cuda_rng"], self.device)
-            np.random.set_state(state["numpy_rng"])
+            set_numpy_rng_state(state["numpy_rng"])
             if "env_state" in state and hasattr(self.env, "load_state_dict"):
                 self.env.load_state_dict(state["env_state"])
                 self._obs = tree_to(state["obs"], self.device)
         else:  # fine-tuning: weights only
-            load_weights(self.policy, state["ppo"]["policy"] if "ppo" in state else state["policy"], path)
+            load_weights(self.policy, checkpoint_weights(state), path)
 
     # ------------------------------------------------------------------ the loop
     @property

@@ -12,6 +12,7 @@ import torch
 from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.model import robot_model
 from roboseek_ms.policy.actor_critic import ActuatorConfig
+from roboseek_ms.policy.checkpoint import check_checkpoint, read_checkpoint
 from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
 from roboseek_ms.rl.ppo import PPOConfig
@@ -159,6 +160,15 @@ def train(cfg: TrainConfig) -> dict:
     ppo = PPOConfig(num_steps=cfg.num_steps, num_epochs=cfg.num_epochs, num_minibatches=cfg.num_minibatches,
                     lr=cfg.lr, ent_coef=cfg.ent_coef, gamma=cfg.gamma)
     curriculum = RewardCurriculum() if cfg.curriculum else RewardCurriculum.constant()
+    source = ckpt if cfg.resume else cfg.finetune_from
+    state = None
+    if source is not None:  # the file, its robot and its network are checked before any env starts
+        flag = "--resume" if cfg.resume else "--finetune-from"
+        try:
+            state = read_checkpoint(source)
+            check_checkpoint(state, source, robot=cfg.robot, num_joints=n_joints, actuator=actuator)
+        except (ValueError, FileNotFoundError) as e:
+            raise type(e)(f"{flag}: {e}") from e
     env = make_train_env(cfg)
 
     def writer(log_dir):
@@ -174,10 +184,12 @@ def train(cfg: TrainConfig) -> dict:
                                                              if (cfg.pretrain_steps or cfg.finetune_from) else 0),
                                          extra_config={"train": resolved, "robot": cfg.robot}),
                             writer_factory=writer, device=cfg.device)
-    if cfg.resume:
-        runner.load(ckpt, resume=True)
-    elif cfg.finetune_from is not None:
-        runner.load(cfg.finetune_from, resume=False)
+    if source is not None:
+        try:
+            runner.load(source, resume=cfg.resume, state=state)
+        except BaseException:
+            env.close()
+            raise
     t0 = time.time()
     pretrain = None
     try:
