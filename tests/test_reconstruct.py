@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -378,6 +379,47 @@ def test_a_capture_of_an_empty_table_says_so(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_capture_into_an_existing_folder_is_refused_without_overwrite(tmp_path, capsys):
+    from roboseek_ms.cli import main
+
+    out = tmp_path / "cap"
+    out.mkdir()
+    (out / "cameras.json").write_text("a real capture")
+    t = time.time()
+    assert main(["capture", "--objects", "bread", "--out", str(out), "--views", "3"]) == 2
+    assert time.time() - t < 5, "refused only after rendering"
+    assert f"capture folder {out} exists (pass --overwrite" in capsys.readouterr().err
+    assert (out / "cameras.json").read_text() == "a real capture" and sorted(p.name for p in tmp_path.iterdir()) == ["cap"]
+    with pytest.raises(FileExistsError, match="pass --overwrite"):
+        render_capture(library_scene(["bread"], library_dir=tmp_path / "lib"), out, SMALL, progress=False)
+    assert (out / "cameras.json").read_text() == "a real capture"
+
+
+def test_a_package_set_is_complete_only_when_all_of_it_is_written(scene_capture, tmp_path, capsys):
+    from roboseek_ms.cli import main
+
+    out = tmp_path / "rec"
+
+    class Killed(Exception):
+        pass
+
+    def killed(report):  # the run dies after its first package
+        raise Killed
+
+    with pytest.raises(Killed):
+        reconstruct_capture(scene_capture, out, names=["banana", "cup"], progress=False, on_object=killed)
+    rep = json.loads((out / "reconstruction.json").read_text())
+    assert rep["complete"] is False and [o["name"] for o in rep["objects"]] == ["banana"]
+    assert rep["packages_expected"] == ["banana", "cup"] and not (out / "cup").exists()
+    mtime = (out / "banana" / "asset.json").stat().st_mtime_ns
+    with pytest.raises(FileExistsError, match="banana"):
+        reconstruct_capture(scene_capture, out, names=["banana", "cup"], progress=False)
+    assert main(["reconstruct", str(scene_capture), "--out", str(out), "--names", "banana", "cup"]) == 2
+    assert "pass --overwrite" in capsys.readouterr().err
+    assert (out / "banana" / "asset.json").stat().st_mtime_ns == mtime
+    assert sorted(p.name for p in out.iterdir()) == ["banana", "reconstruction.json"]
+
+
 def test_cli_capture_reconstruct_preview(tmp_path):
     from roboseek_ms.cli import main
 
@@ -390,6 +432,7 @@ def test_cli_capture_reconstruct_preview(tmp_path):
                  "--preview", str(png), "--names", "bread"]) == 0
     data = json.loads(rep.read_text())
     assert data["objects"][0]["name"] == "bread" and "visible_chamfer_l1_mm" in data["objects"][0]["metrics"]
+    assert data["complete"] is True and json.loads((tmp_path / "rec" / "reconstruction.json").read_text())["complete"]
     import cv2
 
     img = cv2.imread(str(png))

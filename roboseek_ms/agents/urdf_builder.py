@@ -16,7 +16,6 @@ import hashlib
 import math
 import os
 import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +24,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from roboseek_ms.agents import facts as F
+from roboseek_ms.utils.io import temp_dir
 
 # ----------------------------------------------------------------------------------------------- #
 # geometry description
@@ -342,7 +342,7 @@ def ensure_robot_files(uid: str, variant: str = "full") -> str:
     if wanted.exists():
         return str(wanted)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{uid}-", dir=target.parent))
+    tmp = temp_dir(target)
     try:
         text, meshes = urdf_text(SPECS[uid]())
         for rel, mesh in meshes.items():

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +15,7 @@ from roboseek_ms.policy.actor_critic import actuator_inputs
 from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 from roboseek_ms.tasks.registry import env_ids as roboseek_env_ids  # noqa: F401  (the old name)
 from roboseek_ms.tasks.registry import make_env
+from roboseek_ms.utils.io import temp_dir
 from roboseek_ms.utils.render_device import require_render_device
 
 POLICIES = ("actuator", "ik", "random", "zero")
@@ -35,8 +35,7 @@ def write_video(frames: list[np.ndarray], out: Path, fps: int = 20) -> Path:
     """mp4 from RGB frames, written beside ``out`` and moved into place (the one mp4 writer)."""
     from mani_skill.utils.visualization.misc import images_to_video
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".video-", dir=out.parent))
+    tmp = temp_dir(out)
     try:
         images_to_video(frames, str(tmp), "video", fps=fps, verbose=False)
         os.replace(tmp / "video.mp4", out)
@@ -68,7 +67,7 @@ def record_episode(
     require_render_device()
     out.parent.mkdir(parents=True, exist_ok=True)
     env = make_env(env_id, robot, obs_mode="state_dict", render_mode="rgb_array", **(env_kwargs or {}))
-    tmp = Path(tempfile.mkdtemp(prefix=".render-", dir=out.parent))
+    tmp = temp_dir(out)
     frames = steps = 0
     info: dict = {}
     try:

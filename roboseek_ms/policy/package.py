@@ -81,7 +81,5 @@ Transformer actor-critic (`roboseek_ms.policy.ActorCritic`), config:
 
 {cfg.notes}
 """
-    tmp = dest_dir / f".actuator_{cfg.robot}.md.tmp"
-    tmp.write_text(card)
-    os.replace(tmp, dest_dir / f"actuator_{cfg.robot}.md")
+    save_atomic(lambda tmp: Path(tmp).write_text(card), dest_dir / f"actuator_{cfg.robot}.md")
     return path

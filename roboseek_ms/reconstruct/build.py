@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -29,6 +30,10 @@ from roboseek_ms.reconstruct.fusion import (
     simplify,
 )
 from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, link_poses, read_package, write_package
+from roboseek_ms.utils.io import save_atomic
+
+SET_REPORT = "reconstruction.json"
+"""The report of the package set a reconstruction writes, beside its packages."""
 
 
 @dataclass(frozen=True)
@@ -172,8 +177,14 @@ def _match_ground_truth(rec: ObjectReconstruction, gt: dict) -> dict | None:
 
 def reconstruct_capture(capture_dir: str | os.PathLike, out_dir: str | os.PathLike,
                         cfg: ReconstructConfig = ReconstructConfig(), names: list[str] | None = None,
-                        progress: bool = True) -> dict:
-    """Reconstruct every object of a capture into ``out_dir/<name>``; returns the report."""
+                        progress: bool = True, overwrite: bool = False,
+                        on_object: Callable[[dict], None] | None = None) -> dict:
+    """Reconstruct every object of a capture into ``out_dir/<name>``; returns the report.
+
+    An existing package is replaced only with ``overwrite`` (refused before any fusion). The set's
+    report, ``out_dir/reconstruction.json``, is rewritten after each package with ``complete:
+    false`` and gets ``complete: true`` only once every object is written, so a run killed between
+    objects leaves a set marked incomplete; ``on_object(report)`` is called at the same points."""
     from tqdm import tqdm
 
 
@@ -182,11 +193,22 @@ def reconstruct_capture(capture_dir: str | os.PathLike, out_dir: str | os.PathLi
     segs, plane = segment(cap, cfg.fusion)
     if names is not None and len(names) != len(segs):
         raise ValueError(f"--names gives {len(names)} names ({names}) but {capture_dir} holds {len(segs)} objects")
-    gt = cap.ground_truth()
     out = Path(out_dir)
-    report = {"capture": str(capture_dir), "objects": [], "config": asdict(cfg),
+    targets = [names[k] if names else f"object_{seg.id}" for k, seg in enumerate(segs)]
+    there = [str(out / n) for n in targets if (out / n).exists()]
+    if there and not overwrite:
+        raise FileExistsError(f"asset package(s) {there} exist (pass --overwrite to replace them)")
+    gt = cap.ground_truth()
+    report = {"capture": str(capture_dir), "complete": False, "packages_expected": targets, "objects": [],
+              "config": asdict(cfg),
               "table_plane": None if plane is None else [*plane.normal.tolist(), plane.offset],
               "conventions": "metrics in mm / ratios; see roboseek_ms/reconstruct/metrics.py"}
+
+    def written():
+        save_atomic(report, out / SET_REPORT)
+        if on_object is not None:
+            on_object(report)
+
     bar = tqdm(segs, desc="reconstruct", unit="object", disable=not progress)
     for k, seg in enumerate(bar):
         t = time.time()
@@ -217,12 +239,16 @@ def reconstruct_capture(capture_dir: str | os.PathLike, out_dir: str | os.PathLi
             provenance={"kind": "reconstructed", "capture": str(capture_dir), "segment_id": seg.id,
                         "coacd": asdict(cfg.coacd), "fusion": asdict(cfg.fusion), "metrics": metrics},
             extra={"capture_pose": rec.object_to_world.tolist()})
-        path = write_package(spec, out / name, overwrite=True)
+        path = write_package(spec, out / name, overwrite=overwrite)
         metrics["seconds"] = round(time.time() - t, 2)
         metrics["seconds_fusion"] = round(t_fuse, 2)
         metrics["coacd_cache_hit"] = hit
         report["objects"].append({"name": name, "package": str(path), "segment_id": seg.id, "metrics": metrics})
+        if k + 1 < len(segs):
+            written()
     report["seconds"] = round(time.time() - t0, 2)
+    report["complete"] = True
+    written()
     return report
 
 

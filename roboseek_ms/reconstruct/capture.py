@@ -34,7 +34,7 @@ import numpy as np
 
 from roboseek_ms.reconstruct.objects import write_library
 from roboseek_ms.reconstruct.package import _joint_motion, link_poses, origin_matrix, read_package  # noqa: F401  (package kinematics)
-from roboseek_ms.utils.io import atomic_dir, read_json
+from roboseek_ms.utils.io import atomic_dir, read_json, temp_dir
 from roboseek_ms.utils.render_device import require_render_device
 
 # SAPIEN's camera entity frame (x forward, y left, z up) in OpenCV camera axes (x right, y down, z forward)
@@ -144,16 +144,16 @@ def load_capture(path: str | os.PathLike) -> Capture:
 
 
 def write_capture(out_dir: str | os.PathLike, K, frames: list[Frame], depth_scale: float = 1000.0,
-                  extra_dirs: dict[str, Path] | None = None, overwrite: bool = True) -> Path:
+                  extra_dirs: dict[str, Path] | None = None, overwrite: bool = False) -> Path:
     """Write a capture folder atomically (temporary folder, then rename). ``extra_dirs`` are moved in
-    under their names (``ground_truth``)."""
+    under their names (``ground_truth``). An existing folder is replaced only with ``overwrite``."""
     import cv2
 
     out = Path(out_dir)
     if out.exists() and not overwrite:
-        raise FileExistsError(f"capture folder {out} exists")
+        raise FileExistsError(f"capture folder {out} exists (pass --overwrite to replace it)")
     h, w = frames[0].depth.shape
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, overwrite=overwrite) as tmp:
         (tmp / "frames").mkdir()
         meta = {"width": int(w), "height": int(h), "intrinsics": np.asarray(K, float).tolist(),
                 "depth_scale": float(depth_scale), "frames": []}
@@ -323,13 +323,16 @@ def object_bounds(pkg: dict, poses: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: CaptureConfig = CaptureConfig(),
-                   progress: bool = True) -> Path:
+                   progress: bool = True, overwrite: bool = False) -> Path:
     """Place ``objects`` on a table in a SAPIEN scene, render ``cfg.views`` RGB-D frames on the CPU
-    renderer with the depth-noise model, and write a capture folder with ``ground_truth/``."""
+    renderer with the depth-noise model, and write a capture folder with ``ground_truth/`` (an
+    existing folder is replaced only with ``overwrite``; refused before anything is rendered)."""
     import sapien
     from tqdm import tqdm
 
 
+    if Path(out_dir).exists() and not overwrite:
+        raise FileExistsError(f"capture folder {out_dir} exists (pass --overwrite to replace it)")
     require_render_device()
     if not objects:
         raise ValueError("render_capture: no objects to place")
@@ -386,8 +389,7 @@ def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: 
         color = np.clip(rgba[..., :3] * 255 + 0.5, 0, 255).astype(np.uint8)
         frames.append(Frame(f"{k:03d}", color, noisy, T_cv, inst if cfg.masks else None))
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    gt = Path(tempfile.mkdtemp(prefix=".gt-", dir=out.parent))
+    gt = temp_dir(out, "gt-")
     try:
         (gt / "packages").mkdir()
         for pkg in pkgs:
@@ -401,7 +403,7 @@ def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: 
         np.savez_compressed(gt / "visible.npz", **vis)
         (gt / "scene.json").write_text(json.dumps({"objects": gt_objects, "config": _jsonable(asdict(cfg)),
                                                    "table_plane": [0.0, 0.0, 1.0, 0.0]}, indent=1))
-        return write_capture(out, K, frames, cfg.depth_scale, extra_dirs={"ground_truth": gt})
+        return write_capture(out, K, frames, cfg.depth_scale, extra_dirs={"ground_truth": gt}, overwrite=overwrite)
     finally:
         if gt.exists():
             shutil.rmtree(gt, ignore_errors=True)

@@ -43,6 +43,8 @@ class CaptureCmd:
     """Write instance masks (frames/<id>.mask.png)."""
     noise: bool = True
     """RealSense-style depth noise; --no-noise for exact depth."""
+    overwrite: bool = False
+    """Replace an existing --out folder (without it, an existing folder is refused)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,8 @@ class ReconstructCmd:
     voxel_size: float = 0.0025
     preview: Path | None = None
     """PNG of the packages beside the ground truth."""
+    overwrite: bool = False
+    """Replace existing packages of the same names in --out."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,8 @@ class ArticulateCmd:
     density: float = 400.0
     report: Path | None = None
     preview: Path | None = None
+    overwrite: bool = False
+    """Replace an existing package at --out."""
 
 
 @dataclass(frozen=True)
@@ -94,6 +100,14 @@ class ImportMeshCmd:
     """Object id in the capture (the largest by default)."""
     density: float = 400.0
     report: Path | None = None
+    overwrite: bool = False
+    """Replace an existing package at --out/NAME."""
+
+
+def _refuse_existing(path: Path, overwrite: bool, what: str) -> None:
+    """Before any work: an existing output is replaced only with --overwrite."""
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{what} {path} exists (pass --overwrite to replace it)")
 
 
 def _parse_qpos(items) -> dict:
@@ -113,6 +127,7 @@ def run_capture(cfg: CaptureCmd) -> int:
 
 
     t = time.time()
+    _refuse_existing(cfg.out, cfg.overwrite, "capture folder")
     qpos = _parse_qpos(cfg.qpos)
     unknown = set(qpos) - set(cfg.objects)
     if unknown:
@@ -120,7 +135,7 @@ def run_capture(cfg: CaptureCmd) -> int:
     objs = library_scene(list(cfg.objects), seed=cfg.seed, qpos=qpos)
     ccfg = CaptureConfig(views=cfg.views, width=cfg.width, height=cfg.height, masks=cfg.masks,
                          noise=DepthNoise() if cfg.noise else None, seed=cfg.seed)
-    out = render_capture(objs, cfg.out, ccfg)
+    out = render_capture(objs, cfg.out, ccfg, overwrite=cfg.overwrite)
     print(f"wrote {out}: {cfg.views} views {cfg.width}x{cfg.height} of {', '.join(cfg.objects)} "
           f"({time.time() - t:.1f} s)")
     return 0
@@ -140,11 +155,14 @@ def _print_objects(report: dict) -> None:
 def run_reconstruct(cfg: ReconstructCmd) -> int:
 
     rcfg = ReconstructConfig(fusion=FusionConfig(voxel_size=cfg.voxel_size), density=cfg.density)
-    report = reconstruct_capture(cfg.capture, cfg.out, rcfg, names=list(cfg.names) or None)
+    if cfg.names:
+        for name in cfg.names:
+            _refuse_existing(cfg.out / name, cfg.overwrite, "asset package")
+    # the report is rewritten after each package: complete only once all of them are written
+    report = reconstruct_capture(cfg.capture, cfg.out, rcfg, names=list(cfg.names) or None, overwrite=cfg.overwrite,
+                                 on_object=(lambda rep: save_atomic(rep, cfg.report)) if cfg.report else None)
     _print_objects(report)
     print(f"{len(report['objects'])} packages in {cfg.out} ({report['seconds']:.1f} s)")
-    if cfg.report:
-        save_atomic(report, cfg.report)
     if cfg.preview:
         _preview_capture(cfg.preview, [o["package"] for o in report["objects"]], cfg.capture)
     return 0
@@ -161,6 +179,7 @@ def _preview_capture(png, packages, capture) -> None:
 def run_articulate(cfg: ArticulateCmd) -> int:
 
     acfg = ArticulationConfig(template=cfg.template)
+    _refuse_existing(cfg.out, cfg.overwrite, "asset package")
     if cfg.opened is not None:
         report = build_articulated_package(cfg.capture, cfg.opened, cfg.out, cfg.name, acfg, cfg.density)
         truth = ground_truth_joint(cfg.opened)
@@ -187,6 +206,7 @@ def run_articulate(cfg: ArticulateCmd) -> int:
 def run_import_mesh(cfg: ImportMeshCmd) -> int:
 
     name = cfg.name or cfg.mesh.stem
+    _refuse_existing(cfg.out / name, cfg.overwrite, "asset package")
     report = import_mesh(cfg.mesh, cfg.capture, cfg.out / name, name=name, segment_id=cfg.segment, density=cfg.density)
     a = report["metrics"]["alignment"]
     print(f"{report['package']}: scale {a['scale']:.4f}, mean distance to the depth points {a['mean_distance_mm']:.2f} mm, "

@@ -83,10 +83,10 @@ def write_package(spec: AssetSpec, out_dir: str | os.PathLike, overwrite: bool =
 
     out = Path(out_dir)
     if out.exists() and not overwrite:
-        raise FileExistsError(f"asset package {out} exists (pass overwrite=True)")
+        raise FileExistsError(f"asset package {out} exists (pass --overwrite to replace it)")
     if not spec.links:
         raise AssetPackageError(f"{out}: an asset needs at least one link")
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, overwrite=overwrite) as tmp:
         (tmp / "collision").mkdir()
         links_json, k = [], 0
         for i, link in enumerate(spec.links):
