@@ -291,6 +291,69 @@ def test_bad_packages_get_errors_naming_file_and_field(tmp_path, library):
         read_package(tmp_path / "nowhere")
 
 
+def _set(data: dict, path: str, value) -> None:
+    *head, last = path.split(".")
+    for k in head:
+        data = data[int(k)] if isinstance(data, list) else data[k]
+    if value is _DROP:
+        del data[last]
+    else:
+        data[last] = value
+
+
+_DROP = object()
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("links.0.inertia", [-1e-3, 2e-3, 2e-3], r"field 'links\[0\].inertia' must be 3 positive moments"),
+    ("links.0.inertia", [0.0, 1e-3, 1e-3], r"field 'links\[0\].inertia' must be 3 positive moments"),
+    ("links.1.inertia", [1e-3, 1e-3, 5e-3], r"field 'links\[1\].inertia' is \[0.001, 0.001, 0.005\]: one moment exceeds"),
+    ("friction.static", -0.2, r"field 'friction.static' must be a number >= 0, got -0.2"),
+    ("friction.dynamic", float("nan"), r"field 'friction.dynamic' must be a number >= 0, got nan"),
+    ("joints.0.damping", -5.0, r"field 'joints\[0\].damping' must be a number >= 0, got -5.0"),
+    ("joints.0.friction", -0.1, r"field 'joints\[0\].friction' must be a number >= 0, got -0.1"),
+    ("joints.0.axis", [0.0, 0.0, 0.0], r"field joints\[0\].axis is \[0.0, 0.0, 0.0\]: a zero axis"),
+    ("joints.0.limits", [0.3, 0.1], r"field joints\[0\].limits is \[0.3, 0.1\] \(lower > upper\)"),
+    ("joints.0.origin", _DROP, r"field joints\[0\].origin missing or without 'xyz'"),
+])
+def test_each_impossible_package_value_is_refused_by_name(tmp_path, library, field, value, message):
+    bad = tmp_path / "drawer"
+    shutil.copytree(library["drawer_cabinet"], bad)
+    meta = bad / "asset.json"
+    data = json.loads(meta.read_text())
+    _set(data, field, value)
+    meta.write_text(json.dumps(data))
+    with pytest.raises(AssetPackageError, match=rf"{bad / 'asset.json'}: {message}"):
+        read_package(bad)
+
+
+def test_a_joint_axis_is_made_unit_on_loading(tmp_path, library):
+    pkg = tmp_path / "drawer"
+    shutil.copytree(library["drawer_cabinet"], pkg)
+    data = json.loads((pkg / "asset.json").read_text())
+    data["joints"][0]["axis"] = [-2.0, 0.0, 0.0]
+    (pkg / "asset.json").write_text(json.dumps(data))
+    assert read_package(pkg)["joints"][0]["axis"] == [-1.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("part", ["garbage", "open", "concave", "flat"])
+def test_collision_parts_must_be_closed_convex_meshes(tmp_path, library, part):
+    pkg = tmp_path / "banana"
+    shutil.copytree(library["banana"], pkg)
+    rel = read_package(pkg)["links"][0]["collision_parts"][0]
+    box = trimesh.creation.box((0.02, 0.02, 0.02))
+    if part == "garbage":
+        (pkg / rel).write_text("this is no mesh\nv 1 2\nf 9 9 9\n")
+    elif part == "open":
+        trimesh.Trimesh(box.vertices, box.faces[:-2]).export(pkg / rel)
+    elif part == "concave":
+        trimesh.util.concatenate([box, box.copy().apply_translation([0.05, 0.05, 0])]).export(pkg / rel)
+    else:
+        trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], [[0, 1, 2], [1, 3, 2], [0, 2, 1], [1, 2, 3]]).export(pkg / rel)
+    with pytest.raises(AssetPackageError, match=rf"{pkg / rel}: collision part of links\[0\] "):
+        read_package(pkg)
+
+
 def test_writing_is_atomic_and_refuses_degenerate_parts(tmp_path):
     spec = make_object("bread", 1)
     spec.links[0].parts.append(spec.links[0].parts[0].copy())
@@ -298,7 +361,7 @@ def test_writing_is_atomic_and_refuses_degenerate_parts(tmp_path):
     with pytest.raises(AssetPackageError, match="convex part with 2 faces"):
         write_package(spec, tmp_path / "bread")
     assert not (tmp_path / "bread").exists()
-    assert not list(tmp_path.glob(".bread-*")), "temporary folder left behind"
+    assert not list(tmp_path.glob(".bread*")), "temporary folder left behind"
     with pytest.raises(KeyError, match="unknown object category 'teapot'"):
         make_object("teapot")
     assert set(LIBRARY) >= {"banana", "bread", "cup", "drawer_cabinet", "oven", "microwave", "spoon", "basting_brush",

@@ -12,6 +12,7 @@ origin: {xyz, rpy}, limits: [lo, hi], damping, friction}``.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -57,6 +58,57 @@ def _check_finite(path: Path, field_name: str, value, n: int | None = None):
     if (n is not None and arr.shape != (n,)) or not np.all(np.isfinite(arr)):
         raise AssetPackageError(f"{path}: field {field_name!r} must be {n or ''} finite numbers, got {value!r}")
     return arr
+
+
+def _check_at_least(path: Path, field_name: str, value, low: float, strict: bool = False) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or value < low or (strict and value == low):
+        raise AssetPackageError(f"{path}: field {field_name!r} must be a number {'>' if strict else '>='} {low:g}, "
+                                f"got {value!r}")
+    return float(value)
+
+
+def _check_inertia(path: Path, field_name: str, value) -> None:
+    """Principal moments (or the diagonal of the tensor in the link frame): each > 0 and none
+    larger than the other two together (the triangle inequality every rigid body obeys)."""
+    inertia = _check_finite(path, field_name, value, 3)
+    if np.any(inertia <= 0):
+        raise AssetPackageError(f"{path}: field {field_name!r} must be 3 positive moments (positive definite), "
+                                f"got {value!r}")
+    if np.any(2 * inertia > inertia.sum() * (1 + 1e-6) + 1e-12):
+        raise AssetPackageError(f"{path}: field {field_name!r} is {value!r}: one moment exceeds the sum of the other "
+                                f"two, which no rigid body has")
+
+
+def _collision_part_problem(file: Path) -> str | None:
+    """Why ``file`` is no closed convex mesh with volume, or None (cached by path and mtime)."""
+    st = file.stat()
+    return _part_problem(str(file), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=4096)
+def _part_problem(file: str, _mtime_ns: int, _size: int) -> str | None:
+    import trimesh
+
+    try:
+        mesh = trimesh.load(file, force="mesh", process=True)
+    except Exception as e:  # a file trimesh cannot parse
+        return f"cannot be read as a mesh ({type(e).__name__}: {e})"
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) < 4:
+        return f"holds {len(getattr(mesh, 'faces', []))} faces; a convex part needs at least 4"
+    if not np.all(np.isfinite(mesh.vertices)):
+        return "holds vertices that are not finite"
+    if not mesh.is_watertight:
+        return "is not closed (not watertight)"
+    try:
+        hull = mesh.convex_hull.volume
+    except Exception:  # qhull: flat or degenerate
+        return "is flat or degenerate (no convex hull with volume)"
+    if not mesh.volume > 1e-12 or hull <= 0:
+        return f"encloses no volume ({mesh.volume:.3g} m^3)"
+    if mesh.volume < 0.99 * hull:
+        return f"is not convex (volume {mesh.volume:.3g} m^3, its convex hull's {hull:.3g} m^3)"
+    return None
 
 
 def _with_material(mesh):
@@ -141,7 +193,15 @@ def read_package(path: str | os.PathLike) -> dict:
         for rel in [link["visual"], *link["collision_parts"]]:
             if not (root / rel).exists():
                 raise AssetPackageError(f"{meta}: field {where} names {rel!r}, which is not in the package")
+        if not link["collision_parts"]:
+            raise AssetPackageError(f"{meta}: field {where}.collision_parts is empty; a link needs a convex part")
+        for rel in link["collision_parts"]:
+            problem = _collision_part_problem(root / rel)
+            if problem:
+                raise AssetPackageError(f"{root / rel}: collision part of {where} {problem}")
         _check_finite(meta, f"{where}.com", link.get("com", [0, 0, 0]), 3)
+        if "inertia" in link:
+            _check_inertia(meta, f"{where}.inertia", link["inertia"])
         names.add(link["name"])
     for name, kp in data["keypoints"].items():
         if kp.get("link") not in names:
@@ -149,7 +209,14 @@ def read_package(path: str | os.PathLike) -> dict:
         _check_finite(meta, f"keypoints.{name}.position", kp.get("position"), 3)
         if kp.get("orientation") is not None:
             _check_finite(meta, f"keypoints.{name}.orientation", kp["orientation"], 4)
+    friction = data.get("friction", {"static": 0.8, "dynamic": 0.6})
+    if not isinstance(friction, dict) or set(friction) != {"static", "dynamic"}:
+        raise AssetPackageError(f"{meta}: field 'friction' must be {{static, dynamic}}, got {friction!r}")
+    for k in ("static", "dynamic"):
+        _check_at_least(meta, f"friction.{k}", friction[k], 0.0)
     for i, j in enumerate(data.get("joints", [])):
+        if not isinstance(j.get("name"), str) or not j["name"]:
+            raise AssetPackageError(f"{meta}: field joints[{i}].name missing")
         if j.get("type") not in ("prismatic", "revolute"):
             raise AssetPackageError(f"{meta}: field joints[{i}].type is {j.get('type')!r}; valid: prismatic, revolute")
         for end in ("parent", "child"):
@@ -158,7 +225,19 @@ def read_package(path: str | os.PathLike) -> dict:
         lo, hi = _check_finite(meta, f"joints[{i}].limits", j.get("limits"), 2)
         if lo > hi:
             raise AssetPackageError(f"{meta}: field joints[{i}].limits is {j['limits']!r} (lower > upper)")
-        _check_finite(meta, f"joints[{i}].axis", j.get("axis"), 3)
+        axis = _check_finite(meta, f"joints[{i}].axis", j.get("axis"), 3)
+        norm = float(np.linalg.norm(axis))
+        if norm < 1e-6:
+            raise AssetPackageError(f"{meta}: field joints[{i}].axis is {j['axis']!r}: a zero axis has no direction")
+        j["axis"] = (axis / norm).tolist()  # unit, as the loader and the kinematics take it
+        origin = j.get("origin")
+        if not isinstance(origin, dict) or "xyz" not in origin:
+            raise AssetPackageError(f"{meta}: field joints[{i}].origin missing or without 'xyz' (expected "
+                                    f"{{'xyz': [x, y, z], 'rpy': [r, p, y]}} in the parent link's frame), got {origin!r}")
+        _check_finite(meta, f"joints[{i}].origin.xyz", origin["xyz"], 3)
+        _check_finite(meta, f"joints[{i}].origin.rpy", origin.get("rpy", [0, 0, 0]), 3)
+        for k in ("damping", "friction"):
+            _check_at_least(meta, f"joints[{i}].{k}", j.get(k, 0.0), 0.0)
     data["root"] = str(root.resolve())
     return data
 
