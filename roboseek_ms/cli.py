@@ -9,7 +9,7 @@ from pathlib import Path
 
 import tyro
 
-from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.io import check_output_path, save_atomic
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,9 @@ class Demo:
     max_steps: int = 40
     report: Path | None = None
     """Optional JSON report with the resolved config and each video's figures."""
+
+    def __post_init__(self):
+        check_output_path(self.report)
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ import os
 import stat
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -90,3 +91,35 @@ def test_an_existing_folder_is_replaced_only_when_asked(tmp_path):
 def test_a_report_path_that_is_a_folder_is_refused(tmp_path):
     with pytest.raises(IsADirectoryError, match="is a folder"):
         save_atomic({"x": 1}, tmp_path)
+
+
+@pytest.mark.parametrize("command", [
+    ["eval-actuator", "--robot", "piper", "--backend", "twin", "--episodes", "1", "--no-progress"],
+    ["reconstruct", "no-such-capture"],
+    ["cem", "--step", "grasp_handle", "--world", "library", "--no-progress"],
+    ["demo", "--episodes", "1"],
+])
+@pytest.mark.parametrize("bad", ["txt", "folder", "under_a_file"])
+def test_a_bad_report_path_is_refused_before_the_run(tmp_path, capsys, command, bad):
+    from roboseek_ms.cli import main
+
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "runs.json").mkdir()  # a folder that happens to end in .json
+    report = {"txt": tmp_path / "rep.txt", "folder": tmp_path / "runs.json",
+              "under_a_file": tmp_path / "afile" / "rep.json"}[bad]
+    t = time.time()
+    with pytest.raises(SystemExit) as e:
+        main(command + ["--report", str(report)])
+    assert e.value.code == 2 and time.time() - t < 10, "refused only after the run"
+    err = capsys.readouterr().err
+    why = {"txt": "must name a .json file", "folder": "is a folder", "under_a_file": "is a file, so its folder"}[bad]
+    assert why in " ".join(err.split()), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "runs.json"]
+    assert not list((tmp_path / "runs.json").iterdir())
+
+
+def test_a_report_folder_that_can_be_created_passes(tmp_path):
+    from roboseek_ms.utils.io import check_output_path
+
+    check_output_path(tmp_path / "new" / "deeper" / "rep.json")
+    assert not (tmp_path / "new").exists()  # checked, not created

@@ -17,6 +17,7 @@ from roboseek_ms.rl.device import DeviceEnv
 from roboseek_ms.rl.imitation import ObsIKExpert
 from roboseek_ms.rl.twin import KinematicReachEnv
 from roboseek_ms.rl.vec_env import make_batched_env
+from roboseek_ms.utils.io import check_output_path
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,7 @@ class EvalActuatorConfig:
             raise ValueError(f"--episodes and --num-envs must be >= 1, got {self.episodes}, {self.num_envs}")
         if self.backend not in ("auto", "cpu", "gpu", "twin"):
             raise ValueError(f"--backend: unknown {self.backend!r}; valid: ['auto', 'cpu', 'gpu', 'twin']")
+        check_output_path(self.report)
 
 
 def evaluate_actuator(cfg: EvalActuatorConfig) -> dict:

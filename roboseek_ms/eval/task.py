@@ -26,7 +26,7 @@ from roboseek_ms.perception.pointing import FilePointer, OraclePointer
 from roboseek_ms.tasks.registry import check_env_id, make_task_env
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.tasks.world import check_world
-from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.io import check_output_path, save_atomic
 from roboseek_ms.utils.render_device import require_render_device
 
 
@@ -76,8 +76,7 @@ class EvalCmd:
         if self.pixel_noise < 0 or not 0 <= self.wrong_part_prob <= 1:
             raise ValueError(f"--pixel-noise must be >= 0 and --wrong-part-prob in [0, 1], got {self.pixel_noise}, "
                              f"{self.wrong_part_prob}")
-        if self.report is not None and Path(self.report).suffix != ".json":
-            raise ValueError(f"--report must name a .json file, got {str(self.report)!r}")
+        check_output_path(self.report)
 
 
 def _distractors(env):

@@ -13,7 +13,7 @@ from roboseek_ms.execute.robot import robot_view
 from roboseek_ms.loop.refine_task import refine_task
 from roboseek_ms.tasks.registry import check_env_id, make_task_env
 from roboseek_ms.tasks.world import check_world
-from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.io import check_output_path, save_atomic
 
 DEFAULT_BUDGET = CEMConfig(m=12, n=1, k=3, max_iters=6, eps=1e-6, noise_std=0.02, noise_decay=0.7, keep_elites=1)
 """The project's CEM budget: 72 rollouts a step, noisy CEM (0.02 m, decaying by 0.7 per iteration)
@@ -68,8 +68,7 @@ class CemCmd:
             raise ValueError(f"--reacher: unknown reacher {self.reacher!r}; valid: {list(REACHERS)}")
         if self.rollout_workers < -1:
             raise ValueError(f"--rollout-workers must be >= -1 (-1: auto), got {self.rollout_workers}")
-        if self.report is not None and Path(self.report).suffix != ".json":
-            raise ValueError(f"--report must name a .json file, got {str(self.report)!r}")
+        check_output_path(self.report)
         check_world(self.world)
         if self.world == "proxy-real":
             raise ValueError("--world proxy-real: CEM refines in the sim world (or 'library'); the proxy-real world "

@@ -21,7 +21,7 @@ from roboseek_ms.reconstruct.import_mesh import import_mesh
 from roboseek_ms.reconstruct.metrics import joint_errors
 from roboseek_ms.reconstruct.package import read_package
 from roboseek_ms.reconstruct.preview import write_preview
-from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.io import check_output_path, save_atomic
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,10 @@ class ReconstructCmd:
     overwrite: bool = False
     """Replace existing packages of the same names in --out."""
 
+    def __post_init__(self):
+        check_output_path(self.report)
+        check_output_path(self.preview, "--preview", ".png")
+
 
 @dataclass(frozen=True)
 class ArticulateCmd:
@@ -84,6 +88,10 @@ class ArticulateCmd:
     overwrite: bool = False
     """Replace an existing package at --out."""
 
+    def __post_init__(self):
+        check_output_path(self.report)
+        check_output_path(self.preview, "--preview", ".png")
+
 
 @dataclass(frozen=True)
 class ImportMeshCmd:
@@ -102,6 +110,9 @@ class ImportMeshCmd:
     report: Path | None = None
     overwrite: bool = False
     """Replace an existing package at --out/NAME."""
+
+    def __post_init__(self):
+        check_output_path(self.report)
 
 
 def _refuse_existing(path: Path, overwrite: bool, what: str) -> None:

@@ -100,6 +100,25 @@ def save_atomic(obj, path: str | os.PathLike) -> None:
             tmp.unlink()
 
 
+def check_output_path(path: str | os.PathLike | None, flag: str = "--report", suffix: str = ".json") -> None:
+    """Before a run starts: ``path`` must end in ``suffix``, not be a folder, and its folder must
+    exist or be creatable (the nearest existing ancestor is a writable folder). None passes."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.suffix.lower() != suffix:
+        raise ValueError(f"{flag} must name a {suffix} file, got {str(path)!r}")
+    if path.is_dir():
+        raise ValueError(f"{flag} {str(path)!r} is a folder; give a {suffix} file path")
+    parent = path.absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{flag} {str(path)!r}: {parent} is a file, so its folder cannot be created")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {str(path)!r}: folder {parent} is not writable")
+
+
 def read_json(path: Path, error: type[Exception] = ValueError) -> dict:
     """``path`` parsed, or ``error`` naming the file: missing, or not valid JSON."""
     if not path.exists():
