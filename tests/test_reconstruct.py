@@ -363,6 +363,113 @@ def test_bad_captures_get_errors_naming_file_and_field(scene_capture, tmp_path):
     assert not out.exists()
 
 
+def _edit_cameras(cap, **fields):
+    meta = json.loads((cap / "cameras.json").read_text())
+    meta.update(fields)
+    (cap / "cameras.json").write_text(json.dumps(meta))
+    return meta
+
+
+def test_an_off_image_principal_point_is_refused_at_once(scene_capture, tmp_path):
+    import tracemalloc
+
+    bad = _copy(scene_capture, tmp_path / "bad")
+    K = json.loads((bad / "cameras.json").read_text())["intrinsics"]
+    K[0][2] = -79.5
+    _edit_cameras(bad, intrinsics=K)
+    tracemalloc.start()
+    t = time.time()
+    with pytest.raises(CaptureError, match=r"cameras.json: field 'intrinsics': the principal point cx = "
+                                           r"intrinsics\[0\]\[2\] is -79.5, outside the image \[-0.5, 479.5\]"):
+        reconstruct_capture(bad, tmp_path / "out", progress=False)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert time.time() - t < 1.0 and peak < 50e6, (time.time() - t, peak)
+    assert not (tmp_path / "out").exists()
+    K[0][2], K[1][2] = 239.5, 400.0
+    _edit_cameras(bad, intrinsics=K)
+    with pytest.raises(CaptureError, match=r"cy = intrinsics\[1\]\[2\] is 400, outside the image \[-0.5, 359.5\]"):
+        load_capture(bad)
+
+
+def test_a_wrong_depth_scale_is_named(scene_capture, tmp_path):
+    bad = _copy(scene_capture, tmp_path / "bad")
+    _edit_cameras(bad, depth_scale=1.0)  # millimetres read as metres
+    with pytest.raises(CaptureError, match=r"depth.png: median reading .* m is outside \[0.05, 10.0\] m; is .*cameras.json "
+                                           r"field 'depth_scale' \(1.0 units per metre\) right\?"):
+        load_capture(bad)
+
+
+@pytest.mark.parametrize("ground_truth", [True, False], ids=["synthetic", "real-camera"])
+def test_a_mask_that_marks_the_table_is_refused_before_fusion(scene_capture, tmp_path, ground_truth):
+    import cv2
+
+    bad = _copy(scene_capture, tmp_path / "bad")
+    if not ground_truth:
+        shutil.rmtree(bad / "ground_truth")
+    for m in (bad / "frames").glob("*.mask.png"):
+        mask = cv2.imread(str(m), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(m), np.where(mask == 0, 1, 2).astype(np.uint16))  # "object 1" is the table
+    t = time.time()
+    with pytest.raises(CaptureError, match=r"object 1 spans .* m, beyond FusionConfig.max_object_size = 0.75 m: does "
+                                           r"its mask mark the table"):
+        reconstruct_capture(bad, tmp_path / "out", progress=False)
+    assert time.time() - t < 20, "refused only after fusion"
+    assert not (tmp_path / "out").exists()
+
+
+def test_empty_and_partial_masks_are_refused(scene_capture, tmp_path):
+    import cv2
+
+    bad = _copy(scene_capture, tmp_path / "bad")
+    masks = sorted((bad / "frames").glob("*.mask.png"))
+    masks[0].unlink()
+    with pytest.raises(CaptureError, match=r"masks for some frames only \(none for \['000'\]\)"):
+        load_capture(bad)
+    for m in masks[1:]:
+        cv2.imwrite(str(m), np.zeros((360, 480), np.uint16))
+    cv2.imwrite(str(masks[0]), np.zeros((360, 480), np.uint16))
+    with pytest.raises(CaptureError, match="every <id>.mask.png is all zero"):
+        load_capture(bad)
+
+
+def test_too_few_object_points_name_min_object_points(scene_capture, tmp_path):
+    import cv2
+
+    bad = _copy(scene_capture, tmp_path / "bad")
+    meta = json.loads((bad / "cameras.json").read_text())
+    _edit_cameras(bad, frames=meta["frames"][:1])  # one view, and only a corner of each object in it
+    m = bad / "frames" / f"{meta['frames'][0]['id']}.mask.png"
+    mask = cv2.imread(str(m), cv2.IMREAD_UNCHANGED)
+    keep = np.zeros_like(mask)
+    for i in (1, 2):
+        v, u = np.nonzero(mask == i)
+        keep[v[:120], u[:120]] = i
+    cv2.imwrite(str(m), keep)
+    with pytest.raises(CaptureError, match=r"no masked object has FusionConfig.min_object_points = 200 depth points "
+                                           r"\(points per mask id, every 2nd pixel, over 1 views: \{1: \d+, 2: \d+\}\)"):
+        reconstruct_capture(bad, tmp_path / "out", progress=False)
+
+
+def test_the_volume_metric_holds_its_memory_for_a_table_sized_solid(tmp_path):
+    """A 0.6 m slab against a banana's parts: 13 GB and 150 s before the grid went in blocks,
+    77 MB and 2 s after (measured)."""
+    import tracemalloc
+
+    from roboseek_ms.reconstruct.metrics import volume_overlap
+    from roboseek_ms.reconstruct.objects import write_library
+
+    pkg = read_package(write_library(tmp_path, categories=["banana"])["banana"])
+    parts = [trimesh.load(f"{pkg['root']}/{rel}", force="mesh") for rel in pkg["links"][0]["collision_parts"]]
+    tracemalloc.start()
+    same = volume_overlap(trimesh.util.concatenate(parts).convex_hull, parts)
+    slab = volume_overlap(trimesh.creation.box((0.6, 0.6, 0.03)), parts)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 300e6, peak
+    assert same["volume_iou"] > 0.99 and slab["volume_iou"] < 0.01 and slab["volume_pitch_m"] == 0.002
+
+
 def test_a_capture_of_an_empty_table_says_so(tmp_path):
     h, w = 120, 160
     K = np.array([[140.0, 0, w / 2], [0, 140.0, h / 2], [0, 0, 1]])

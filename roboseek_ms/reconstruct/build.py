@@ -219,6 +219,10 @@ def reconstruct_capture(capture_dir: str | os.PathLike, out_dir: str | os.PathLi
         if not is_closed(rec.mesh) or rec.mesh.volume <= 0:
             raise ValueError(f"{capture_dir}: object {seg.id} ({name}) gives a mesh that is not closed "
                              f"(volume {rec.mesh.volume:.3g} m^3); nothing written")
+        ext = rec.mesh.extents
+        if ext.max() > cfg.fusion.max_object_size:  # the segment fitted; its fused solid must too
+            raise ValueError(f"{capture_dir}: object {seg.id} ({name}) fuses to a solid of {np.round(ext, 3).tolist()} m, "
+                             f"beyond FusionConfig.max_object_size = {cfg.fusion.max_object_size} m; nothing written")
         bar.set_postfix_str(f"{name}: decompose")
         hulls, hit = decompose(rec.mesh, cfg.coacd)
         mass = float(rec.mesh.volume * cfg.density)

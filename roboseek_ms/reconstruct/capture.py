@@ -45,6 +45,11 @@ class CaptureError(ValueError):
     """A capture folder that cannot be used: names the file, the field and the value."""
 
 
+DEPTH_RANGE_M = (0.05, 10.0)
+"""Where an RGB-D camera's median reading of a tabletop scene lies; outside it the depth_scale is
+the likelier fault (1 instead of 1000 puts a 0.6 m table at 600 m)."""
+
+
 @dataclass
 class Frame:
     id: str
@@ -106,10 +111,20 @@ def load_capture(path: str | os.PathLike) -> Capture:
     w, h = data["width"], data["height"]
     if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
         raise CaptureError(f"{meta}: fields 'width'/'height' must be positive integers, got {w!r}/{h!r}")
-    K = np.asarray(data["intrinsics"], dtype=float)
+    try:
+        K = np.asarray(data["intrinsics"], dtype=float)
+    except (TypeError, ValueError):
+        K = np.zeros(0)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise CaptureError(f"{meta}: field 'intrinsics' must be a 3x3 matrix with positive focal lengths, "
                            f"got {data['intrinsics']!r}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+        raise CaptureError(f"{meta}: field 'intrinsics' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+                           f"got {data['intrinsics']!r}")
+    for axis, c, size in (("cx = intrinsics[0][2]", K[0, 2], w), ("cy = intrinsics[1][2]", K[1, 2], h)):
+        if not -0.5 <= c <= size - 0.5:  # OpenCV: pixel centres on integers, the image spans [-0.5, size - 0.5]
+            raise CaptureError(f"{meta}: field 'intrinsics': the principal point {axis} is {c:g}, outside the "
+                               f"image [-0.5, {size - 0.5:g}] (width x height {w}x{h})")
     scale = data["depth_scale"]
     if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
         raise CaptureError(f"{meta}: field 'depth_scale' must be > 0 (depth units per metre), got {scale!r}")
@@ -138,8 +153,20 @@ def load_capture(path: str | os.PathLike) -> Capture:
             if mask.shape != (h, w):
                 raise CaptureError(f"{mpath}: size {mask.shape[1]}x{mask.shape[0]} differs from {w}x{h}")
         frames.append(Frame(fid, color, depth.astype(np.float32) / float(scale), T, mask))
-        if not np.any(frames[-1].depth > 0):
+        readings = frames[-1].depth[frames[-1].depth > 0]
+        if not len(readings):
             raise CaptureError(f"{root / 'frames' / f'{fid}.depth.png'}: all zero (no depth readings)")
+        median = float(np.median(readings))
+        if not DEPTH_RANGE_M[0] <= median <= DEPTH_RANGE_M[1]:
+            raise CaptureError(f"{root / 'frames' / f'{fid}.depth.png'}: median reading {median:.4g} m is outside "
+                               f"{list(DEPTH_RANGE_M)} m; is {meta} field 'depth_scale' ({scale!r} units per metre) right?")
+    if any(f.mask is not None for f in frames):
+        missing = [f.id for f in frames if f.mask is None]
+        if missing:
+            raise CaptureError(f"{root / 'frames'}: masks for some frames only (none for {missing[:5]}); give "
+                               f"every frame a <id>.mask.png, or none")
+        if not any(np.any(f.mask) for f in frames):
+            raise CaptureError(f"{root / 'frames'}: every <id>.mask.png is all zero (no object marked)")
     return Capture(root, w, h, K, float(scale), frames)
 
 

@@ -42,6 +42,17 @@ class FusionConfig:
     min_object_points: int = 200
     above_table: float = 0.006
     """Points this far above the table plane are object candidates (unmasked captures)."""
+    max_object_size: float = 0.75
+    """Largest plausible object extent (m) along any world axis (the library's largest, the oven, is
+    0.44 m). A segment beyond it (a mask that marks the table, wrong intrinsics) is refused before
+    fusion: it also bounds the fusion and carving grids, (size / voxel_size)^3 voxels."""
+
+    def __post_init__(self):
+        for name in ("voxel_size", "depth_max", "max_object_size"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"FusionConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.min_object_points < 1:
+            raise ValueError(f"FusionConfig.min_object_points must be >= 1, got {self.min_object_points}")
 
 
 @dataclass
@@ -115,22 +126,42 @@ def estimate_table_plane(cap: Capture, cfg: FusionConfig, exclude: list | None =
 
 
 def segment(cap: Capture, cfg: FusionConfig) -> tuple[list[Segment], Plane | None]:
-    """Objects of a capture with their per-frame masks, and the table plane."""
+    """Objects of a capture with their per-frame masks, and the table plane. Each object must have
+    ``cfg.min_object_points`` depth points and fit in ``cfg.max_object_size``."""
     if cap.has_masks:
         ids = sorted(set(np.unique(np.concatenate([np.unique(f.mask) for f in cap.frames]))) - {0})
         plane = estimate_table_plane(cap, cfg, exclude=[f.mask > 0 for f in cap.frames])
-        segs = []
+        segs, counts = [], {}
         for i in ids:
             masks = [f.mask == i for f in cap.frames]
             pts = np.concatenate([backproject(f.depth, cap.K, f.cam_to_world, m, stride=2)
                                   for f, m in zip(cap.frames, masks)])
+            counts[int(i)] = len(pts)
             if len(pts) >= cfg.min_object_points:
                 segs.append(Segment(int(i), masks, pts))
         if not segs:
+            if any(counts.values()):
+                raise CaptureError(f"{cap.root / 'frames'}: no masked object has FusionConfig.min_object_points = "
+                                   f"{cfg.min_object_points} depth points (points per mask id, every 2nd pixel, over "
+                                   f"{len(cap.frames)} views: {counts}); capture more views or closer")
             raise CaptureError(f"{cap.root / 'frames'}: the instance masks hold no object with depth readings "
                                f"(ids seen: {[int(i) for i in ids]})")
-        return segs, plane
-    return _segment_by_clustering(cap, cfg)
+    else:
+        segs, plane = _segment_by_clustering(cap, cfg)
+    for s in segs:
+        check_object_size(cap, s, cfg)
+    return segs, plane
+
+
+def check_object_size(cap: Capture, seg: Segment, cfg: FusionConfig) -> None:
+    """Refuse a segment larger than a plausible object (robust extent: 0.5th to 99.5th percentile of
+    its points along each world axis, so a few flying pixels do not count)."""
+    lo, hi = np.percentile(seg.points, [0.5, 99.5], axis=0)
+    ext = hi - lo
+    if ext.max() > cfg.max_object_size:
+        raise CaptureError(f"{cap.root}: object {seg.id} spans {np.round(ext, 3).tolist()} m, beyond "
+                           f"FusionConfig.max_object_size = {cfg.max_object_size} m: does its mask mark the table, or "
+                           f"are cameras.json's intrinsics and cam_to_world right? Nothing fused")
 
 
 def pick_segment(cap: Capture, cfg: FusionConfig, segment_id: int | None = None) -> tuple[Segment, Plane | None]:
@@ -155,7 +186,8 @@ def _segment_by_clustering(cap: Capture, cfg: FusionConfig) -> tuple[list[Segmen
     h = pts @ plane.normal + plane.offset
     cand = _o3d_points(pts[h > cfg.above_table]).voxel_down_sample(cfg.voxel_size)
     if len(cand.points) < cfg.min_object_points:
-        raise CaptureError(f"{cap.root}: no object above the table plane ({len(cand.points)} points above it)")
+        raise CaptureError(f"{cap.root}: no object above the table plane ({len(cand.points)} points above it, fewer "
+                           f"than FusionConfig.min_object_points = {cfg.min_object_points})")
     labels = np.asarray(cand.cluster_dbscan(cfg.cluster_eps, 8))
     cpts = np.asarray(cand.points)
     keep = [lab for lab in range(labels.max() + 1) if (labels == lab).sum() >= cfg.min_object_points // 2]

@@ -9,7 +9,11 @@
   ``contact_band`` of z = 0 in the object frame, facing down) are left out: no camera sees them.
 - F-score at tau: 2PR / (P + R), P = share of reconstruction samples within tau of the ground
   truth, R = share of ground-truth points within tau of the reconstruction.
-- Volume IoU: occupancy of both solids on a regular grid (``pitch``) over their joint bounds.
+- Volume IoU: occupancy of both solids on a regular grid (``pitch``, coarsened where the grid
+  would exceed ``max_points``; the pitch used is reported) over their joint bounds.
+
+Memory stays bounded by the chunk sizes below, whatever the point counts: no step builds a
+matrix of points by points (nearest neighbours go through KD-trees).
 - Hulls: count, and the summed hull volume over the solid's volume (1 = a tight decomposition).
 - Joints: the angle between axes (degrees, sign-free for the line), and the origin error: the
   distance from the true joint origin (on the hinge, at the object) to the estimated axis line for
@@ -23,12 +27,23 @@ import math
 import numpy as np
 
 
-def _convex_inside(parts, pts: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+CHUNK = 1 << 18
+"""Points per block in the point-in-solid tests: memory ~ CHUNK x faces of one part."""
+
+
+def _convex_inside(parts, pts: np.ndarray, eps: float = 1e-6, chunk: int = CHUNK) -> np.ndarray:
+    """Points strictly inside any of the convex ``parts``; only points in a part's bounding box
+    are tested against its planes, ``chunk`` at a time."""
     inside = np.zeros(len(pts), dtype=bool)
     for p in parts:
+        lo, hi = p.bounds
         n = p.face_normals
         d = (p.triangles[:, 0] * n).sum(-1)
-        inside |= np.all(pts @ n.T - d < -eps, axis=1)
+        for s in range(0, len(pts), chunk):
+            block = pts[s:s + chunk]
+            cand = np.flatnonzero(np.all((block > lo - eps) & (block < hi + eps), axis=1))
+            if len(cand):
+                inside[s + cand] |= np.all(block[cand] @ n.T - d < -eps, axis=1)
     return inside
 
 
@@ -71,27 +86,44 @@ def surface_metrics(pred: np.ndarray, gt: np.ndarray, taus=(0.005, 0.010)) -> di
     return out
 
 
-def mesh_occupancy(mesh, pts: np.ndarray) -> np.ndarray:
+def _occupancy_scene(mesh):
     import open3d as o3d
     import open3d.core as o3c
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3c.Tensor(np.asarray(mesh.vertices, np.float32)), o3c.Tensor(np.asarray(mesh.faces, np.uint32)))
+    return scene
+
+
+def mesh_occupancy(mesh, pts: np.ndarray, scene=None) -> np.ndarray:
+    import open3d.core as o3c
+
+    scene = scene or _occupancy_scene(mesh)
     return scene.compute_occupancy(o3c.Tensor(pts.astype(np.float32))).numpy() > 0.5
 
 
-def volume_overlap(mesh, gt_parts, pitch: float = 0.002) -> dict:
+def volume_overlap(mesh, gt_parts, pitch: float = 0.002, max_points: int = 16_000_000, chunk: int = CHUNK * 4) -> dict:
     """Volume IoU, and the reconstruction's volume over the ground truth's (both from the grid, so
-    that overlapping ground-truth parts count once)."""
+    that overlapping ground-truth parts count once). The grid is built and tested a slab of about
+    ``chunk`` points at a time; beyond ``max_points`` points the pitch grows to fit."""
     lo = np.minimum(mesh.bounds[0], np.min([p.bounds[0] for p in gt_parts], 0))
     hi = np.maximum(mesh.bounds[1], np.max([p.bounds[1] for p in gt_parts], 0))
+    cells = float(np.prod(np.maximum(hi - lo, pitch) / pitch))
+    if cells > max_points:
+        pitch *= (cells / max_points) ** (1 / 3)
     axes = [np.arange(a + pitch / 2, b, pitch) for a, b in zip(lo, hi)]
-    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    a = mesh_occupancy(mesh, pts)
-    b = _convex_inside(gt_parts, pts)
-    union = (a | b).sum()
-    return {"volume_iou": float((a & b).sum() / union) if union else 0.0,
-            "volume_ratio": float(a.sum() / b.sum()) if b.sum() else float("nan")}
+    scene = _occupancy_scene(mesh)
+    per_x = max(len(axes[1]) * len(axes[2]), 1)
+    step = max(1, chunk // per_x)
+    both = either = n_a = n_b = 0
+    for s in range(0, len(axes[0]), step):
+        pts = np.stack(np.meshgrid(axes[0][s:s + step], axes[1], axes[2], indexing="ij"), -1).reshape(-1, 3)
+        a = mesh_occupancy(mesh, pts, scene)
+        b = _convex_inside(gt_parts, pts)
+        both, either = both + int((a & b).sum()), either + int((a | b).sum())
+        n_a, n_b = n_a + int(a.sum()), n_b + int(b.sum())
+    return {"volume_iou": both / either if either else 0.0,
+            "volume_ratio": n_a / n_b if n_b else float("nan"), "volume_pitch_m": float(pitch)}
 
 
 def hull_metrics(hulls, mesh) -> dict:
