@@ -10,6 +10,7 @@ from pathlib import Path
 import tyro
 
 from roboseek_ms.utils.io import check_output_path, save_atomic
+from roboseek_ms.utils.flags import PositiveInt
 
 
 @dataclass(frozen=True)
@@ -27,8 +28,8 @@ class Render:
     reacher), random or zero actions."""
     checkpoint: Path | None = None
     seed: int = 0
-    episodes: int = 1
-    max_steps: int = 60
+    episodes: PositiveInt = 1
+    max_steps: PositiveInt = 60
     """Control steps per episode at 20 Hz."""
 
 
@@ -38,8 +39,8 @@ class Demo:
 
     out_dir: Path = Path("videos")
     seed: int = 0
-    episodes: int = 3
-    max_steps: int = 40
+    episodes: PositiveInt = 3
+    max_steps: PositiveInt = 40
     report: Path | None = None
     """Optional JSON report with the resolved config and each video's figures."""
 

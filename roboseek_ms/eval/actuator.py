@@ -17,6 +17,7 @@ from roboseek_ms.rl.device import DeviceEnv
 from roboseek_ms.rl.imitation import ObsIKExpert
 from roboseek_ms.rl.twin import KinematicReachEnv
 from roboseek_ms.rl.vec_env import make_batched_env
+from roboseek_ms.utils.flags import PositiveInt
 from roboseek_ms.utils.io import check_output_path
 
 
@@ -27,14 +28,14 @@ class EvalActuatorConfig:
     robot: str = "kinova_gen3"
     checkpoint: Path | None = None
     """Checkpoint to judge (default: the packaged actuator of --robot)."""
-    episodes: int = 500
+    episodes: PositiveInt = 500
     seed: int = 10_000
     """Seeds at or above 10000 are held out: training runs use small seeds."""
-    num_envs: int = 4
+    num_envs: PositiveInt = 4
     num_workers: int = 0
     backend: str = "auto"
     """auto / cpu / gpu: ManiSkill physics; twin: the kinematic twin (quick checks only)."""
-    max_episode_steps: int = 100
+    max_episode_steps: PositiveInt = 100
     stop_at_success: bool = False
     """End an episode the first time the TCP is within tolerance (errors are then measured there,
     just inside 1 cm). Off (the default): every episode runs its full length, reach and hold, and

@@ -40,6 +40,7 @@ from roboseek_ms.reconstruct.build import reconstruct_capture
 from roboseek_ms.reconstruct.capture import CaptureConfig, library_scene, render_capture
 from roboseek_ms.reconstruct.metrics import joint_errors
 from roboseek_ms.tasks.registry import make_task_env, task_class, task_ids
+from roboseek_ms.utils.flags import PositiveInt
 from roboseek_ms.utils.io import save_atomic
 
 
@@ -62,7 +63,7 @@ class PipelineCmd:
     out: Path = Path("runs/pipeline")
     seed: int = 0
     """Capture, prior and CEM scene seed; evaluation trials use --eval-seed onwards."""
-    views: int = 24
+    views: PositiveInt = 24
     """Views per capture."""
     capture_size: tuple[int, int] = (640, 480)
     pixel_noise: float = CemCmd.pixel_noise
@@ -103,7 +104,7 @@ class PipelineCmd:
     """ik (the default), auto or actuator: what drives the TCP in CEM's rollouts and the trials."""
     rollout_workers: int = -1
     """Processes that share CEM's rollouts with this one (``roboseek cem --help``); -1: auto."""
-    trials: int = 10
+    trials: PositiveInt = 10
     eval_seed: int = 10_000
     video: bool = True
     reuse: bool = True

@@ -27,6 +27,7 @@ from roboseek_ms.tasks.registry import check_env_id, make_task_env
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.tasks.world import check_world
 from roboseek_ms.utils.io import check_output_path, save_atomic
+from roboseek_ms.utils.flags import PositiveInt
 from roboseek_ms.utils.render_device import require_render_device
 
 
@@ -41,7 +42,7 @@ class EvalCmd:
     world: str = "proxy-real"
     """proxy-real (the stand-in for the real robot; the default since the sim world needs
     packages), sim (with --packages-dir) or library (ground-truth geometry, sim physics)."""
-    trials: int = 20
+    trials: PositiveInt = 20
     seed: int = 10_000
     report: Path | None = None
     video: Path | None = None

@@ -232,6 +232,12 @@ class CaptureConfig:
     masks: bool = True
     seed: int = 0
 
+    def __post_init__(self):
+        for name in ("views", "width", "height"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"CaptureConfig.{name} (--{name}) must be an integer >= 1, got {value!r}")
+
 
 @dataclass
 class SceneObject:

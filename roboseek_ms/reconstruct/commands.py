@@ -21,6 +21,7 @@ from roboseek_ms.reconstruct.import_mesh import import_mesh
 from roboseek_ms.reconstruct.metrics import joint_errors
 from roboseek_ms.reconstruct.package import read_package
 from roboseek_ms.reconstruct.preview import write_preview
+from roboseek_ms.utils.flags import PositiveInt
 from roboseek_ms.utils.io import check_output_path, save_atomic
 
 
@@ -36,9 +37,9 @@ class CaptureCmd:
     """Object shapes and the depth noise."""
     qpos: tuple[str, ...] = ()
     """Joint values as CATEGORY.JOINT=VALUE, e.g. drawer_cabinet.drawer_joint=0.15."""
-    views: int = 24
-    width: int = 640
-    height: int = 480
+    views: PositiveInt = 24
+    width: PositiveInt = 640
+    height: PositiveInt = 480
     masks: bool = True
     """Write instance masks (frames/<id>.mask.png)."""
     noise: bool = True

@@ -44,7 +44,7 @@ from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.reconstruct.package import read_package
 from roboseek_ms.tasks.objects import DOWN_QUAT
-from roboseek_ms.tasks.scene import reset_robot_to_rest
+from roboseek_ms.tasks.scene import check_obs_mode, reset_robot_to_rest
 from roboseek_ms.tasks.steps import StepsMixin, TaskStep
 from roboseek_ms.tasks.world import ObjectGap, RobotGap, check_world, library_packages
 
@@ -80,6 +80,7 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
                  robot_gap: Any = None, object_gap: ObjectGap | None = None, control_delay: int | None = None,
                  **kwargs):
         spec = self.SPEC
+        check_obs_mode(spec.env_id, kwargs.get("obs_mode"))
         robot_uids = robot_uids or spec.robots[0]
         if robot_uids not in spec.robots:
             valid = [r for r in ROBOT_UIDS if r in spec.robots]

@@ -20,7 +20,7 @@ from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.tasks.attention import AttentionSpace
 from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
-from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop, reset_robot_to_rest
+from roboseek_ms.tasks.scene import build_keypoint_marker, build_tabletop, check_obs_mode, reset_robot_to_rest
 from roboseek_ms.utils.io import config_from_dict
 
 # Reachable tabletop regions in front of each robot, TCP pointing down (checked by IK in
@@ -128,6 +128,7 @@ class ReachEnv(BaseEnv):
     ):
         if robot_uids not in ROBOT_UIDS:
             raise ValueError(f"RoboSeek-Reach-v1: unknown robot_uids {robot_uids!r}; valid: {list(ROBOT_UIDS)}")
+        check_obs_mode("RoboSeek-Reach-v1", kwargs.get("obs_mode"))
         self.attention_space = AttentionSpace.coerce(attention_space, DEFAULT_ATTENTION_SPACES[robot_uids])
         if success_pos_tol <= 0 or success_rot_tol <= 0:
             raise ValueError(f"success tolerances must be > 0, got {success_pos_tol}, {success_rot_tol}")
@@ -183,9 +184,8 @@ class ReachEnv(BaseEnv):
                 self.agent.robot.set_qvel(qvel)
                 if not self.gpu_sim_enabled:
                     self._randomize_dynamics()
-            if "keypoint_pos" in options:
-                pos = common.to_tensor(options["keypoint_pos"], device=self.device).float().reshape(b, 3)
-                quat = common.to_tensor(options["keypoint_quat"], device=self.device).float().reshape(b, 4)
+            if "keypoint_pos" in options or "keypoint_quat" in options:
+                pos, quat = self._keypoint_options(options, b)
             else:
                 pos, quat = self.attention_space.sample(b)
             self.keypoint.set_pose(Pose.create_from_pq(p=pos.to(self.device), q=quat.to(self.device)))
@@ -194,6 +194,23 @@ class ReachEnv(BaseEnv):
                 self._init_action_buffers(act_dim)
             self._last_action[env_idx] = 0
             self._prev_action[env_idx] = 0
+
+    def _keypoint_options(self, options: dict, b: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``keypoint_pos`` [b, 3] and ``keypoint_quat`` [b, 4] (wxyz) from reset options, both given."""
+        missing = [k for k in ("keypoint_pos", "keypoint_quat") if k not in options]
+        if missing:
+            raise ValueError(f"RoboSeek-Reach-v1 reset options: {missing[0]!r} missing; give keypoint_pos [{b}, 3] "
+                             f"and keypoint_quat [{b}, 4] (wxyz) together")
+        out = []
+        for key, n in (("keypoint_pos", 3), ("keypoint_quat", 4)):
+            value = common.to_tensor(options[key], device=self.device).float()
+            if value.numel() != b * n:
+                raise ValueError(f"RoboSeek-Reach-v1 reset options: {key!r} must hold [{b}, {n}] values (one row per "
+                                 f"env reset), got shape {list(value.shape)}")
+            out.append(value.reshape(b, n))
+        if not bool((out[1].norm(dim=-1) > 1e-6).all()):
+            raise ValueError("RoboSeek-Reach-v1 reset options: 'keypoint_quat' holds a zero quaternion")
+        return out[0], out[1]
 
     def _randomize_dynamics(self):
         """New PD gains, joint friction and link masses for every sub-scene (a draw per joint or

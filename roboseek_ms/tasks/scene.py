@@ -9,6 +9,25 @@ TABLE_TOP_Z = 0.0
 TABLE_HEIGHT = 0.75
 TABLE_X = (-0.35, 0.95)
 TABLE_Y = (-0.8, 0.8)
+TEXTURES = ("rgb", "depth", "segmentation", "position", "normal", "albedo")
+
+
+def check_obs_mode(env_id: str, obs_mode) -> None:
+    """An obs mode ManiSkill takes, or a ValueError listing the valid ones (ManiSkill's own
+    message names the textures only)."""
+    if obs_mode is None:
+        return
+    from mani_skill.envs.sapien_env import BaseEnv
+    from mani_skill.envs.utils.observations import parse_obs_mode_to_struct
+
+    named = [m for m in BaseEnv.SUPPORTED_OBS_MODES if m != "any_textures"] + ["rgbd"]
+    if obs_mode in named:
+        return
+    try:
+        parse_obs_mode_to_struct(obs_mode)
+    except (AssertionError, ValueError, KeyError) as e:
+        raise ValueError(f"{env_id}: unknown obs_mode {obs_mode!r}; valid: {named}, or camera textures joined by "
+                         f"'+' (each one of {list(TEXTURES)}, e.g. 'rgb+depth')") from e
 
 
 def build_tabletop(scene, color=(0.55, 0.42, 0.30, 1.0)):
