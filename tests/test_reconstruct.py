@@ -392,6 +392,17 @@ def test_an_off_image_principal_point_is_refused_at_once(scene_capture, tmp_path
         load_capture(bad)
 
 
+def test_a_capture_beyond_the_memory_budget_is_refused_before_reading_it(scene_capture, tmp_path):
+    bad = _copy(scene_capture, tmp_path / "bad")
+    meta = _edit_cameras(bad, width=8000, height=6000)
+    _edit_cameras(bad, frames=meta["frames"] * 4)
+    t = time.time()
+    with pytest.raises(CaptureError, match=r"64 frames of 8000x6000 would take about 45.8 GiB to reconstruct, beyond the "
+                                           r"budget of 8 GiB"):
+        load_capture(bad)
+    assert time.time() - t < 1.0
+
+
 def test_a_wrong_depth_scale_is_named(scene_capture, tmp_path):
     bad = _copy(scene_capture, tmp_path / "bad")
     _edit_cameras(bad, depth_scale=1.0)  # millimetres read as metres

@@ -45,6 +45,11 @@ class CaptureError(ValueError):
     """A capture folder that cannot be used: names the file, the field and the value."""
 
 
+MEMORY_BUDGET_BYTES = 8 << 30
+"""What a capture may take in memory once read (refused with the figures beyond it)."""
+BYTES_PER_PIXEL = 16
+"""Held per pixel of every frame while reconstructing: colour 3, depth 4 (float metres), the PNG's
+2, mask 2, and a boolean mask per object (a few)."""
 DEPTH_RANGE_M = (0.05, 10.0)
 """Where an RGB-D camera's median reading of a tabletop scene lies; outside it the depth_scale is
 the likelier fault (1 instead of 1000 puts a 0.6 m table at 600 m)."""
@@ -130,6 +135,11 @@ def load_capture(path: str | os.PathLike) -> Capture:
         raise CaptureError(f"{meta}: field 'depth_scale' must be > 0 (depth units per metre), got {scale!r}")
     if not isinstance(data["frames"], list) or not data["frames"]:
         raise CaptureError(f"{meta}: field 'frames' must be a non-empty list")
+    need = w * h * len(data["frames"]) * BYTES_PER_PIXEL
+    if need > MEMORY_BUDGET_BYTES:
+        raise CaptureError(f"{meta}: {len(data['frames'])} frames of {w}x{h} would take about {need / 2**30:.1f} GiB "
+                           f"to reconstruct, beyond the budget of {MEMORY_BUDGET_BYTES / 2**30:.0f} GiB "
+                           f"(capture.MEMORY_BUDGET_BYTES); use fewer or smaller frames")
     frames = []
     for i, fr in enumerate(data["frames"]):
         if "id" not in fr or "cam_to_world" not in fr:
