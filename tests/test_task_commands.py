@@ -1,6 +1,7 @@
 """``roboseek cem``, ``roboseek eval`` and ``roboseek pipeline``: configs, files, reports."""
 
 import json
+import time
 
 import pytest
 
@@ -151,6 +152,18 @@ def test_eval_command_reports_trials_keypoint_errors_and_renders_a_video(tmp_pat
     video = tmp_path / "videos" / "planner_proxy-real_trial_000.mp4"
     assert video.exists() and video.stat().st_size > 10_000
     assert [p.name for p in (tmp_path / "videos").iterdir()] == [video.name], "no temporary files left"
+
+
+def test_pipeline_refuses_a_folder_of_something_else(tmp_path, capsys):
+    out = tmp_path / "mine"
+    (out / "captures" / "banana").mkdir(parents=True)
+    (out / "captures" / "banana" / "cameras.json").write_text("a real capture")
+    t = time.time()
+    assert main(["pipeline", "--out", str(out), "--no-progress"]) == 2
+    assert time.time() - t < 10
+    assert "holds files and no pipeline.json of an earlier pipeline run; pass --overwrite" in capsys.readouterr().err
+    assert (out / "captures" / "banana" / "cameras.json").read_text() == "a real capture"
+    assert sorted(p.name for p in out.iterdir()) == ["captures"]
 
 
 @pytest.mark.slow

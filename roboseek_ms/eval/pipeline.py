@@ -110,6 +110,9 @@ class PipelineCmd:
     reuse: bool = True
     """Keep the captures and packages of an earlier run in --out (they depend on --seed and
     --views only)."""
+    overwrite: bool = False
+    """Run in an --out folder that holds something other than an earlier pipeline run (its
+    captures/, packages/, cem/, videos/ and reports are then replaced)."""
     progress: bool = True
 
     def __post_init__(self):
@@ -185,13 +188,29 @@ def capture_and_reconstruct(cfg: PipelineCmd, report: dict) -> Path:
     return pk
 
 
+RUN_MARKER = "pipeline.json"
+"""Written into --out when a run starts: the folder is a pipeline's (its config and revision)."""
+
+
+def claim_out(out: Path, overwrite: bool) -> None:
+    """Refuse an --out that holds anything but an earlier pipeline run, unless ``overwrite``."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} is a file; the pipeline needs a folder")
+    ours = (out / RUN_MARKER).exists() or (out / "report.json").exists()
+    if out.is_dir() and any(out.iterdir()) and not ours and not overwrite:
+        raise FileExistsError(f"--out {out} holds files and no {RUN_MARKER} of an earlier pipeline run; pass "
+                              f"--overwrite to let the pipeline replace its captures/, packages/, cem/ and reports there")
+
+
 def run_pipeline(cfg: PipelineCmd) -> dict:
     t_all = time.time()
     env_id = tasks()[cfg.task][0]
     out = Path(cfg.out)
+    claim_out(out, cfg.overwrite)
     out.mkdir(parents=True, exist_ok=True)
     report: dict = {"command": "pipeline", "task": cfg.task, "env": env_id, "robot": cfg.robot,
                     "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "stages": {}}
+    save_atomic({"command": "pipeline", "config": report["config"]}, out / RUN_MARKER)
     pk = capture_and_reconstruct(cfg, report)
 
     # 3: CEM per step, in the sim world of the reconstructed packages
