@@ -96,11 +96,8 @@ def decompose(mesh, cfg: CoacdConfig = CoacdConfig(), cache: Path | None = None)
             parts.append(h)
     if not parts:
         raise ValueError("CoACD returned no convex part with volume (degenerate mesh?)")
-    cache.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-    np.savez(tmp, n=len(parts), **{f"v{i}": p.vertices for i, p in enumerate(parts)},
-             **{f"f{i}": p.faces for i, p in enumerate(parts)})
-    os.replace(tmp, path)
+    save_atomic(lambda tmp: np.savez(tmp, n=len(parts), **{f"v{i}": p.vertices for i, p in enumerate(parts)},
+                                     **{f"f{i}": p.faces for i, p in enumerate(parts)}), path)
     return parts, False
 
 
