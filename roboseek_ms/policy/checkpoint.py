@@ -52,8 +52,9 @@ def read_checkpoint(path: str | Path) -> dict:
         with _legacy_numpy_allowed():
             state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:  # what weights_only refuses: code or foreign classes
-        first = str(e).strip().splitlines()
-        why = next((line.strip() for line in first if "Unsupported global" in line), first[-1] if first else "")
+        why = next((line.strip() for line in str(e).splitlines() if "Unsupported" in line), None)
+        if why is None:
+            raise ValueError(f"checkpoint {path}: cannot be read as a torch checkpoint ({str(e)[:300]})") from e
         raise ValueError(f"checkpoint {path}: refused, it needs more than tensors and plain values to load "
                          f"({why})") from e
     except Exception as e:  # a truncated or foreign file
@@ -93,7 +94,7 @@ def check_checkpoint(state: dict, path, robot: str | None = None, num_joints: in
         raise ValueError(f"checkpoint {path}: field 'robot' is {have!r}, this run's robot is {robot!r}")
     if num_joints is not None and cfg.num_joints != num_joints:
         raise ValueError(f"checkpoint {path}: field 'actuator_config.num_joints' is {cfg.num_joints}, "
-                         f"robot {robot or ''} has {num_joints} arm joints".replace("  ", " "))
+                         f"this run's robot {robot!r} has {num_joints} arm joints")
     if actuator is not None:
         for k in ARCH_FIELDS:
             if getattr(cfg, k) != getattr(actuator, k):
