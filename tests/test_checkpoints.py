@@ -111,3 +111,37 @@ def test_numpy_rng_state_round_trips_and_older_checkpoints_still_read(tmp_path):
     torch.save(state, tmp_path / "old.pt")
     set_numpy_rng_state(read_checkpoint(tmp_path / "old.pt")["numpy_rng"])
     assert np.array_equal(np.random.rand(4), expected)
+
+
+def test_the_reacher_reads_the_actuators_training_space_from_its_checkpoint(tmp_path):
+    from roboseek_ms.execute.reachers import load_reacher, training_spaces
+    from roboseek_ms.execute.robot import RobotFacts
+    from roboseek_ms.policy.checkpoint import packaged_checkpoint, read_checkpoint
+    from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
+
+    default = DEFAULT_ATTENTION_SPACES["kinova_gen3"]
+    state = read_checkpoint(packaged_checkpoint("kinova_gen3"))
+    # the packaged actuator's metadata names no space: the robot's default
+    assert training_spaces(state, "kinova_gen3") == [default]
+    # a training run's config moves the centre and extents
+    moved = training_spaces({"train": {"attention_center": [0.5, 0.1, 0.2], "attention_half_extents": None}},
+                            "kinova_gen3")[0]
+    assert moved.center_pos == (0.5, 0.1, 0.2) and moved.half_extents == default.half_extents
+    # a checkpoint that names its spaces: those, through load_reacher
+    side = {"center_pos": [0.55, 0.0, 0.1], "half_extents": [0.05, 0.05, 0.05], "cone_half_angle": 0.3}
+    state["attention_spaces"] = [side]
+    path = tmp_path / "side.pt"
+    torch.save(state, path)
+    facts = RobotFacts("kinova_gen3", 7, torch.ones(7), torch.zeros(7), torch.zeros(3), torch.tensor([1.0, 0, 0, 0]),
+                       0.0, 0.8, 0.0, 20)
+    reacher = load_reacher(facts, "auto", path)
+    spaces = reacher.actuator.spaces
+    assert len(spaces) == 1 and spaces[0].center_pos == (0.55, 0.0, 0.1) and spaces[0].cone_half_angle == 0.3
+    inside = torch.tensor([[0.55, 0.0, 0.12]])
+    outside = torch.tensor([[0.40, 0.0, 0.12]])
+    down = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
+    assert bool(reacher.actuator.covers(inside, down)[0]) and not bool(reacher.actuator.covers(outside, down)[0])
+    state["attention_spaces"] = [{"center_pos": [0.5, 0.0]}]
+    torch.save(state, path)
+    with pytest.raises(ValueError, match=r"side.pt.*attention_spaces"):
+        load_reacher(facts, "auto", path)

@@ -27,6 +27,10 @@ def test_train_on_the_twin_then_resume_then_eval(tmp_path):
     assert list(out.glob("events.out.tfevents.*")), "no TensorBoard log"
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == 2 and state["global_step"] == 256
+    # the space it trained on, for the executor's reacher (the default Reach space of the Piper)
+    from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
+
+    assert state["attention_spaces"][0]["center_pos"] == list(DEFAULT_ATTENTION_SPACES["piper"].center_pos)
     assert "reward_terms/dist" in state["history"][-1] and "curriculum/w_ori" in state["history"][-1]
     r = run(common + ["--total-steps", "512", "--resume"])
     assert r.returncode == 0, r.stderr[-3000:]

@@ -17,8 +17,8 @@ import torch
 from roboseek_ms.agents.kinematics import homogeneous, solve_ik
 from roboseek_ms.execute.robot import RobotFacts, RobotView, to_base
 from roboseek_ms.execute.scripted import IKReachPolicy
-from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 from roboseek_ms.keypoints.attention import AttentionSpace
+from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
 from roboseek_ms.utils.geometry import matrix_to_quat, quat_slerp, quat_to_matrix
 
@@ -229,9 +229,27 @@ def make_reacher(facts: RobotFacts, kind: str = "auto", policy=None, spaces: Seq
     return act if kind == "actuator" else AutoReacher(act, IKReacher(facts))
 
 
+def training_spaces(meta: dict, robot: str) -> list[AttentionSpace]:
+    """The attention spaces an actuator checkpoint was trained on, from its metadata: its
+    ``attention_spaces`` (``roboseek train`` writes them), else its training config's centre and
+    extents on ``robot``'s default Reach space, else (the packaged actuators, saved before
+    checkpoints said so; their model cards give x 0.34-0.60 m, which holds today's default) the
+    default space."""
+    default = DEFAULT_ATTENTION_SPACES[robot]
+    if meta.get("attention_spaces"):
+        try:
+            return [AttentionSpace.coerce(dict(s), default) for s in meta["attention_spaces"]]
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"checkpoint: field 'attention_spaces' is not a list of attention spaces ({e})") from e
+    train = (meta.get("runner_config") or {}).get("extra_config", {}).get("train") or meta.get("train") or {}
+    over = {k: v for k, v in (("center_pos", train.get("attention_center")),
+                              ("half_extents", train.get("attention_half_extents"))) if v is not None}
+    return [AttentionSpace.coerce(over, default)]
+
+
 def load_reacher(facts: RobotFacts, kind: str, checkpoint: Path | None = None, extra_spaces=()):
-    """The executor's reacher by name; an actuator's training spaces are its robot's default
-    Reach attention space plus ``extra_spaces`` (where it was fine-tuned)."""
+    """The executor's reacher by name; an actuator's training spaces are read from its checkpoint
+    (:func:`training_spaces`), plus ``extra_spaces`` (where it was fine-tuned)."""
     if kind == "ik":
         return make_reacher(facts, "ik")
     if kind not in REACHERS:
@@ -240,5 +258,8 @@ def load_reacher(facts: RobotFacts, kind: str, checkpoint: Path | None = None, e
     policy, meta = load_actuator(path, robot=facts.uid)
     if policy.cfg.num_joints != facts.dof:
         raise ValueError(f"checkpoint {path}: {policy.cfg.num_joints} arm joints, robot {facts.uid} has {facts.dof}")
-    spaces = [DEFAULT_ATTENTION_SPACES[facts.uid]] + list(extra_spaces)
+    try:
+        spaces = training_spaces(meta, facts.uid) + list(extra_spaces)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from e
     return make_reacher(facts, kind, policy, spaces)

@@ -44,6 +44,7 @@ def package_actuator(cfg: PackageActuator, dest_dir: Path = PACKAGED_DIR) -> Pat
         "git_revision": meta.get("git_revision"),
         "global_step": meta.get("global_step"),
         "robot": cfg.robot,
+        "attention_spaces": meta.get("attention_spaces"),
         "evaluation": {k: ev[k] for k in ("success_rate", "position_error_median_m", "position_error_p90_m",
                                           "orientation_error_median_rad", "episodes", "seed")},
     }

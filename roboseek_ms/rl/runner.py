@@ -112,6 +112,7 @@ class OnPolicyRunner:
         state = {
             "format": "roboseek-actuator/1",
             "robot": self.cfg.extra_config.get("robot"),
+            "attention_spaces": self.cfg.extra_config.get("attention_spaces"),
             "actuator_config": self.actuator_cfg.as_dict(),
             "ppo_config": self.ppo_cfg.as_dict(),
             "ppo": self.ppo.state_dict(),

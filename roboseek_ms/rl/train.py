@@ -11,14 +11,16 @@ import torch
 
 from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.model import robot_model
+from roboseek_ms.keypoints.attention import AttentionSpace
 from roboseek_ms.policy.actor_critic import ActuatorConfig
 from roboseek_ms.policy.checkpoint import check_checkpoint, read_checkpoint
 from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
 from roboseek_ms.rl.ppo import PPOConfig
 from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig
-from roboseek_ms.tasks.reach_twin import KinematicReachEnv, TwinRandomization
 from roboseek_ms.rl.vec_env import make_batched_env
+from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
+from roboseek_ms.tasks.reach_twin import KinematicReachEnv, TwinRandomization
 from roboseek_ms.utils.io import save_atomic
 
 BACKENDS = ("twin", "auto", "cpu", "gpu")
@@ -118,6 +120,13 @@ class TrainConfig:
                              f"{self.snapshot_every} with {self.finetune_method!r}")
 
 
+def training_space(cfg: TrainConfig) -> dict:
+    """The attention space the run trains on, as plain values (written into its checkpoints, so
+    that the executor's reacher knows where the actuator may drive)."""
+    space = AttentionSpace.coerce(attention_kwargs(cfg), DEFAULT_ATTENTION_SPACES[cfg.robot])
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(space).items()}
+
+
 def attention_kwargs(cfg: TrainConfig) -> dict | None:
     out = {}
     if cfg.attention_center is not None:
@@ -182,7 +191,8 @@ def train(cfg: TrainConfig) -> dict:
                                          save_every=cfg.save_every, progress=cfg.progress,
                                          value_warmup_iters=(cfg.value_warmup_iters
                                                              if (cfg.pretrain_steps or cfg.finetune_from) else 0),
-                                         extra_config={"train": resolved, "robot": cfg.robot}),
+                                         extra_config={"train": resolved, "robot": cfg.robot,
+                                                       "attention_spaces": [training_space(cfg)]}),
                             writer_factory=writer, device=cfg.device)
     if source is not None:
         try:
