@@ -9,7 +9,8 @@ from pathlib import Path
 
 import tyro
 
-from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.io import check_output_path, save_atomic
+from roboseek_ms.utils.flags import PositiveInt
 
 
 @dataclass(frozen=True)
@@ -27,8 +28,8 @@ class Render:
     reacher), random or zero actions."""
     checkpoint: Path | None = None
     seed: int = 0
-    episodes: int = 1
-    max_steps: int = 60
+    episodes: PositiveInt = 1
+    max_steps: PositiveInt = 60
     """Control steps per episode at 20 Hz."""
 
 
@@ -38,10 +39,13 @@ class Demo:
 
     out_dir: Path = Path("videos")
     seed: int = 0
-    episodes: int = 3
-    max_steps: int = 40
+    episodes: PositiveInt = 3
+    max_steps: PositiveInt = 40
     report: Path | None = None
     """Optional JSON report with the resolved config and each video's figures."""
+
+    def __post_init__(self):
+        check_output_path(self.report)
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,21 @@ def run_cem(cfg) -> int:
     return 0
 
 
+def run_reward_gen(cfg) -> int:
+    from roboseek_ms.loop.reward_gen import run_reward_gen as generate
+    from roboseek_ms.loop.reward_gen import summary
+
+    from roboseek_ms.rewardgen.llm import ModelError
+
+    try:
+        rep = generate(cfg)
+    except ModelError as e:
+        print(f"roboseek: error: {e}", file=sys.stderr)
+        return 2
+    print(summary(rep))
+    return 0 if not rep["refused"] else 1
+
+
 def run_eval(cfg) -> int:
     from roboseek_ms.eval.task import run_eval_cmd, summary
 
@@ -154,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.eval.replay import ReplayCmd
     from roboseek_ms.eval.task import EvalCmd
     from roboseek_ms.loop.commands import CemCmd
+    from roboseek_ms.loop.reward_gen import RewardGenCmd
     from roboseek_ms.policy.package import PackageActuator
     from roboseek_ms.reconstruct.commands import COMMANDS as REAL2SIM
     from roboseek_ms.rl.train import TrainConfig
@@ -168,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             "eval-actuator": EvalActuatorConfig,
             "package-actuator": PackageActuator,
             "cem": CemCmd,
+            "reward-gen": RewardGenCmd,
             "eval": EvalCmd,
             "pipeline": PipelineCmd,
             "replay": ReplayCmd,
@@ -181,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
 
     handlers = {Render: run_render, Demo: run_demo, Check: run_check, TrainConfig: run_train,
                 EvalActuatorConfig: run_eval_actuator, PackageActuator: run_package,
-                CemCmd: run_cem, EvalCmd: run_eval, PipelineCmd: run_pipeline, ReplayCmd: run_replay,
+                CemCmd: run_cem, RewardGenCmd: run_reward_gen, EvalCmd: run_eval, PipelineCmd: run_pipeline, ReplayCmd: run_replay,
                 **{c: run for c, run in REAL2SIM.values()}}
     try:
         return handlers[type(cmd)](cmd)

@@ -39,7 +39,9 @@ from roboseek_ms.reconstruct.articulation import ArticulationConfig, build_artic
 from roboseek_ms.reconstruct.build import reconstruct_capture
 from roboseek_ms.reconstruct.capture import CaptureConfig, library_scene, render_capture
 from roboseek_ms.reconstruct.metrics import joint_errors
+from roboseek_ms.rewardgen.reward_file import use_reward_file
 from roboseek_ms.tasks.registry import make_task_env, task_class, task_ids
+from roboseek_ms.utils.flags import PositiveInt
 from roboseek_ms.utils.io import save_atomic
 
 
@@ -62,7 +64,7 @@ class PipelineCmd:
     out: Path = Path("runs/pipeline")
     seed: int = 0
     """Capture, prior and CEM scene seed; evaluation trials use --eval-seed onwards."""
-    views: int = 24
+    views: PositiveInt = 24
     """Views per capture."""
     capture_size: tuple[int, int] = (640, 480)
     pixel_noise: float = CemCmd.pixel_noise
@@ -105,12 +107,18 @@ class PipelineCmd:
     """ik (the default), auto or actuator: what drives the TCP in CEM's rollouts and the trials."""
     rollout_workers: int = -1
     """Processes that share CEM's rollouts with this one (``roboseek cem --help``); -1: auto."""
-    trials: int = 10
+    rewards: Path | None = None
+    """A reward file from ``roboseek reward-gen`` for CEM's rollouts (default: the hand-written
+    rewards); its provenance goes into the report and the attention file."""
+    trials: PositiveInt = 10
     eval_seed: int = 10_000
     video: bool = True
     reuse: bool = True
     """Keep the captures and packages of an earlier run in --out (they depend on --seed and
     --views only)."""
+    overwrite: bool = False
+    """Run in an --out folder that holds something other than an earlier pipeline run (its
+    captures/, packages/, cem/, videos/ and reports are then replaced)."""
     progress: bool = True
 
     def __post_init__(self):
@@ -186,13 +194,29 @@ def capture_and_reconstruct(cfg: PipelineCmd, report: dict) -> Path:
     return pk
 
 
+RUN_MARKER = "pipeline.json"
+"""Written into --out when a run starts: the folder is a pipeline's (its config and revision)."""
+
+
+def claim_out(out: Path, overwrite: bool) -> None:
+    """Refuse an --out that holds anything but an earlier pipeline run, unless ``overwrite``."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} is a file; the pipeline needs a folder")
+    ours = (out / RUN_MARKER).exists() or (out / "report.json").exists()
+    if out.is_dir() and any(out.iterdir()) and not ours and not overwrite:
+        raise FileExistsError(f"--out {out} holds files and no {RUN_MARKER} of an earlier pipeline run; pass "
+                              f"--overwrite to let the pipeline replace its captures/, packages/, cem/ and reports there")
+
+
 def run_pipeline(cfg: PipelineCmd) -> dict:
     t_all = time.time()
     env_id = tasks()[cfg.task][0]
     out = Path(cfg.out)
+    claim_out(out, cfg.overwrite)
     out.mkdir(parents=True, exist_ok=True)
     report: dict = {"command": "pipeline", "task": cfg.task, "env": env_id, "robot": cfg.robot,
                     "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "stages": {}}
+    save_atomic({"command": "pipeline", "config": report["config"]}, out / RUN_MARKER)
     pk = capture_and_reconstruct(cfg, report)
 
     # 3: CEM per step, in the sim world of the reconstructed packages
@@ -200,6 +224,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
     stack = contextlib.ExitStack()
     try:
         u = env.unwrapped
+        report["rewards"] = use_reward_file(env, cfg.rewards)
         steps = list(cfg.cem_steps) or u.step_names
         for s in steps:
             u.step_by_name(s)  # unknown names fail before any work
@@ -212,7 +237,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         cem_dir = out / "cem"
         cem_dir.mkdir(exist_ok=True)
         pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher,
-                                   domain_randomization=cfg.domain_randomization),
+                                   domain_randomization=cfg.domain_randomization, rewards=cfg.rewards),
                            auto_workers(cfg.rollout_workers, cfg.cem_m))
         stack.callback(pool.close)
 
@@ -232,7 +257,7 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         env.close()
     write_attention(out / "attention.json", {"env": env_id, "robot": cfg.robot, "packages": pk.name,
                                              "prior": {"kind": "oracle", "pixel_noise_px": cfg.pixel_noise},
-                                             "sigma0_m": cfg.sigma0}, entries)
+                                             "sigma0_m": cfg.sigma0, "rewards": report["rewards"]}, entries)
     report["cem"] = entries
 
     # 4: both worlds, under the boundary

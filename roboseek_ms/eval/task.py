@@ -21,12 +21,14 @@ import torch
 from roboseek_ms.eval.methods import TrialHooks, load_method, method_names
 from roboseek_ms.eval.video import write_video
 from roboseek_ms.execute.robot import robot_view, true_camera
+from roboseek_ms.keypoints.attention_file import read_attention_rewards
 from roboseek_ms.perception.camera import PerceptionFailure
 from roboseek_ms.perception.pointing import FilePointer, OraclePointer
 from roboseek_ms.tasks.registry import check_env_id, make_task_env
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.tasks.world import check_world
-from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.io import check_output_path, save_atomic
+from roboseek_ms.utils.flags import PositiveInt
 from roboseek_ms.utils.render_device import require_render_device
 
 
@@ -41,7 +43,7 @@ class EvalCmd:
     world: str = "proxy-real"
     """proxy-real (the stand-in for the real robot; the default since the sim world needs
     packages), sim (with --packages-dir) or library (ground-truth geometry, sim physics)."""
-    trials: int = 20
+    trials: PositiveInt = 20
     seed: int = 10_000
     report: Path | None = None
     video: Path | None = None
@@ -76,8 +78,7 @@ class EvalCmd:
         if self.pixel_noise < 0 or not 0 <= self.wrong_part_prob <= 1:
             raise ValueError(f"--pixel-noise must be >= 0 and --wrong-part-prob in [0, 1], got {self.pixel_noise}, "
                              f"{self.wrong_part_prob}")
-        if self.report is not None and Path(self.report).suffix != ".json":
-            raise ValueError(f"--report must name a .json file, got {str(self.report)!r}")
+        check_output_path(self.report)
 
 
 def _distractors(env):
@@ -166,6 +167,7 @@ def evaluate_task(cfg: EvalCmd) -> dict:
         "step_success": {n: float(np.mean([t["step_success"].get(n, False) for t in trials])) for n in names},
         "keypoint_error_m": {n: {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))} for n, v in errs.items() if v},
         "prior": prior, "method_prepared": prepared, "world_params": world_params, "videos": videos,
+        "rewards": read_attention_rewards(cfg.attention),
         "wall_time_s": time.time() - t0,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
         "trials": trials,

@@ -34,7 +34,7 @@ import numpy as np
 
 from roboseek_ms.reconstruct.objects import write_library
 from roboseek_ms.reconstruct.package import _joint_motion, link_poses, origin_matrix, read_package  # noqa: F401  (package kinematics)
-from roboseek_ms.utils.io import atomic_dir, read_json
+from roboseek_ms.utils.io import atomic_dir, read_json, temp_dir
 from roboseek_ms.utils.render_device import require_render_device
 
 # SAPIEN's camera entity frame (x forward, y left, z up) in OpenCV camera axes (x right, y down, z forward)
@@ -43,6 +43,16 @@ CV_TO_SAPIEN = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0
 
 class CaptureError(ValueError):
     """A capture folder that cannot be used: names the file, the field and the value."""
+
+
+MEMORY_BUDGET_BYTES = 8 << 30
+"""What a capture may take in memory once read (refused with the figures beyond it)."""
+BYTES_PER_PIXEL = 16
+"""Held per pixel of every frame while reconstructing: colour 3, depth 4 (float metres), the PNG's
+2, mask 2, and a boolean mask per object (a few)."""
+DEPTH_RANGE_M = (0.05, 10.0)
+"""Where an RGB-D camera's median reading of a tabletop scene lies; outside it the depth_scale is
+the likelier fault (1 instead of 1000 puts a 0.6 m table at 600 m)."""
 
 
 @dataclass
@@ -106,15 +116,30 @@ def load_capture(path: str | os.PathLike) -> Capture:
     w, h = data["width"], data["height"]
     if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
         raise CaptureError(f"{meta}: fields 'width'/'height' must be positive integers, got {w!r}/{h!r}")
-    K = np.asarray(data["intrinsics"], dtype=float)
+    try:
+        K = np.asarray(data["intrinsics"], dtype=float)
+    except (TypeError, ValueError):
+        K = np.zeros(0)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise CaptureError(f"{meta}: field 'intrinsics' must be a 3x3 matrix with positive focal lengths, "
                            f"got {data['intrinsics']!r}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+        raise CaptureError(f"{meta}: field 'intrinsics' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], "
+                           f"got {data['intrinsics']!r}")
+    for axis, c, size in (("cx = intrinsics[0][2]", K[0, 2], w), ("cy = intrinsics[1][2]", K[1, 2], h)):
+        if not -0.5 <= c <= size - 0.5:  # OpenCV: pixel centres on integers, the image spans [-0.5, size - 0.5]
+            raise CaptureError(f"{meta}: field 'intrinsics': the principal point {axis} is {c:g}, outside the "
+                               f"image [-0.5, {size - 0.5:g}] (width x height {w}x{h})")
     scale = data["depth_scale"]
     if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
         raise CaptureError(f"{meta}: field 'depth_scale' must be > 0 (depth units per metre), got {scale!r}")
     if not isinstance(data["frames"], list) or not data["frames"]:
         raise CaptureError(f"{meta}: field 'frames' must be a non-empty list")
+    need = w * h * len(data["frames"]) * BYTES_PER_PIXEL
+    if need > MEMORY_BUDGET_BYTES:
+        raise CaptureError(f"{meta}: {len(data['frames'])} frames of {w}x{h} would take about {need / 2**30:.1f} GiB "
+                           f"to reconstruct, beyond the budget of {MEMORY_BUDGET_BYTES / 2**30:.0f} GiB "
+                           f"(capture.MEMORY_BUDGET_BYTES); use fewer or smaller frames")
     frames = []
     for i, fr in enumerate(data["frames"]):
         if "id" not in fr or "cam_to_world" not in fr:
@@ -138,22 +163,34 @@ def load_capture(path: str | os.PathLike) -> Capture:
             if mask.shape != (h, w):
                 raise CaptureError(f"{mpath}: size {mask.shape[1]}x{mask.shape[0]} differs from {w}x{h}")
         frames.append(Frame(fid, color, depth.astype(np.float32) / float(scale), T, mask))
-        if not np.any(frames[-1].depth > 0):
+        readings = frames[-1].depth[frames[-1].depth > 0]
+        if not len(readings):
             raise CaptureError(f"{root / 'frames' / f'{fid}.depth.png'}: all zero (no depth readings)")
+        median = float(np.median(readings))
+        if not DEPTH_RANGE_M[0] <= median <= DEPTH_RANGE_M[1]:
+            raise CaptureError(f"{root / 'frames' / f'{fid}.depth.png'}: median reading {median:.4g} m is outside "
+                               f"{list(DEPTH_RANGE_M)} m; is {meta} field 'depth_scale' ({scale!r} units per metre) right?")
+    if any(f.mask is not None for f in frames):
+        missing = [f.id for f in frames if f.mask is None]
+        if missing:
+            raise CaptureError(f"{root / 'frames'}: masks for some frames only (none for {missing[:5]}); give "
+                               f"every frame a <id>.mask.png, or none")
+        if not any(np.any(f.mask) for f in frames):
+            raise CaptureError(f"{root / 'frames'}: every <id>.mask.png is all zero (no object marked)")
     return Capture(root, w, h, K, float(scale), frames)
 
 
 def write_capture(out_dir: str | os.PathLike, K, frames: list[Frame], depth_scale: float = 1000.0,
-                  extra_dirs: dict[str, Path] | None = None, overwrite: bool = True) -> Path:
+                  extra_dirs: dict[str, Path] | None = None, overwrite: bool = False) -> Path:
     """Write a capture folder atomically (temporary folder, then rename). ``extra_dirs`` are moved in
-    under their names (``ground_truth``)."""
+    under their names (``ground_truth``). An existing folder is replaced only with ``overwrite``."""
     import cv2
 
     out = Path(out_dir)
     if out.exists() and not overwrite:
-        raise FileExistsError(f"capture folder {out} exists")
+        raise FileExistsError(f"capture folder {out} exists (pass --overwrite to replace it)")
     h, w = frames[0].depth.shape
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, overwrite=overwrite) as tmp:
         (tmp / "frames").mkdir()
         meta = {"width": int(w), "height": int(h), "intrinsics": np.asarray(K, float).tolist(),
                 "depth_scale": float(depth_scale), "frames": []}
@@ -204,6 +241,12 @@ class CaptureConfig:
     noise: DepthNoise | None = field(default_factory=DepthNoise)
     masks: bool = True
     seed: int = 0
+
+    def __post_init__(self):
+        for name in ("views", "width", "height"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"CaptureConfig.{name} (--{name}) must be an integer >= 1, got {value!r}")
 
 
 @dataclass
@@ -323,13 +366,16 @@ def object_bounds(pkg: dict, poses: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: CaptureConfig = CaptureConfig(),
-                   progress: bool = True) -> Path:
+                   progress: bool = True, overwrite: bool = False) -> Path:
     """Place ``objects`` on a table in a SAPIEN scene, render ``cfg.views`` RGB-D frames on the CPU
-    renderer with the depth-noise model, and write a capture folder with ``ground_truth/``."""
+    renderer with the depth-noise model, and write a capture folder with ``ground_truth/`` (an
+    existing folder is replaced only with ``overwrite``; refused before anything is rendered)."""
     import sapien
     from tqdm import tqdm
 
 
+    if Path(out_dir).exists() and not overwrite:
+        raise FileExistsError(f"capture folder {out_dir} exists (pass --overwrite to replace it)")
     require_render_device()
     if not objects:
         raise ValueError("render_capture: no objects to place")
@@ -386,8 +432,7 @@ def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: 
         color = np.clip(rgba[..., :3] * 255 + 0.5, 0, 255).astype(np.uint8)
         frames.append(Frame(f"{k:03d}", color, noisy, T_cv, inst if cfg.masks else None))
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    gt = Path(tempfile.mkdtemp(prefix=".gt-", dir=out.parent))
+    gt = temp_dir(out, "gt-")
     try:
         (gt / "packages").mkdir()
         for pkg in pkgs:
@@ -401,7 +446,7 @@ def render_capture(objects: list[SceneObject], out_dir: str | os.PathLike, cfg: 
         np.savez_compressed(gt / "visible.npz", **vis)
         (gt / "scene.json").write_text(json.dumps({"objects": gt_objects, "config": _jsonable(asdict(cfg)),
                                                    "table_plane": [0.0, 0.0, 1.0, 0.0]}, indent=1))
-        return write_capture(out, K, frames, cfg.depth_scale, extra_dirs={"ground_truth": gt})
+        return write_capture(out, K, frames, cfg.depth_scale, extra_dirs={"ground_truth": gt}, overwrite=overwrite)
     finally:
         if gt.exists():
             shutil.rmtree(gt, ignore_errors=True)

@@ -47,7 +47,7 @@ from roboseek_ms.agents import ROBOT_UIDS
 from roboseek_ms.agents.base import CONTROL_FREQ
 from roboseek_ms.reconstruct.package import read_package
 from roboseek_ms.tasks.objects import DOWN_QUAT
-from roboseek_ms.tasks.scene import reset_robot_to_rest
+from roboseek_ms.tasks.scene import check_obs_mode, reset_robot_to_rest
 from roboseek_ms.tasks.steps import StepsMixin, TaskStep
 from roboseek_ms.tasks.world import ObjectGap, RobotGap, check_world, library_packages
 
@@ -75,6 +75,9 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
     STEP_BONUS = 2.0  # dense reward per completed step
     KEYPOINT_ALIASES: dict[str, dict[str, tuple[str, ...]]] = {}
     DERIVED_KEYPOINTS: dict[str, tuple[str, ...]] = {}
+    REWARD_STATE: tuple = ()
+    """The quantities a step's reward may read (:class:`roboseek_ms.rewardgen.runtime.Quantity`):
+    the hand-written rewards' view of the sim world, and generated rewards'."""
     TASK_CAMERA = ([0.05, -0.45, 0.8], [0.5, -0.12, 0.05])  # eye, target
     RENDER_CAMERA = ([0.15, -1.05, 0.8], [0.5, -0.05, 0.1])
 
@@ -83,6 +86,7 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
                  robot_gap: Any = None, object_gap: ObjectGap | None = None, control_delay: int | None = None,
                  domain_randomization: Any = None, **kwargs):
         spec = self.SPEC
+        check_obs_mode(spec.env_id, kwargs.get("obs_mode"))
         robot_uids = robot_uids or spec.robots[0]
         if robot_uids not in spec.robots:
             valid = [r for r in ROBOT_UIDS if r in spec.robots]
