@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from roboseek_ms.reconstruct.package import AssetSpec
-from roboseek_ms.reconstruct.shapes import DOWN_QUAT, FRONT_QUAT, FRONT_QUAT_Y, box, colored, feet, handle_bar, link
+from roboseek_ms.reconstruct.shapes import DOWN_QUAT, FRONT_QUAT, FRONT_QUAT_Y, box, colored, feet, handle_bar, link, open_box
 
 
 def drawer_cabinet(seed: int = 0) -> AssetSpec:
@@ -65,14 +65,7 @@ def oven(seed: int = 0) -> AssetSpec:
     rng = np.random.default_rng(seed)
     D, W, H = rng.uniform(0.33, 0.37), rng.uniform(0.43, 0.47), rng.uniform(0.26, 0.30)
     t, gap, foot, td = 0.01, 0.003, 0.03, 0.02  # board, door gap, feet height, door thickness
-    zc = (foot + H) / 2
-    carcass = [
-        box([0, 0, foot + t / 2], [D, W, t]),  # floor
-        box([0, 0, H - t / 2], [D, W, t]),  # top
-        box([0, -W / 2 + t / 2, zc], [D, t, H - foot]),  # sides
-        box([0, W / 2 - t / 2, zc], [D, t, H - foot]),
-        box([D / 2 - t / 2, 0, zc], [t, W, H - foot]),  # back
-    ] + feet(D, W, foot)
+    carcass = open_box(D, W, H, foot, t) + feet(D, W, foot)
     hinge_z = foot + t + gap
     Wd, Hd = W - 2 * t - 2 * gap, H - foot - 2 * t - 2 * gap
     off, bar_z = 0.03, Hd - 0.035
@@ -105,12 +98,7 @@ def microwave(seed: int = 0) -> AssetSpec:
     t, gap, foot, td = 0.01, 0.003, 0.01, 0.02
     zc = (foot + H) / 2
     y_div = -W / 2 + t + Wp  # the cavity runs from the divider to the left side
-    carcass = [
-        box([0, 0, foot + t / 2], [D, W, t]),  # floor
-        box([0, 0, H - t / 2], [D, W, t]),  # top
-        box([0, -W / 2 + t / 2, zc], [D, t, H - foot]),  # sides
-        box([0, W / 2 - t / 2, zc], [D, t, H - foot]),
-        box([D / 2 - t / 2, 0, zc], [t, W, H - foot]),  # back
+    carcass = open_box(D, W, H, foot, t) + [
         box([t / 2, y_div - t / 2, zc], [D - t, t, H - foot - 2 * t]),  # divider (cavity | electronics)
         box([-D / 2 + t / 2, (y_div - W / 2 + t) / 2, zc], [t, Wp, H - foot - 2 * t]),  # control panel
     ] + feet(D, W, foot)

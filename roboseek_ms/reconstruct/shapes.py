@@ -83,3 +83,16 @@ def handle_bar(along: str, length: float, off: float, at) -> list[trimesh.Trimes
     ext, step = ([s, length, s], [0, 1, 0]) if along == "y" else ([s, s, length], [0, 0, 1])
     posts = [box(b + [off / 2, 0, 0] + np.multiply(step, k * (length / 2 - s / 2)), [off, s, s]) for k in (-1, 1)]
     return [box(b, ext)] + posts
+
+
+def open_box(D, W, H, foot, t) -> list[trimesh.Trimesh]:
+    """A carcass open at the front (-x): floor, top, two sides and the back, boards ``t`` thick,
+    from ``foot`` up to ``H``, ``D`` deep and ``W`` wide."""
+    zc = (foot + H) / 2
+    return [
+        box([0, 0, foot + t / 2], [D, W, t]),  # floor
+        box([0, 0, H - t / 2], [D, W, t]),  # top
+        box([0, -W / 2 + t / 2, zc], [D, t, H - foot]),  # sides
+        box([0, W / 2 - t / 2, zc], [D, t, H - foot]),
+        box([D / 2 - t / 2, 0, zc], [t, W, H - foot]),  # back
+    ]

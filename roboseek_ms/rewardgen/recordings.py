@@ -10,13 +10,12 @@ A JSON file (``roboseek reward-gen --rollouts FILE`` writes and reads it)::
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
-from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.io import read_json, save_atomic
 
 FORMAT = "roboseek-reward-rollouts/1"
 
@@ -57,12 +56,7 @@ def write_rollouts(path: Path, header: dict, steps: dict[str, StepRollouts]) -> 
 def read_rollouts(path: Path) -> tuple[dict, dict[str, StepRollouts]]:
     """(header, {step: rollouts}); errors name the file and the field."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not JSON ({e})") from None
-    if data.get("format") != FORMAT:
-        raise ValueError(f"{path}: field 'format' is {data.get('format')!r}, want {FORMAT!r}")
+    data = read_json(path, fmt=FORMAT)
     steps = {}
     for name, d in data["steps"].items():
         state = {k: (torch.tensor(v) if isinstance(v, list) else float(v)) for k, v in d["state"].items()}

@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 from pathlib import Path
 
 from roboseek_ms.rewardgen.rules import check_program
 from roboseek_ms.rewardgen.runtime import StateReward, compile_reward
-from roboseek_ms.utils.io import save_atomic
+from roboseek_ms.utils.io import read_json, save_atomic
 
 FORMAT = "roboseek-rewards/1"
 
@@ -38,12 +37,7 @@ def read_reward_file(path: Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"--rewards {path}: no such file")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not JSON ({e})") from None
-    if data.get("format") != FORMAT:
-        raise ValueError(f"{path}: field 'format' is {data.get('format')!r}, want {FORMAT!r}")
+    data = read_json(path, fmt=FORMAT)
     for name, entry in data.get("steps", {}).items():
         if not isinstance(entry, dict) or not isinstance(entry.get("code"), str):
             raise ValueError(f"{path}: steps.{name}: want an object with a 'code' string")

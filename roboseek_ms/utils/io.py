@@ -119,14 +119,19 @@ def check_output_path(path: str | os.PathLike | None, flag: str = "--report", su
         raise ValueError(f"{flag} {str(path)!r}: folder {parent} is not writable")
 
 
-def read_json(path: Path, error: type[Exception] = ValueError) -> dict:
-    """``path`` parsed, or ``error`` naming the file: missing, or not valid JSON."""
+def read_json(path: Path, error: type[Exception] = ValueError, fmt: str | None = None) -> dict:
+    """``path`` parsed, or ``error`` naming the file: missing, not valid JSON, or (with ``fmt``)
+    its field 'format' is not ``fmt``."""
     if not path.exists():
         raise error(f"{path}: missing")
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise error(f"{path}: not valid JSON ({e})") from e
+    if fmt is not None and (not isinstance(data, dict) or data.get("format") != fmt):
+        got = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise error(f"{path}: field 'format' is {got!r}, want {fmt!r}")
+    return data
 
 
 @contextlib.contextmanager
