@@ -12,7 +12,7 @@ from mani_skill.utils.structs.pose import Pose
 from roboseek_ms.rewardgen.runtime import Quantity, state_reward
 from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
-from roboseek_ms.tasks.motion import CLOSED, OPEN, RELEASE_HEIGHT, GRIP_STEPS, Waypoint, line
+from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, line, step_motion
 from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, surface_points
 from roboseek_ms.tasks.rewards import distance_to_box, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
@@ -38,6 +38,7 @@ BANANA_BEHIND = 0.05
 """m from the carcass's front (at the target opening) to the banana's middle: the fingers' 56 mm
 width and a margin in front of the carcass."""
 RELEASE_CLEARANCE = 0.06  # m above the plate's centre keypoint where the banana is let go
+CLEAR_HEIGHT = 0.27  # m: the TCP's height over the drawer's front panel (its top at most 0.22)
 PULL_PIECE = 0.03  # m: open_drawer's pull goes along a line in pieces of at most this
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 ON_PLATE_MARGIN = 0.03  # m inside the plate's rim
@@ -59,6 +60,22 @@ def pull_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Way
             Waypoint(pos, quat, CLOSED, 0.005, 60), Waypoint(pos, quat, CLOSED, hold=6)]
 
 
+def item_grasp_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Waypoint]:
+    """grasp_item's waypoints: up over the drawer's front panel first (``CLEAR_HEIGHT``, above
+    where the pull ended, the robot's own record), level to above the grasp, then the default
+    grasp (the back-off point along the approach, in, close). The default way there goes level
+    at the height the hand let go of the handle, through the front panel (measured: drawers
+    pushed shut)."""
+    grasp = step_motion(_DefaultGrasp, pos, quat)
+    if "open_drawer" not in memory:
+        return grasp
+    start = memory["open_drawer"].tcp_pos.to(pos).clone()
+    start[:, 2] = torch.clamp(start[:, 2], min=CLEAR_HEIGHT)
+    over = grasp[0].pos.clone()
+    over[:, 2] = torch.clamp(over[:, 2], min=CLEAR_HEIGHT)
+    return [Waypoint(start, quat, OPEN, 0.03, 60, via=True), Waypoint(over, quat, OPEN, 0.03, 60, via=True), *grasp]
+
+
 def release_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Waypoint]:
     """place_item's waypoints for the plate's centre keypoint: over it, down to RELEASE_CLEARANCE
     above it, let go. The hand keeps the pitch it grasped the item with (the Piper holds a
@@ -73,6 +90,13 @@ def release_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[
     at = pos + RELEASE_CLEARANCE * up
     return [Waypoint(at + RELEASE_HEIGHT * up, q, CLOSED, 0.02, 60), Waypoint(at, q, CLOSED, 0.01, 40),
             Waypoint(at, q, OPEN, hold=GRIP_STEPS)]
+
+
+class _DefaultGrasp:
+    """The gripper mode grasp_item's own motion starts from (:func:`step_motion`'s default)."""
+
+    motion = None
+    gripper = "open_then_close"
 
 
 def _part(e, which: str):
@@ -139,8 +163,8 @@ class DrawerPickOutEnv(RoboSeekTaskEnv):
     ``ITEM_TILT`` away from the robot, fingers across it), ``place_item`` (perceived: the plate's
     centre; let go ``RELEASE_CLEARANCE`` above it). No close: the paper's task ends with the item out.
 
-    **Randomizations:** the cabinet's x/y/yaw (its handle ``handle_x`` = 0.45 m in front of the
-    base with the drawer closed, 0.27 m when open by 0.18 m: where the Piper reaches the bar from
+    **Randomizations:** the cabinet's x/y/yaw (its handle ``handle_x`` = 0.47 m in front of the
+    base with the drawer closed, 0.29 m when open by 0.18 m: where the Piper reaches the bar from
     the front); the banana in the tray, along the drawer (yaw +- 15 degrees), its middle 4.2 to 5.8 cm
     in front of the carcass once the drawer is open by ``drawer_target``; the plate's
     x/y on the table beside the opened drawer; the robot's rest pose plus small joint noise.
@@ -163,7 +187,7 @@ class DrawerPickOutEnv(RoboSeekTaskEnv):
                         "plate": {"center": ("center", "top")}}
     DERIVED_KEYPOINTS = {"drawer_cabinet": ("handle_open",), "banana": (), "plate": ()}
 
-    def __init__(self, *args, robot_uids: str = "piper", drawer_target: float = 0.18, handle_x: float = 0.45,
+    def __init__(self, *args, robot_uids: str = "piper", drawer_target: float = 0.18, handle_x: float = 0.47,
                  placement_jitter: tuple = (0.015, 0.03, 0.08), **kwargs):
         self.placement_jitter = tuple(map(float, placement_jitter))
         self.handle_x = float(handle_x)
@@ -182,7 +206,8 @@ class DrawerPickOutEnv(RoboSeekTaskEnv):
                      success=lambda e: e.drawer_opening >= e.drawer_target - 0.01, budget=100, motion=pull_motion,
                      doc="the drawer pulled open to drawer_target (within 1 cm)"),
             TaskStep("grasp_item", "banana", "grasp", "open_then_close", orient="top_down_across",
-                     reward=reward_grasp_item, success=lambda e: e.grasped(e.banana), budget=170,
+                     reward=reward_grasp_item, success=lambda e: e.grasped(e.banana), budget=260,
+                     motion=item_grasp_motion,
                      doc="the banana held in the gripper"),
             TaskStep("place_item", "plate", "center", "release", reward=reward_place_item,
                      success=lambda e: e.banana_on_plate & ~e.banana_in_drawer & ~e.grasped(e.banana), budget=150,
