@@ -272,8 +272,12 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         checks until ``step`` returns: ``evaluate``, the observation and the dense reward read the
         same state, and asked fresh each step they were most of the executor's time (measured:
         11 ms of a 13 ms control step, grasp_handle). Outside ``step`` nothing is memoised, so a
-        state set by hand (``set_state_dict``, ``set_qpos``) is always read anew."""
+        state set by hand (``set_state_dict``, ``set_qpos``) is always read anew. A non-finite
+        action is refused (a NaN joint target would poison the simulator's state for the episode)."""
         self._memo = None
+        if action is not None and not isinstance(action, dict) and not torch.isfinite(
+                common.to_tensor(action, device=self.device)).all():
+            raise ValueError(f"{self.SPEC.env_id}: the action has non-finite entries (NaN or inf): {action}")
         out = self._step_action_delayed(action)
         self._memo = {}
         return out
