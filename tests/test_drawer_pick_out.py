@@ -6,7 +6,6 @@ in tests/test_task_registry.py."""
 import math
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import sapien
 import torch

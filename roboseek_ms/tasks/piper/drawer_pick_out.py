@@ -14,7 +14,7 @@ from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, line, step_motion
 from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, surface_points
-from roboseek_ms.tasks.rewards import distance_to_box, distance_to_points
+from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import axis_angle_to_quat, quat_mul, quat_to_matrix, yaw_quat
