@@ -95,69 +95,102 @@ def _distractors(env):
     return f
 
 
+class TaskTrials:
+    """One evaluation's env, method and prior, run one trial at a time (``run(i)``: trial i, seed
+    ``cfg.seed + i``); :func:`evaluate_task` loops over it, ``roboseek benchmark`` calls it per
+    trial. A context manager: the env closes on exit."""
+
+    def __init__(self, cfg: EvalCmd):
+        check_env_id(cfg.env)
+        self.cfg = cfg
+        self.render = cfg.video is not None and cfg.video_trials > 0
+        if self.render:
+            require_render_device()
+        kw = {} if cfg.world != "proxy-real" else {"robot_gap": cfg.robot_gap}
+        self.env = make_task_env(cfg.env, cfg.robot, cfg.world, cfg.packages_dir if cfg.world == "sim" else None,
+                                 render=self.render, **kw)
+        self.built_at = time.time()
+        try:
+            u = self.env.unwrapped
+            self.method = load_method(cfg.method, attention=cfg.attention, reacher=cfg.reacher,
+                                      checkpoint=cfg.checkpoint, registration=cfg.registration)
+            self.prepared = self.method.prepare(cfg.env, cfg.robot, u.step_names)
+            self.file_pointer = FilePointer(cfg.prior_file, u.step_names) if cfg.prior_file is not None else None
+        except BaseException:
+            self.env.close()
+            raise
+        self.videos: list[str] = []
+
+    @property
+    def task_steps(self):
+        """The task's step table (names, gripper modes, budgets)."""
+        return self.env.unwrapped.task_steps
+
+    def run(self, i: int) -> dict:
+        """Trial ``i``: the trial's record as :func:`evaluate_task` reports it."""
+        cfg, env, u = self.cfg, self.env, self.env.unwrapped
+        seed = cfg.seed + i
+        env.reset(seed=seed)
+        frames: list[np.ndarray] = []
+        on_step = None
+        if self.render and i < cfg.video_trials:
+            frames.append(_frame(env))
+            on_step = lambda fr=frames: fr.append(_frame(env))  # noqa: E731
+        robot = robot_view(env, seed, on_step=on_step)
+        pointer = self.file_pointer or OraclePointer(
+            lambda st, e: step_keypoint_pose(u, st)[0][e].cpu().numpy(), lambda: true_camera(env),
+            cfg.pixel_noise, cfg.wrong_part_prob, _distractors(env), seed=seed)
+        truth, judged = {}, {}
+
+        def before(step, truth=truth):
+            truth[step.name] = step_keypoint_pose(u, step)[0][0].cpu()
+
+        def after(step, outcome, truth=truth, judged=judged):
+            err = float(torch.linalg.norm(torch.tensor(outcome.keypoint_pos[0]) - truth[step.name]))
+            judged[step.name] = {"success": bool(step.success(u)[0]), "keypoint_error_m": err,
+                                 "control_steps": int(outcome.steps[0]), "held": bool(outcome.held[0]),
+                                 "actuator_fraction": outcome.actuator_fraction}
+
+        try:
+            out, error = self.method.run_trial(robot, u.task_steps, pointer, TrialHooks(before, after)), None
+        except PerceptionFailure as e:  # the robot stops where its perception fails: the trial fails
+            out, error = {}, f"{type(e).__name__}: {e}"
+        info = u.get_info()
+        trial = {"seed": seed, "success": bool(info["success"][0]) and error is None, "error": error,
+                 "step_success": {k: v["success"] for k, v in judged.items()}, "steps": judged,
+                 "perceived": out.get("perceived", {}), "control_steps": int(u.elapsed_steps.max()),
+                 "world_draw": {k: u.world_params[k] for k in ("physics", "robot")}}
+        if frames:
+            path = write_video(frames, Path(cfg.video) / f"{cfg.method}_{cfg.world}_trial_{i:03d}.mp4")
+            trial["video"] = str(path)
+            self.videos.append(str(path))
+        return trial
+
+    def close(self) -> None:
+        self.env.close()
+
+    def __enter__(self) -> "TaskTrials":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def evaluate_task(cfg: EvalCmd) -> dict:
     from tqdm.auto import tqdm
 
-    check_env_id(cfg.env)
-    render = cfg.video is not None and cfg.video_trials > 0
-    if render:
-
-        require_render_device()
-    kw = {} if cfg.world != "proxy-real" else {"robot_gap": cfg.robot_gap}
-    env = make_task_env(cfg.env, cfg.robot, cfg.world, cfg.packages_dir if cfg.world == "sim" else None, render=render, **kw)
-    t0 = time.time()
-    trials, videos = [], []
-    try:
-        u = env.unwrapped
-        method = load_method(cfg.method, attention=cfg.attention, reacher=cfg.reacher, checkpoint=cfg.checkpoint,
-                             registration=cfg.registration)
-        prepared = method.prepare(cfg.env, cfg.robot, u.step_names)
-        file_pointer = FilePointer(cfg.prior_file, u.step_names) if cfg.prior_file is not None else None
+    trials = []
+    with TaskTrials(cfg) as tt:
+        u = tt.env.unwrapped
         bar = tqdm(range(cfg.trials), disable=not cfg.progress, desc=f"eval {cfg.method} {cfg.world}", unit="trial")
         for i in bar:
-            seed = cfg.seed + i
-            env.reset(seed=seed)
-            frames: list[np.ndarray] = []
-            on_step = None
-            if render and i < cfg.video_trials:
-                frames.append(_frame(env))
-                on_step = lambda fr=frames: fr.append(_frame(env))  # noqa: E731
-            robot = robot_view(env, seed, on_step=on_step)
-            pointer = file_pointer or OraclePointer(
-                lambda st, e: step_keypoint_pose(u, st)[0][e].cpu().numpy(), lambda: true_camera(env),
-                cfg.pixel_noise, cfg.wrong_part_prob, _distractors(env), seed=seed)
-            truth, judged = {}, {}
-
-            def before(step, truth=truth):
-                truth[step.name] = step_keypoint_pose(u, step)[0][0].cpu()
-
-            def after(step, outcome, truth=truth, judged=judged):
-                err = float(torch.linalg.norm(torch.tensor(outcome.keypoint_pos[0]) - truth[step.name]))
-                judged[step.name] = {"success": bool(step.success(u)[0]), "keypoint_error_m": err,
-                                     "control_steps": int(outcome.steps[0]), "held": bool(outcome.held[0]),
-                                     "actuator_fraction": outcome.actuator_fraction}
-
-            try:
-                out, error = method.run_trial(robot, u.task_steps, pointer, TrialHooks(before, after)), None
-            except PerceptionFailure as e:  # the robot stops where its perception fails: the trial fails
-                out, error = {}, f"{type(e).__name__}: {e}"
-            info = u.get_info()
-            trial = {"seed": seed, "success": bool(info["success"][0]) and error is None, "error": error,
-                     "step_success": {k: v["success"] for k, v in judged.items()}, "steps": judged,
-                     "perceived": out.get("perceived", {}), "control_steps": int(u.elapsed_steps.max()),
-                     "world_draw": {k: u.world_params[k] for k in ("physics", "robot")}}
-            if frames:
-                path = write_video(frames, Path(cfg.video) / f"{cfg.method}_{cfg.world}_trial_{i:03d}.mp4")
-                trial["video"] = str(path)
-                videos.append(str(path))
-            trials.append(trial)
+            trials.append(tt.run(i))
             bar.set_postfix(success=f"{np.mean([t['success'] for t in trials]):.2f}")
         world_params = {k: v for k, v in u.world_params.items() if k not in ("physics", "robot")}
-        prior = file_pointer.error_model() if file_pointer else {"kind": "oracle", "pixel_noise_px": cfg.pixel_noise,
-                                                                  "wrong_part_prob": cfg.wrong_part_prob}
-    finally:
-        env.close()
-    names = list(u.step_names)
+        prior = tt.file_pointer.error_model() if tt.file_pointer else {
+            "kind": "oracle", "pixel_noise_px": cfg.pixel_noise, "wrong_part_prob": cfg.wrong_part_prob}
+        names = list(u.step_names)
+        prepared, videos, t_built = tt.prepared, tt.videos, tt.built_at
     errs = {n: [t["steps"][n]["keypoint_error_m"] for t in trials if n in t["steps"]] for n in names}
     return {
         "command": "eval", "env": cfg.env, "robot": cfg.robot, "method": cfg.method, "world": cfg.world,
@@ -168,7 +201,7 @@ def evaluate_task(cfg: EvalCmd) -> dict:
         "keypoint_error_m": {n: {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))} for n, v in errs.items() if v},
         "prior": prior, "method_prepared": prepared, "world_params": world_params, "videos": videos,
         "rewards": read_attention_rewards(cfg.attention),
-        "wall_time_s": time.time() - t0,
+        "wall_time_s": time.time() - t_built,
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()},
         "trials": trials,
     }
@@ -195,4 +228,4 @@ def run_eval_cmd(cfg: EvalCmd) -> dict:
     return rep
 
 
-__all__ = ["EvalCmd", "evaluate_task", "run_eval_cmd", "summary"]
+__all__ = ["EvalCmd", "TaskTrials", "evaluate_task", "run_eval_cmd", "summary"]
