@@ -141,6 +141,14 @@ def run_eval(cfg) -> int:
     return 0
 
 
+def run_benchmark(cfg, argv: list[str] | None = None) -> int:
+    from roboseek_ms.eval.benchmark import run_benchmark as bench
+    from roboseek_ms.eval.benchmark import summary
+
+    print(summary(bench(cfg, argv=list(sys.argv[1:] if argv is None else argv))))
+    return 0
+
+
 def run_pipeline(cfg) -> int:
     from roboseek_ms.eval.pipeline import run_pipeline, summary
 
@@ -169,6 +177,7 @@ def run_check(_: Check) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     from roboseek_ms.eval.actuator import EvalActuatorConfig
+    from roboseek_ms.eval.benchmark import BenchmarkCmd
     from roboseek_ms.eval.pipeline import PipelineCmd
     from roboseek_ms.eval.replay import ReplayCmd
     from roboseek_ms.eval.task import EvalCmd
@@ -192,6 +201,7 @@ def main(argv: list[str] | None = None) -> int:
             "eval": EvalCmd,
             "pipeline": PipelineCmd,
             "replay": ReplayCmd,
+            "benchmark": BenchmarkCmd,
         },
         args=argv,
         prog="roboseek",
@@ -203,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {Render: run_render, Demo: run_demo, Check: run_check, TrainConfig: run_train,
                 EvalActuatorConfig: run_eval_actuator, PackageActuator: run_package,
                 CemCmd: run_cem, RewardGenCmd: run_reward_gen, EvalCmd: run_eval, PipelineCmd: run_pipeline, ReplayCmd: run_replay,
+                BenchmarkCmd: lambda c: run_benchmark(c, argv),
                 **{c: run for c, run in REAL2SIM.values()}}
     try:
         return handlers[type(cmd)](cmd)
