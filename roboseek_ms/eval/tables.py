@@ -156,7 +156,7 @@ def _bar_chart(path: Path, bars: list[dict], title: str) -> None:
         p = b["k"] / b["n"]
         lo, hi = wilson(b["k"], b["n"])
         ax.bar(i, 100 * p, color="tab:blue", width=0.6, label="ours (95 % Wilson)" if i == 0 else None)
-        ax.errorbar(i, 100 * p, yerr=[[100 * (p - lo)], [100 * (hi - p)]], color="k", capsize=4)
+        ax.errorbar(i, 100 * p, yerr=[[max(0.0, 100 * (p - lo))], [max(0.0, 100 * (hi - p))]], color="k", capsize=4)
         if b["paper"] is not None:
             ax.scatter(i, b["paper"], marker="D", color="tab:red", zorder=3,
                        label="paper" if not any(x["paper"] is not None for x in bars[:i]) else None)
@@ -188,7 +188,8 @@ def _fig5_chart(path: Path, series: dict) -> None:
         for j, (label, steps) in enumerate(methods.items()):
             xs = [i + (j - (len(methods) - 1) / 2) * width for i in range(len(steps))]
             ks = [k for _, k, _ in steps]
-            err = [[k - n * wilson(k, n)[0] for _, k, n in steps], [n * wilson(k, n)[1] - k for _, k, n in steps]]
+            err = [[max(0.0, k - n * wilson(k, n)[0]) for _, k, n in steps],
+                   [max(0.0, n * wilson(k, n)[1] - k) for _, k, n in steps]]
             ax.bar(xs, ks, width=width, label=f"{label} (n={steps[0][2]})")
             ax.errorbar(xs, ks, yerr=err, fmt="none", color="k", capsize=3)
         ax.set_xticks(range(len(names)), names, rotation=20, fontsize=8)
