@@ -14,7 +14,7 @@ import pytest
 
 from roboseek_ms.eval.benchmark import BenchmarkCmd, method_config, plan, run_benchmark
 from roboseek_ms.eval.store import STORE_NAME, CellKey, StepInfo, Store, config_hash, step_rows, trial_failure_cause
-from roboseek_ms.eval.tables import wilson, write_tables
+from roboseek_ms.eval.tables import wilson
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "RoboSeek-DrawerPlacing-v1"
@@ -128,9 +128,9 @@ def test_tables_are_regenerated_from_the_store_alone(tmp_path):
     assert float(t1[0]["ci_low"]) == pytest.approx(wilson(3, 4)[0], abs=1e-4)
     t2 = {(r["task"], r["column"]): r for r in csv.DictReader(open(out / "table2.csv"))}
     assert (t2[(TASK, "sim")]["k"], t2[(TASK, "sim")]["n"]) == ("2", "2")
-    assert t2[(TASK, "w/o DR")]["roboseek"].startswith("missing")
-    assert t2[("RoboSeek-PourMilk-v1", "real")]["paper"] == "90 %"
-    assert t2[("RoboSeek-PourMilk-v1", "real")]["roboseek"].startswith("missing")
+    assert t2[(TASK, "proxy-real w/o DR")]["roboseek"].startswith("missing")
+    assert t2[("RoboSeek-PourMilk-v1", "proxy-real")]["paper"] == "90 %"
+    assert t2[("RoboSeek-PourMilk-v1", "proxy-real")]["roboseek"].startswith("missing")
     f5 = {(r["method"], r["step"]): r for r in csv.DictReader(open(out / "fig5.csv"))}
     assert (f5[("roboseek", "grasp_banana")]["successes"], f5[("roboseek", "grasp_banana")]["trials"]) == ("3", "4")
     assert (f5[("planner", "open_drawer")]["successes"], f5[("planner", "grasp_banana")]["successes"]) == ("4", "1")

@@ -30,9 +30,9 @@ PAPER_REAL = {("DrawerPlacing", "kinova_gen3"): 80, ("DrawerPlacing", "piper"): 
 PAPER_TABLE2 = {("Barbecue", "kinova_gen3"): (90, 70, 20, 30), ("PourMilk", "kinova_gen3"): (95, 90, 50, 45),
                 ("ScoopCereal", "kinova_gen3"): (90, 75, 40, 40), ("PourFood", "kinova_gen3"): (80, 60, 20, 35)}
 """The paper's Table 2: sim, real, real w/o DR, real w/o TE, % success."""
-TABLE2_COLUMNS = (("sim", "full", "sim"), ("proxy-real", "full", "real"), ("proxy-real", "no-dr", "w/o DR"),
-                  ("proxy-real", "no-te", "w/o TE"))
-"""(our world, our variant, the paper's column)."""
+TABLE2_COLUMNS = (("sim", "full", "sim"), ("proxy-real", "full", "proxy-real"),
+                  ("proxy-real", "no-dr", "proxy-real w/o DR"), ("proxy-real", "no-te", "proxy-real w/o TE"))
+"""(our world, our variant, the column: the paper's sim, real, w/o DR, w/o TE in that order)."""
 
 
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -149,7 +149,7 @@ def _bar_chart(path: Path, bars: list[dict], title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.3 * len(bars) + 1.5), 3.6))
+    fig, ax = plt.subplots(figsize=(max(5.5, 1.3 * len(bars) + 1.5), 3.8))
     if not bars:
         ax.text(0.5, 0.5, "no stored cells", ha="center", va="center", transform=ax.transAxes)
     for i, b in enumerate(bars):
@@ -161,11 +161,13 @@ def _bar_chart(path: Path, bars: list[dict], title: str) -> None:
             ax.scatter(i, b["paper"], marker="D", color="tab:red", zorder=3,
                        label="paper" if not any(x["paper"] is not None for x in bars[:i]) else None)
     ax.set_xticks(range(len(bars)), [b["label"] for b in bars], fontsize=8)
-    ax.set_ylim(0, 105)
+    ax.set_xlim(-0.75, max(len(bars), 1) - 0.25)
+    ax.set_ylim(0, 125)
+    ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("success %")
     ax.set_title(title, fontsize=10)
     if bars:
-        ax.legend(fontsize=8, loc="lower right")
+        ax.legend(fontsize=8, loc="upper right", ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -193,9 +195,11 @@ def _fig5_chart(path: Path, series: dict) -> None:
             ax.bar(xs, ks, width=width, label=f"{label} (n={steps[0][2]})")
             ax.errorbar(xs, ks, yerr=err, fmt="none", color="k", capsize=3)
         ax.set_xticks(range(len(names)), names, rotation=20, fontsize=8)
+        n_max = max(st[0][2] for st in methods.values())
+        ax.set_ylim(0, 1.3 * n_max)
         ax.set_ylabel("successful trials")
         ax.set_title(f"{task_name(task)} ({robot}), proxy-real", fontsize=10)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper right", ncol=len(methods))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -223,8 +227,8 @@ def write_tables(store: Store, out: Path) -> dict[str, Path]:
     for name, header, rows in (("table1", h1, r1), ("table2", h2, r2), ("fig5", h5, r5)):
         _write_csv(out / f"{name}.csv", header, rows)
         paths[f"{name}.csv"] = out / f"{name}.csv"
-    _bar_chart(out / "table1.png", b1, "Table 1: roboseek, proxy-real (bars) vs the paper's real robot (diamonds)")
-    _bar_chart(out / "table2.png", b2, "Table 2: roboseek per world / ablation vs the paper")
+    _bar_chart(out / "table1.png", b1, "Table 1: roboseek in proxy-real (bars), the paper's real robot (diamonds)")
+    _bar_chart(out / "table2.png", b2, "Table 2: roboseek per world and ablation, the paper's (diamonds)")
     _fig5_chart(out / "fig5.png", s5)
     for n in ("table1", "table2", "fig5"):
         paths[f"{n}.png"] = out / f"{n}.png"
