@@ -12,7 +12,9 @@ local processes (spawned; each builds its own env); the main process alone write
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -186,6 +188,18 @@ _WORKER: _TrialRunner | None = None
 """A worker process's runner (one per spawned process, so that its env is built once per cell)."""
 
 
+def _exit_with_parent(parent: int) -> None:
+    """A worker's watchdog: a benchmark killed with -9 takes its workers with it (they would
+    otherwise run their queued trials into a closed pipe)."""
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _worker_trial(cmd: EvalCmd, i: int):
     global _WORKER
     if _WORKER is None:
@@ -227,7 +241,8 @@ def run_cells(cfg: BenchmarkCmd, store: Store, cells: list[CellPlan], run_id: in
             finally:
                 runner.close()
         else:
-            with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+            with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
+                                     initargs=(os.getpid(),)) as pool:
                 futures = {pool.submit(_worker_trial, c.cmd, i): (c, cid) for c, cid, i in todo}
                 for f in as_completed(futures):
                     c, cid = futures[f]
