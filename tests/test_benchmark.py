@@ -240,3 +240,15 @@ def test_workers_give_the_rows_of_one_process(tmp_path):
                                     "ORDER BY t.seed, s.idx").fetchall()
         con.close()
     assert len(rows[1]) == 15 and rows[1] == rows[2]
+
+
+def test_the_command_names_the_flag_at_fault(tmp_path, capsys):
+    from roboseek_ms.cli import main
+
+    for args, says in ((["--variants", "no-te"], "--variants no-te"), (["--trials", "0"], "--trials")):
+        with pytest.raises(SystemExit) as e:  # refused while the flags are parsed
+            main(["benchmark", "--out", str(tmp_path), *args])
+        assert e.value.code == 2
+        assert says in " ".join(capsys.readouterr().err.split())
+    assert main(["benchmark", "--out", str(tmp_path / "none"), "--tables-only"]) == 2
+    assert "no benchmark store" in capsys.readouterr().err
