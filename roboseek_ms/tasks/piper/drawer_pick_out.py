@@ -129,8 +129,9 @@ REWARD_STATE = (
 
 @state_reward(REWARD_STATE)
 def reward_grasp_handle(s):
-    """Held, plus a kernel of the fingers' distance to the drawer."""
-    return s.grasped("drawer").float() + 0.5 * (1 - torch.tanh(s.tcp_to_surface("drawer") / 0.05))
+    """Held, plus an exponential kernel of the fingers' distance to the drawer."""
+    held = s.grasped("drawer").float()
+    return held + 0.5 * torch.exp(-s.tcp_to_surface("drawer") / 0.03)
 
 
 @state_reward(REWARD_STATE)
@@ -141,8 +142,9 @@ def reward_open_drawer(s):
 
 @state_reward(REWARD_STATE)
 def reward_grasp_item(s):
-    """Held, plus a kernel of the fingers' distance to the banana."""
-    return s.grasped("banana").float() + 0.5 * (1 - torch.tanh(s.tcp_to_surface("banana") / 0.05))
+    """Held, plus an exponential kernel of the fingers' distance to the banana."""
+    held = s.grasped("banana").float()
+    return held + 0.5 * torch.exp(-s.tcp_to_surface("banana") / 0.03)
 
 
 @state_reward(REWARD_STATE)
