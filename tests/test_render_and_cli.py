@@ -7,6 +7,8 @@ import sys
 import numpy as np
 import pytest
 
+from roboseek_ms.tasks.registry import env_ids
+
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 ROBOSEEK = [sys.executable, "-m", "roboseek_ms.cli"]
 
@@ -61,7 +63,8 @@ def test_maniskill_demo_tool_runs_our_id(tmp_path):
     "args,message",
     [
         (["render", "--robot", "ur5"], "unknown robot uid 'ur5'; valid: ['kinova_gen3', 'piper']"),
-        (["render", "--env", "Nope-v1"], "unknown env id 'Nope-v1'; valid: ['RoboSeek-DrawerPlacing-v1', 'RoboSeek-Reach-v1']"),
+        # every registered id, in order (the registry's; Reach and the tasks among them)
+        (["render", "--env", "Nope-v1"], f"unknown env id 'Nope-v1'; valid: {env_ids()}"),
         (["render", "--policy", "magic"], "unknown policy 'magic'"),
         (["render", "--out", "video.avi"], "--out must name an .mp4 file"),
     ],
