@@ -11,6 +11,8 @@ import os
 
 import numpy as np
 import trimesh
+import torch
+from mani_skill.utils.structs.pose import Pose
 from scipy.spatial.transform import Rotation
 
 DOWN_QUAT = (0.0, 1.0, 0.0, 0.0)
@@ -94,3 +96,33 @@ class DrawerModel:
         x = np.cross(y, z)
         qx, qy, qz, qw = Rotation.from_matrix(np.stack([x, y, z], -1)).as_quat()
         return (float(qw), float(qx), float(qy), float(qz))
+
+
+class DrawerTask:
+    """What a task with a drawer cabinet and a banana shares (Drawer Placing, Drawer Pick-Out): the
+    drawer's opening read and set, and its pull axis in the world. Expects ``cabinet``,
+    ``drawer_link``, ``_drawer_qidx``, ``drawer_model`` and ``banana`` on the task env."""
+
+    @property
+    def drawer_opening(self) -> torch.Tensor:
+        return self.cabinet.get_qpos()[:, self._drawer_qidx]
+
+    def set_drawer_opening(self, opening, carry_banana: bool = False) -> None:
+        """Teleport the drawer to ``opening`` metres (scalar or [N]), at rest; with
+        ``carry_banana`` the banana moves with it (scripted states and tests)."""
+        q = torch.as_tensor(opening, dtype=torch.float32, device=self.device).reshape(-1).expand(self.num_envs)
+        before = self.drawer_link.pose.p.clone()
+        qpos = self.cabinet.get_qpos().clone()
+        qpos[:, self._drawer_qidx] = q
+        self.cabinet.set_qpos(qpos)
+        self.cabinet.set_qvel(torch.zeros_like(qpos))
+        if carry_banana:
+            shift = self.drawer_link.pose.p - before
+            pose = self.banana.pose
+            self.banana.set_pose(Pose.create_from_pq(p=pose.p + shift, q=pose.q))
+            self.banana.set_linear_velocity(torch.zeros(self.num_envs, 3, device=self.device))
+            self.banana.set_angular_velocity(torch.zeros(self.num_envs, 3, device=self.device))
+
+    def _drawer_axis_world(self) -> torch.Tensor:
+        rot = self.drawer_link.pose.to_transformation_matrix()[:, :3, :3]
+        return rot @ torch.as_tensor(self.drawer_model.axis, dtype=torch.float32, device=self.device)

@@ -12,7 +12,7 @@ from roboseek_ms.rewardgen.runtime import Quantity, state_reward
 from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, Waypoint, approach_axis, line
-from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, surface_points
+from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, DrawerTask, surface_points
 from roboseek_ms.tasks.rewards import distance_to_box, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
@@ -110,7 +110,7 @@ def reward_close_drawer(s):
 
 
 @register_env(ENV_ID, max_episode_steps=1200)
-class DrawerPlacingEnv(RoboSeekTaskEnv):
+class DrawerPlacingEnv(DrawerTask, RoboSeekTaskEnv):
     """
     **Task description:** the Kinova Gen3 opens the cabinet's drawer by its handle, picks the
     banana off the table, places it in the drawer and pushes the drawer shut.
@@ -237,30 +237,6 @@ class DrawerPlacingEnv(RoboSeekTaskEnv):
         return face + PUSH_HEIGHT * up, q_down
 
     # ------------------------------------------------------------------ state
-    @property
-    def drawer_opening(self) -> torch.Tensor:
-        return self.cabinet.get_qpos()[:, self._drawer_qidx]
-
-    def set_drawer_opening(self, opening, carry_banana: bool = False) -> None:
-        """Teleport the drawer to ``opening`` metres (scalar or [N]), at rest; with
-        ``carry_banana`` the banana moves with it (scripted states and tests)."""
-        q = torch.as_tensor(opening, dtype=torch.float32, device=self.device).reshape(-1).expand(self.num_envs)
-        before = self.drawer_link.pose.p.clone()
-        qpos = self.cabinet.get_qpos().clone()
-        qpos[:, self._drawer_qidx] = q
-        self.cabinet.set_qpos(qpos)
-        self.cabinet.set_qvel(torch.zeros_like(qpos))
-        if carry_banana:
-            shift = self.drawer_link.pose.p - before
-            pose = self.banana.pose
-            self.banana.set_pose(Pose.create_from_pq(p=pose.p + shift, q=pose.q))
-            self.banana.set_linear_velocity(torch.zeros(self.num_envs, 3, device=self.device))
-            self.banana.set_angular_velocity(torch.zeros(self.num_envs, 3, device=self.device))
-
-    def _drawer_axis_world(self) -> torch.Tensor:
-        rot = self.drawer_link.pose.to_transformation_matrix()[:, :3, :3]
-        return rot @ torch.as_tensor(self.drawer_model.axis, dtype=torch.float32, device=self.device)
-
     def tcp_to_surface(self, which: str) -> torch.Tensor:
         """[N] m from the TCP to the nearest point of the drawer's moving link or the banana."""
         entity = self.drawer_link if which == "drawer" else self.banana
