@@ -13,15 +13,15 @@ seam near the start). Keypoints on what the hand holds are assumed rigidly attac
   / 20`` plus ``0.2 clip(|q_ik - q_reset|, 0, 3)`` (3 where IK fails), for grasp stages
   ``10 (1 - approach . [0, 0, -1])`` (ReKep's hard-coded top-down preference; our TCP's approach
   axis is z), constraints ``200 sum max(0, f)`` over the stage's sub-goal and path constraints.
-  First solve of a stage: ``dual_annealing`` with an SLSQP local search; later: SLSQP warm-started
-  from the last successful solution. Success: every violation <= ``CONSTRAINT_TOLERANCE`` and IK
+  First solve of a stage: ``dual_annealing`` with an SLSQP local search, then SLSQP from its best
+  point; later: SLSQP warm-started from the last successful solution. Success: every violation <= ``CONSTRAINT_TOLERANCE`` and IK
   feasible.
 - :class:`PathSolver`: ``clip(ceil(max(dpos / 0.20, drot / 0.78)), 3, 6)`` control poses from the
   current to the sub-goal pose (the interior ones are the variables), densely interpolated at
   2 cm / 0.10 rad; collision ``0.5 sum max(0, 0.20 - d)`` over the interior dense poses, path
   length ``4 (pos + rot)``, IK ``20 descents / 20`` per control pose, path constraints ``200 sum
-  max(0, f)`` over every dense pose. First solve: ``dual_annealing`` without local search; later:
-  SLSQP warm-started. The result is spline-interpolated at 5 cm / 0.34 rad.
+  max(0, f)`` over every dense pose. First solve: ``dual_annealing`` without local search, then
+  SLSQP from its best point; later: SLSQP warm-started. The result is spline-interpolated at 5 cm / 0.34 rad.
 
 What differs from ReKep (``docs/baselines.md``): the IK is the project's damped least squares
 (:mod:`roboseek_ms.agents.kinematics`) counted in iterations to converge, not Lula's CCD; the
@@ -232,7 +232,7 @@ class Problem:
     subgoal_constraints: Sequence[Callable] = ()
     path_constraints: Sequence[Callable] = ()
     is_grasp_stage: bool = False
-    scene: Scene = field(default_factory=Scene)
+    obstacles: Scene = field(default_factory=Scene)
     bounds_min: np.ndarray = field(default_factory=lambda: np.array([0.0, -0.7, 0.0]))
     bounds_max: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.7, 0.8]))
 
@@ -269,7 +269,7 @@ class SubgoalSolver:
         pos, rot = space.from_x(x)
         T = pose_matrix(pos, rot)
         kps = transform_keypoints(T, pr.keypoints, pr.movable, pr.T_now)
-        out = {"collision": w["collision"] * pr.scene.collision(T, w["collision_threshold"]),
+        out = {"collision": w["collision"] * pr.obstacles.collision(T, w["collision_threshold"]),
                "reg": w["reg_pos"] * float(np.linalg.norm(pos - pr.tcp_pos)) + w["reg_pos"] * w["reg_rot"] * angle_between(rot, pr.tcp_rot)}
         ik = self.reach([T])[0]
         reset = min(max(float(np.linalg.norm(ik.q - self.reach.rest)), 0.0), 3.0) if ik.success and hasattr(self.reach, "rest") else (
@@ -290,20 +290,24 @@ class SubgoalSolver:
         def cost(x):
             return float(sum(v for k, v in self.terms(x, pr, space).items() if not k.startswith("_")))
 
-        x0 = space.to_x(pr.tcp_pos, pr.tcp_rot) if self.last_x is None else self.last_x
+        warm = self.last_x is not None
+        x0 = space.to_x(pr.tcp_pos, pr.tcp_rot) if not warm else space.to_x(*self.last_x)
         bounds = [(-1.0, 1.0)] * 6
         local = {"method": "SLSQP", "bounds": bounds, "options": {"maxiter": self.budget.local_maxiter}}
-        if self.last_x is None:
-            r = dual_annealing(cost, bounds, x0=x0, maxfun=self.budget.subgoal_maxfun, seed=self.seed,
+        nfev = 0
+        if not warm:  # global, then (below) SLSQP from its best point: with a budget this far below
+            # ReKep's 5000 evaluations the annealer's own local searches are cut short
+            g = dual_annealing(cost, bounds, x0=x0, maxfun=self.budget.subgoal_maxfun, seed=self.seed,
                                minimizer_kwargs=local)
-        else:
-            r = minimize(cost, x0, **local)
+            x0, nfev = g.x, g.nfev
+        r = minimize(cost, x0, **local)
+        r.nfev += nfev
         x = np.clip(r.x, -1, 1)
         t = self.terms(x, pr, space)
         ok = t["_violation"] <= CONSTRAINT_TOLERANCE and t["_ik_success"]
-        if ok:
-            self.last_x = x
         pos, rot = space.from_x(x)
+        if ok:  # kept as a world pose: the next problem's normalisation is about its own TCP
+            self.last_x = (pos, rot)
         return SubgoalResult(pos, rot, bool(ok), float(r.fun),
                              {k: (round(v, 5) if isinstance(v, float) else v) for k, v in t.items()} | {"nfev": int(r.nfev)})
 
@@ -365,7 +369,7 @@ class PathSolver:
         mats = dr.as_matrix()
         col = 0.0
         for k in range(1, len(dp) - 1):
-            col += pr.scene.collision(_T(dp[k], mats[k]), w["collision_threshold"])
+            col += pr.obstacles.collision(_T(dp[k], mats[k]), w["collision_threshold"])
         length = float(np.linalg.norm(np.diff(dp, axis=0), axis=-1).sum()
                        + sum(angle_between(dr[k], dr[k + 1]) for k in range(len(dp) - 1)))
         iks = self.reach([pose_matrix(p, r) for p, r in zip(ps[1:-1], rs[1:-1])]) if len(ps) > 2 else []
@@ -385,8 +389,8 @@ class PathSolver:
         space = pr.space()
         n = control_count(pr.tcp_pos, pr.tcp_rot, goal_pos, goal_rot)
         n_int = n - 2
-        if self.last_x is not None and len(self.last_x) == 6 * n_int:
-            x0 = self.last_x
+        if self.last_x is not None and len(self.last_x) == n_int:
+            x0 = np.concatenate([space.to_x(p, r) for p, r in self.last_x])
         else:  # the straight line
             dp, dr = dense_poses([pr.tcp_pos, goal_pos], [pr.tcp_rot, goal_rot], step=(1e9, 1e9))
             ts = np.linspace(0, 1, n)[1:-1]
@@ -399,17 +403,17 @@ class PathSolver:
 
         bounds = [(-1.0, 1.0)] * (6 * n_int)
         if self.last_x is None:
-            r = dual_annealing(cost, bounds, x0=x0, maxfun=self.budget.path_maxfun, seed=self.seed, no_local_search=True)
-        else:
-            r = minimize(cost, x0, method="SLSQP", bounds=bounds, options={"maxiter": self.budget.local_maxiter})
+            g = dual_annealing(cost, bounds, x0=x0, maxfun=self.budget.path_maxfun, seed=self.seed, no_local_search=True)
+            x0 = g.x if g.fun <= cost(x0) else x0
+        r = minimize(cost, x0, method="SLSQP", bounds=bounds, options={"maxiter": self.budget.local_maxiter})
         x = np.clip(r.x, -1, 1)
         if cost(x) > cost(x0):  # never worse than where it started
             x = x0
         t = self.terms(x, pr, space, goal_pos, goal_rot)
         ok = t["_violation"] <= CONSTRAINT_TOLERANCE
-        if ok:
-            self.last_x = x
         ps, rs = self._controls(x, pr, space, goal_pos, goal_rot)
+        if ok:
+            self.last_x = list(zip(ps[1:-1], rs[1:-1]))
         pos, rot = spline_path(ps, rs)
         return PathResult(pos, rot, bool(ok), float(cost(x)),
                           {k: (round(v, 5) if isinstance(v, float) else v) for k, v in t.items()} | {"controls": n})
@@ -434,13 +438,19 @@ def spline_path(ps: Sequence[np.ndarray], rs: Sequence[Rotation], step=OUTPUT_ST
     seg = np.linalg.norm(np.diff(ps, axis=0), axis=-1)
     ang = np.array([angle_between(rs[i], rs[i + 1]) for i in range(len(rs) - 1)])
     s = np.concatenate([[0.0], np.cumsum(np.maximum(seg / step[0], ang / step[1]) + 1e-6)])
-    n = max(1, int(math.ceil(s[-1])))
-    ts = np.linspace(0.0, s[-1], n + 1)[1:]
     k = min(3, len(ps) - 1)
-    pos = make_interp_spline(s, ps, k=k)(ts)
-    rot = RotationSpline(s, Rotation.from_quat(quats))(ts)
+    pspline, rspline = make_interp_spline(s, ps, k=k), RotationSpline(s, Rotation.from_quat(quats))
+    n = max(1, int(math.ceil(s[-1])))
+    for _ in range(64):  # the spline's arc is longer than its chords: more samples until they are close enough
+        ts = np.linspace(0.0, s[-1], n + 1)
+        pos, rot = pspline(ts), rspline(ts)
+        gap = np.linalg.norm(np.diff(pos, axis=0), axis=-1)
+        turn = (rot[:-1].inv() * rot[1:]).magnitude()
+        if gap.max() <= step[0] and turn.max() <= step[1]:
+            break
+        n += 1
     pos[-1] = ps[-1]
-    return pos, rot
+    return pos[1:], rot[1:]
 
 
 __all__ = ["BACKTRACK_TOLERANCE", "CONSTRAINT_TOLERANCE", "PATH_WEIGHTS", "SUBGOAL_WEIGHTS", "IKResult", "PathResult",

@@ -6,7 +6,8 @@ Every trial is the harness's (:class:`~roboseek_ms.eval.task.TaskTrials`, what `
 runs): the same seeds (trial i of every cell uses ``--seed + i``), prior, noise, budgets and judge
 for every method, under the boundary. Trials are stored as they finish; a killed run resumes where
 it stopped, and a cell whose trials are all stored is read back. ``--workers N`` runs trials in N
-local processes (spawned; each builds its own env); the main process alone writes the store.
+local processes (spawned; each builds its own env), ``--ray ADDRESS`` as Ray tasks on an existing Ray
+cluster (the optional ``ray`` extra, imported only then); the main process alone writes the store.
 """
 
 from __future__ import annotations
@@ -63,6 +64,11 @@ class BenchmarkCmd:
     seed: int = 10_000
     workers: PositiveInt = 1
     """Local processes that run trials (spawned; each builds its own env)."""
+    ray: str | None = None
+    """Run the trials as Ray tasks on an existing Ray cluster at this address (``host:port``,
+    ``ray://host:port``, ``auto``; ``local`` starts a fresh local instance); one CPU per task,
+    each Ray worker builds its own env. Needs the ``ray`` extra (``pip install roboseek-ms[ray]``);
+    replaces --workers."""
     attention: Path | None = None
     """roboseek's attention file (``roboseek pipeline``'s); without one roboseek is skipped."""
     packages_dir: Path | None = None
@@ -95,6 +101,10 @@ class BenchmarkCmd:
             check_env_id(t)
         for r in self.robots:
             check_robot_uid(r)
+        if self.ray is not None and not str(self.ray).strip():
+            raise ValueError("--ray: give the Ray cluster's address (host:port, ray://host:port, auto or local)")
+        if self.ray is not None:
+            import_ray()
         if self.attention is not None and not Path(self.attention).is_file():
             raise FileNotFoundError(f"--attention {self.attention}: no such file")
 
@@ -207,6 +217,36 @@ def _worker_trial(cmd: EvalCmd, i: int):
     return _WORKER(cmd, i)
 
 
+def import_ray():
+    """Ray, imported only when --ray is given (an optional extra)."""
+    try:
+        import ray
+    except ImportError as e:
+        raise ValueError(f"--ray: Ray is not installed ({e}); install the extra: pip install 'roboseek-ms[ray]'") from None
+    return ray
+
+
+def _run_on_ray(address: str, todo: list, store_one) -> None:
+    """Every trial of ``todo`` as a Ray task (one CPU each) on the cluster at ``address``; the
+    results are stored here, in the driver, as they finish."""
+    ray = import_ray()
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(_worker_trial)
+        refs = {task.remote(c.cmd, i): (c, cid) for c, cid, i in todo}
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                c, cid = refs[ref]
+                store_one(c, cid, ray.get(ref))
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def run_cells(cfg: BenchmarkCmd, store: Store, cells: list[CellPlan], run_id: int, git_rev: str, log=print) -> dict:
     """Run every stored-missing trial of ``cells`` into ``store``; returns counts."""
     from tqdm.auto import tqdm
@@ -233,7 +273,9 @@ def run_cells(cfg: BenchmarkCmd, store: Store, cells: list[CellPlan], run_id: in
         bar.set_postfix(cell=f"{c.key.method}/{c.key.world}", success=int(trial["success"]))
 
     try:
-        if cfg.workers == 1 or len(todo) <= 1:
+        if cfg.ray is not None and todo:
+            _run_on_ray(cfg.ray, todo, store_one)
+        elif cfg.workers == 1 or len(todo) <= 1:
             runner = _TrialRunner()
             try:
                 for c, cid, i in todo:

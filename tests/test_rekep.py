@@ -1,0 +1,205 @@
+"""The ReKep-style baseline (baselines/rekep): its solvers on hand-made constraints (no simulator),
+its constraint programs (ReKep's file format, checked), one step in the library world with
+oracle keypoints (an upper bound), and the boundary in proxy-real."""
+
+import ast
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from baselines.rekep.program import ProgramError, load_program, program_dir
+from baselines.rekep.solver import (CONSTRAINT_TOLERANCE, IKResult, PathSolver, Problem, Scene, SolverBudget,
+                                    SubgoalSolver, dense_poses, transform_keypoints)
+
+ROOT = Path(__file__).resolve().parents[1]
+DOWN = Rotation.from_euler("x", np.pi)  # the TCP pointing down
+
+
+class FreeReach:
+    """Every pose reachable in 0 descents (the solvers' reachability, without a robot)."""
+
+    max_iters = 20
+    rest = np.zeros(7)
+
+    def __call__(self, Ts):
+        return [IKResult(True, 0, np.zeros(7)) for _ in Ts]
+
+
+def _problem(**kw):
+    base = dict(tcp_pos=np.array([0.4, -0.1, 0.3]), tcp_rot=DOWN, keypoints=np.array([[0.5, 0.05, 0.1], [0.45, -0.1, 0.28]]),
+                movable=np.array([False, False]))
+    return Problem(**{**base, **kw})
+
+
+# ---------------------------------------------------------------- solvers
+def test_subgoal_solver_satisfies_a_hand_made_constraint_set():
+    above = lambda ee, k: np.linalg.norm(ee - (k[0] + np.array([0.0, 0.0, 0.10]))) - 0.015  # 10 cm above kp 0, 1.5 cm
+    not_past = lambda ee, k: ee[0] - 0.49  # and x at most 0.49 (1 cm short of straight above it)
+    pr = _problem(subgoal_constraints=[above, not_past])
+    res = SubgoalSolver(FreeReach(), SolverBudget(subgoal_maxfun=300, local_maxiter=60)).solve(pr)
+    assert res.success, res.debug
+    assert above(res.pos, pr.keypoints) <= CONSTRAINT_TOLERANCE and not_past(res.pos, pr.keypoints) <= CONSTRAINT_TOLERANCE
+    # ... and nowhere further than it must be: the regulariser keeps it near the current pose
+    assert np.linalg.norm(res.pos - np.array([0.49, 0.05, 0.2])) < 0.02
+    assert res.rot.inv().__mul__(DOWN).magnitude() < 0.1
+
+
+def test_subgoal_solver_moves_a_held_keypoint_with_the_hand():
+    # keypoint 1 is held 2 cm below the TCP; it is to go to (0.6, 0.1, 0.15)
+    kp = np.array([[0.5, 0.05, 0.1], [0.4, -0.1, 0.28]])
+    target = np.array([0.6, 0.1, 0.15])
+    at = lambda ee, k: np.linalg.norm(k[1] - target)
+    pr = _problem(keypoints=kp, movable=np.array([False, True]), subgoal_constraints=[at])
+    res = SubgoalSolver(FreeReach(), SolverBudget(subgoal_maxfun=300)).solve(pr)
+    assert res.success, res.debug
+    T_new = np.eye(4)
+    T_new[:3, :3], T_new[:3, 3] = res.rot.as_matrix(), res.pos
+    moved = transform_keypoints(T_new, kp, pr.movable, pr.T_now)
+    assert np.linalg.norm(moved[1] - target) < 1e-3
+    assert np.allclose(moved[0], kp[0])  # what is not held stays
+
+
+def test_path_solver_keeps_a_path_constraint_the_straight_line_breaks():
+    # from y = -0.2 to y = +0.2 at the same height, at least 8 cm (in x-y) from a keypoint midway
+    kp = np.array([[0.4, 0.0, 0.2]])
+    away = lambda ee, k: 0.08 - np.linalg.norm(ee[:2] - k[0][:2])
+    start, goal = np.array([0.4, -0.2, 0.2]), np.array([0.4, 0.2, 0.2])
+    pr = Problem(start, DOWN, kp, np.array([False]), path_constraints=[away])
+    straight, _ = dense_poses([start, goal], [DOWN, DOWN])
+    assert max(away(p, kp) for p in straight) > 0.07  # the line goes through it
+    res = PathSolver(FreeReach(), SolverBudget(path_maxfun=300)).solve(pr, goal, DOWN)
+    assert res.success, res.debug
+    assert np.allclose(res.positions[-1], goal)
+    assert max(away(p, kp) for p in res.positions) <= 0.01  # the executed waypoints go round it
+    assert np.linalg.norm(np.diff(np.vstack([start, res.positions]), axis=0), axis=-1).max() <= 0.0501
+
+
+def test_collision_cost_is_the_hinged_distance_to_the_cloud():
+    scene = Scene(np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.3]]))
+    T = np.eye(4)
+    T[:3, 3] = [0.04, 0.0, 0.0]
+    assert scene.collision(T, 0.10) == pytest.approx(0.06)  # only the first point is within 10 cm
+    assert Scene(None, scene.hand_points).collision(T, 0.10) == 0.0
+
+
+# ---------------------------------------------------------------- constraint programs
+def test_the_frozen_drawer_program_loads_and_reads_the_grasp_state():
+    prog = load_program(program_dir("drawer_placing"))
+    assert len(prog.stages) == prog.meta["num_stages"] == 6
+    assert [s.grasp_keypoint for s in prog.stages] == [0, -1, 1, -1, -1, -1]
+    assert all(len(s.subgoal) == 1 for s in prog.stages if s.grasp_keypoint != -1)
+    assert "before any roboseek or" in (program_dir("drawer_placing") / "README.md").read_text()
+    holding = prog.stages[1].path[0]  # "keep holding the handle"
+    kp = np.zeros((3, 3))
+    assert holding(np.zeros(3), kp) == 1.0
+    prog.grasp_state["drawer"] = True
+    assert holding(np.zeros(3), kp) == 0.0
+
+
+@pytest.mark.parametrize("edit, says", [
+    (lambda d: (d / "stage1_subgoal_constraints.txt").write_text("import os\n"), ["stage1_subgoal_constraints.txt", "'import'"]),
+    (lambda d: (d / "stage3_subgoal_constraints.txt").write_text(
+        "def grab(end_effector, keypoints):\n    return 0.0\n"), ["stage3_subgoal_constraints.txt", "'grab'"]),
+    (lambda d: (d / "stage2_path_constraints.txt").write_text(
+        "def stage2_path_constraint1(end_effector, keypoints):\n    return keypoints[9][0]\n"),
+     ["stage2_path_constraints.txt", "'stage2_path_constraint1'", "IndexError"]),
+    (lambda d: (d / "stage1_subgoal_constraints.txt").write_text(
+        "def stage1_subgoal_constraint1(end_effector, keypoints):\n    return 0.0\n"
+        "def stage1_subgoal_constraint2(end_effector, keypoints):\n    return 0.0\n"),
+     ["stage1_subgoal_constraints.txt", "exactly one"]),
+    (lambda d: (d / "stage5_subgoal_constraints.txt").write_text(
+        "def stage5_subgoal_constraint1(end_effector, keypoints):\n    return keypoints[0]\n"),
+     ["stage5_subgoal_constraints.txt", "finite scalar"]),
+    (lambda d: (d / "stage4_subgoal_constraints.txt").unlink(), ["stage4_subgoal_constraints.txt", "no such file"]),
+    (lambda d: _meta(d, grasp_keypoints=[0, -1]), ["metadata.json", "'grasp_keypoints'"]),
+    (lambda d: _meta(d, release_keypoints=[-1, 7, -1, 1, -1, -1]), ["metadata.json", "'release_keypoints'", "7"]),
+])
+def test_a_bad_program_is_refused_naming_file_and_function(tmp_path, edit, says):
+    d = tmp_path / "prog"
+    shutil.copytree(program_dir("drawer_placing"), d)
+    edit(d)
+    with pytest.raises(ProgramError) as e:
+        load_program(d)
+    for s in says:
+        assert s in str(e.value)
+
+
+def _meta(d: Path, **kw) -> None:
+    m = json.loads((d / "metadata.json").read_text())
+    (d / "metadata.json").write_text(json.dumps({**m, **kw}))
+
+
+# ---------------------------------------------------------------- the boundary
+def test_rekep_reads_the_world_only_through_the_robot_view():
+    """No module of the baseline names the env, its scene or the task's ground truth."""
+    banned = {"unwrapped", "scene", "keypoint_pose", "step_keypoint_pose", "get_state_dict", "evaluate", "agent"}
+    for f in sorted((ROOT / "baselines" / "rekep").glob("*.py")):
+        tree = ast.parse(f.read_text())
+        names = {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)}
+        names |= {a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
+        mods = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        assert not names & banned, (f.name, names & banned)
+        assert not {m for m in mods if m and (m.startswith("roboseek_ms.tasks.") and m != "roboseek_ms.tasks.motion"
+                                              and m != "roboseek_ms.tasks.steps")}, (f.name, mods)
+
+
+@pytest.mark.slow
+def test_in_proxy_real_rekep_gets_the_robot_view_and_plans_from_it():
+    from baselines.rekep.method import ReKepMethod, _Trial, collision_cloud
+    from roboseek_ms.eval.methods import TrialHooks
+    from roboseek_ms.eval.task import EvalCmd, TaskTrials
+    from roboseek_ms.execute.robot import BoundaryError, RobotView
+
+    seen = {}
+
+    class Spy(ReKepMethod):
+        def run_trial(self, robot, steps, pointer, hooks):
+            seen["robot"] = robot
+            t = _Trial(self, robot, {s.name: s for s in steps}, pointer, TrialHooks())
+            seen["kps"], _ = t.propose()
+            seen["cloud"] = collision_cloud(robot, t.reach, holding=False)
+            return {"steps": []}
+
+    with TaskTrials(EvalCmd(method="rekep", world="proxy-real", trials=1, seed=20_000, progress=False)) as tt:
+        tt.method = Spy()
+        tt.method.prepare(tt.cfg.env, tt.cfg.robot, tt.env.unwrapped.step_names)
+        tt.run(0)
+    robot = seen["robot"]
+    assert type(robot) is RobotView
+    for name in ("unwrapped", "scene", "keypoint_pose"):
+        with pytest.raises(BoundaryError):
+            getattr(robot, name)
+    assert seen["kps"].shape == (3, 3) and np.allclose(seen["kps"][0], seen["kps"][2])
+    cloud = seen["cloud"]
+    assert len(cloud) > 100 and cloud[:, 2].min() > 0.0  # the table top taken out
+    # the robot taken out of its own collision cloud: nothing near the TCP at rest
+    tcp = robot.tcp_pose()[0][0].numpy()
+    assert np.linalg.norm(cloud - tcp, axis=-1).min() > 0.05
+
+
+# ---------------------------------------------------------------- one step, library world, oracle keypoints
+@pytest.mark.slow
+def test_rekep_grasps_the_banana_in_the_library_world_with_oracle_keypoints(tmp_path):
+    """An upper bound (ORACLE keypoints: the VLM stand-in with no pixel noise and no wrong parts,
+    in the library world): a one-stage program, the banana's grasp, must hold the banana."""
+    from baselines.rekep.method import ReKepMethod
+    from roboseek_ms.eval.task import EvalCmd, TaskTrials
+
+    d = tmp_path / "grasp_banana"
+    d.mkdir()
+    (d / "metadata.json").write_text(json.dumps({
+        "num_stages": 1, "grasp_keypoints": [0], "release_keypoints": [-1], "judged_steps": ["grasp_banana"],
+        "keypoints": [{"step": "grasp_banana", "object": "banana"}]}))
+    (d / "stage1_subgoal_constraints.txt").write_text(
+        "def stage1_subgoal_constraint1(end_effector, keypoints):\n    return np.linalg.norm(end_effector - keypoints[0])\n")
+    cmd = EvalCmd(method="rekep", world="library", trials=1, seed=0, pixel_noise=0.0, wrong_part_prob=0.0, progress=False)
+    with TaskTrials(cmd) as tt:
+        tt.method = ReKepMethod(program=d)
+        tt.method.prepare(cmd.env, cmd.robot, tt.env.unwrapped.step_names)
+        trial = tt.run(0)
+    assert list(trial["steps"]) == ["grasp_banana"]
+    assert trial["steps"]["grasp_banana"]["held"] and trial["step_success"]["grasp_banana"], trial["steps"]
