@@ -60,11 +60,13 @@ GRASP_DEPTH = 0.03
 our TCP, which is between the fingertips: back 1.5 cm, then 3 cm forward before closing."""
 MAX_BACKTRACKS = 3
 """More backtracks than this in a trial is a backtrack loop: the trial stops."""
-MAX_ITERS_PER_STAGE = 8
+MAX_ITERS_PER_STAGE = 15
 """Re-plans per stage before the stage is given up (ReKep loops until the path is used up)."""
-INTERMEDIATE_TOL = (0.03, 0.15, 10)
-"""m, rad, control steps for an intermediate waypoint (ReKep: 10 cm / 5 deg, 10 OSC steps; with
-our waypoints 5 cm apart a 10 cm threshold would skip them)."""
+INTERMEDIATE_TOL = (0.01, 0.10, 10)
+"""m, rad, control steps for an intermediate waypoint (ReKep: 10 cm / 5 deg, 10 OSC steps, where
+one OSC step moves the hand centimetres; our IK reacher closes a fraction of the joint error per
+20 Hz step, and with a 10 cm or even a 3 cm threshold it "reached" waypoints 5 cm apart after one
+step each, so that 5 waypoints moved the hand a centimetre per re-plan)."""
 FINAL_TOL = (0.01, 0.05, 40)
 """m, rad, control steps for a stage's last waypoint (ReKep: 3 cm / 3 deg, 40 steps; its grasps
 are assisted, ours physical)."""
@@ -299,10 +301,10 @@ class _Trial:
                 stop = "stage_iterations"
                 break
             iters += 1
-            scene = Scene(collision_cloud(self.robot, self.reach, self.held_object is not None), _hand_points())
+            obstacles = Scene(collision_cloud(self.robot, self.reach, self.held_object is not None), _hand_points())
             p_now, r_now = self.tcp()
             self.reach.seed = self.robot.joint_positions()[0].double().numpy()
-            pr = Problem(p_now, r_now, kps, self.movable(), st.subgoal, st.path, st.grasp_keypoint != -1, scene,
+            pr = Problem(p_now, r_now, kps, self.movable(), st.subgoal, st.path, st.grasp_keypoint != -1, obstacles,
                          *WORKSPACE)
             sg = self.subgoal.solve(pr)
             goal_p, goal_r = sg.pos, sg.rot
@@ -312,7 +314,8 @@ class _Trial:
             path = self.path.solve(pr, goal_p, goal_r)
             self.log.append({"stage": s + 1, "iter": iters, "t": self.robot.time(), "subgoal_ok": sg.success,
                              "subgoal": np.round(goal_p, 4).tolist(), "subgoal_terms": sg.debug,
-                             "path_ok": path.success, "path_terms": path.debug, "waypoints": len(path.positions)})
+                             "path_ok": path.success, "path_terms": path.debug, "waypoints": len(path.positions),
+                             "tcp": np.round(p_now, 4).tolist(), "path_head": np.round(path.positions[:5], 3).tolist()})
             used_up = len(path.positions) <= ACTION_STEPS_PER_ITER
             n = min(ACTION_STEPS_PER_ITER, len(path.positions))
             self.follow(path.positions[:n], path.rotations[:n], final=used_up)

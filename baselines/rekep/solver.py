@@ -389,14 +389,12 @@ class PathSolver:
         space = pr.space()
         n = control_count(pr.tcp_pos, pr.tcp_rot, goal_pos, goal_rot)
         n_int = n - 2
-        if self.last_x is not None and len(self.last_x) == n_int:
-            x0 = np.concatenate([space.to_x(p, r) for p, r in self.last_x])
-        else:  # the straight line
-            dp, dr = dense_poses([pr.tcp_pos, goal_pos], [pr.tcp_rot, goal_rot], step=(1e9, 1e9))
-            ts = np.linspace(0, 1, n)[1:-1]
-            sl = Slerp([0.0, 1.0], Rotation.from_quat([pr.tcp_rot.as_quat(), goal_rot.as_quat()]))
-            x0 = np.concatenate([space.to_x(pr.tcp_pos + (goal_pos - pr.tcp_pos) * t, sl([t])[0]) for t in ts])
-            self.last_x = None
+        # from the straight line; after the stage's first solve, SLSQP alone (ReKep warm-starts
+        # from the last solution's control poses, which lie behind a hand that followed them:
+        # here the path then turned back to them at each re-plan)
+        ts = np.linspace(0, 1, n)[1:-1]
+        sl = Slerp([0.0, 1.0], Rotation.from_quat([pr.tcp_rot.as_quat(), goal_rot.as_quat()]))
+        x0 = np.concatenate([space.to_x(pr.tcp_pos + (goal_pos - pr.tcp_pos) * t, sl([t])[0]) for t in ts])
 
         def cost(x):
             return float(sum(v for k, v in self.terms(x, pr, space, goal_pos, goal_rot).items() if not k.startswith("_")))
