@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The project's virtual environment: .venv with torch (a CPU build where there is no CUDA),
-# then roboseek-ms in editable mode with its dev extra. Idempotent: a stamp keyed by the hash of
+# then roboseek-ms in editable mode with its dev and ray extras (so that the Ray test runs in CI).
+# Idempotent: a stamp keyed by the hash of
 # pyproject.toml skips the pip work when nothing changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,7 +32,7 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
     $PIP install -q "torch==$TORCH_CPU_VERSION"
   fi
 fi
-$PIP install -q -e '.[dev]'
+$PIP install -q -e '.[dev,ray]'
 # mani-skill's dependencies pull opencv-python beside opencv-python-headless; both own cv2/.
 # Keep the headless one only (no GUI libraries on a server).
 if $PIP show -q opencv-python >/dev/null 2>&1; then
