@@ -203,3 +203,15 @@ def test_rekep_grasps_the_banana_in_the_library_world_with_oracle_keypoints(tmp_
         trial = tt.run(0)
     assert list(trial["steps"]) == ["grasp_banana"]
     assert trial["steps"]["grasp_banana"]["held"] and trial["step_success"]["grasp_banana"], trial["steps"]
+
+
+def test_a_method_that_stops_a_trial_names_the_cause_of_the_step_it_stopped_in():
+    from roboseek_ms.eval.store import StepInfo, step_rows
+
+    steps = [StepInfo("grasp_handle", "open_then_close", 170), StepInfo("open_drawer", "closed", 80),
+             StepInfo("grasp_banana", "open_then_close", 170)]
+    rec = {"success": False, "keypoint_error_m": 0.02, "control_steps": 60, "held": False, "actuator_fraction": None}
+    trial = {"seed": 1, "success": False, "error": None, "steps": {"grasp_handle": rec}, "method_stop": "backtrack_loop"}
+    assert [r["failure_cause"] for r in step_rows(steps, trial)] == ["grasp_missed", "backtrack_loop", "not_run"]
+    trial["method_stop"] = None  # a method that says nothing: the harness's own
+    assert [r["failure_cause"] for r in step_rows(steps, trial)] == ["grasp_missed", "not_run", "not_run"]

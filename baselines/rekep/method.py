@@ -351,7 +351,8 @@ class _Trial:
             s += 1
         if stop is not None:
             self.log.append({"event": "stopped", "cause": stop, "stage": s + 1, "t": self.robot.time()})
-        return {"steps": list(outcomes.values()), "perceived": perceived, "rekep": {
+        cause = {"backtrack_loop": "backtrack_loop", "timeout": "timeout", "stage_iterations": "timeout"}.get(stop)
+        return {"steps": list(outcomes.values()), "perceived": perceived, "stopped": cause, "rekep": {
             "stages_done": s, "backtracks": backtracks, "stopped": stop, "solver_wall_s": time.time() - t0,
             "log": self.log}}
 

@@ -30,9 +30,12 @@ the trigonometric joint encoding), the paper's Table 2 ablations."""
 
 FAILURE_CAUSES = ("perception_failure", "not_run", "grasp_missed", "object_dropped", "timeout",
                   "predicate_false", "undone", "ik_infeasible", "collision", "backtrack_loop")
-"""The vocabulary of failure causes. The harness today yields the first seven; ``ik_infeasible``,
-``collision`` and ``backtrack_loop`` are reserved for methods that report them (ReKep's solver and
-backtracking) and never derived here."""
+"""The vocabulary of failure causes. The harness derives the first seven; a method that stops a
+trial early reports why (``run_trial``'s ``"stopped"``: ReKep's ``backtrack_loop`` or ``timeout``),
+which becomes the cause of the step it stopped in (the first it never finished);
+``ik_infeasible`` and ``collision`` are reserved."""
+METHOD_STOPS = ("timeout", "ik_infeasible", "collision", "backtrack_loop")
+"""The causes a method may report for stopping a trial."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -132,6 +135,8 @@ def step_rows(steps: list[StepInfo], trial: dict) -> list[dict]:
         first_missing = rec is None and not missing_seen
         missing_seen |= rec is None
         cause = step_failure_cause(s, rec, previous_held, trial["error"], first_missing)
+        if first_missing and cause == "not_run" and trial.get("method_stop") in METHOD_STOPS:
+            cause = trial["method_stop"]  # the method stopped the trial in this step, and said why
         rows.append({"idx": idx, "name": s.name, "success": bool(rec and rec["success"]),
                      "keypoint_error_m": rec["keypoint_error_m"] if rec else None,
                      "control_steps": rec["control_steps"] if rec else None, "budget": s.budget,

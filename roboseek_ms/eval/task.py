@@ -158,7 +158,8 @@ class TaskTrials:
         info = u.get_info()
         trial = {"seed": seed, "success": bool(info["success"][0]) and error is None, "error": error,
                  "step_success": {k: v["success"] for k, v in judged.items()}, "steps": judged,
-                 "perceived": out.get("perceived", {}), "control_steps": int(u.elapsed_steps.max()),
+                 "perceived": out.get("perceived", {}), "method_stop": out.get("stopped"),
+                 "control_steps": int(u.elapsed_steps.max()),
                  "world_draw": {k: u.world_params[k] for k in ("physics", "robot")}}
         if frames:
             path = write_video(frames, Path(cfg.video) / f"{cfg.method}_{cfg.world}_trial_{i:03d}.mp4")
