@@ -56,6 +56,7 @@ def test_ray_tasks_give_the_rows_of_the_local_run(tmp_path):
                "--tasks", TASK, "--trials", "3", "--no-progress", *extra]
         r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-3000:])
+        assert ("3 trials as Ray tasks on local" in r.stdout) == (name == "ray"), r.stdout[-2000:]
         rows[name] = _rows(out / STORE_NAME)
     assert len(rows["local"]) == 15  # 3 trials x 5 steps
     assert rows["ray"] == rows["local"]

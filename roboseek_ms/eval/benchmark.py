@@ -226,7 +226,7 @@ def import_ray():
     return ray
 
 
-def _run_on_ray(address: str, todo: list, store_one) -> None:
+def _run_on_ray(address: str, todo: list, store_one, log=print) -> None:
     """Every trial of ``todo`` as a Ray task (one CPU each) on the cluster at ``address``; the
     results are stored here, in the driver, as they finish."""
     ray = import_ray()
@@ -234,6 +234,7 @@ def _run_on_ray(address: str, todo: list, store_one) -> None:
     if started:
         ray.init(address=address, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
     try:
+        log(f"{len(todo)} trials as Ray tasks on {address} ({int(ray.cluster_resources().get('CPU', 0))} CPUs)")
         task = ray.remote(num_cpus=1, max_retries=0)(_worker_trial)
         refs = {task.remote(c.cmd, i): (c, cid) for c, cid, i in todo}
         pending = list(refs)
@@ -274,7 +275,7 @@ def run_cells(cfg: BenchmarkCmd, store: Store, cells: list[CellPlan], run_id: in
 
     try:
         if cfg.ray is not None and todo:
-            _run_on_ray(cfg.ray, todo, store_one)
+            _run_on_ray(cfg.ray, todo, store_one, log)
         elif cfg.workers == 1 or len(todo) <= 1:
             runner = _TrialRunner()
             try:
