@@ -215,3 +215,18 @@ def test_a_method_that_stops_a_trial_names_the_cause_of_the_step_it_stopped_in()
     assert [r["failure_cause"] for r in step_rows(steps, trial)] == ["grasp_missed", "backtrack_loop", "not_run"]
     trial["method_stop"] = None  # a method that says nothing: the harness's own
     assert [r["failure_cause"] for r in step_rows(steps, trial)] == ["grasp_missed", "not_run", "not_run"]
+
+
+def test_the_benchmark_cell_of_rekep_follows_its_program_content(tmp_path):
+    from baselines.rekep.method import ReKepMethod
+    from roboseek_ms.eval.benchmark import BenchmarkCmd, method_config
+
+    task = "RoboSeek-DrawerPlacing-v1"
+    conf = method_config(BenchmarkCmd(out=tmp_path, methods=("rekep",), tasks=(task,)), task, "rekep", "proxy-real")
+    assert conf["method_files_sha256"] == ReKepMethod().config_digest(task)
+    d = tmp_path / "prog"
+    shutil.copytree(program_dir("drawer_placing"), d)
+    assert ReKepMethod(program=d).config_digest(task) == conf["method_files_sha256"]  # by content
+    (d / "stage2_subgoal_constraints.txt").write_text((d / "stage2_subgoal_constraints.txt").read_text().replace("0.15", "0.12"))
+    assert ReKepMethod(program=d).config_digest(task) != conf["method_files_sha256"]
+    assert ReKepMethod().config_digest("RoboSeek-PourMilk-v1") is None  # no program for that task

@@ -135,12 +135,33 @@ class ReKepMethod:
         self.seed = int(seed)
         self.program: Program | None = None
 
+    def program_folder(self, env_id: str):
+        if self.program_path is not None:
+            return self.program_path
+        if env_id not in PROGRAM_FOR_TASK:
+            raise ProgramError(f"rekep: no constraint program for task {env_id!r}; have {sorted(PROGRAM_FOR_TASK)}")
+        return program_dir(PROGRAM_FOR_TASK[env_id])
+
+    def config_digest(self, env_id: str) -> str | None:
+        """sha256 over the task's program files (name and content): the benchmark's config hash
+        covers it, so that a changed program is a new cell. None where the task has no program."""
+        import hashlib
+        from pathlib import Path
+
+        try:
+            folder = Path(self.program_folder(env_id))
+        except ProgramError:
+            return None
+        h = hashlib.sha256()
+        for f in sorted(folder.iterdir()):
+            if f.is_file() and f.name != "README.md":
+                h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+        return h.hexdigest()
+
     def prepare(self, env_id: str, robot: str, step_names: Sequence[str]) -> dict:
         path = self.program_path
         if path is None:
-            if env_id not in PROGRAM_FOR_TASK:
-                raise ProgramError(f"rekep: no constraint program for task {env_id!r}; have {sorted(PROGRAM_FOR_TASK)}")
-            path = program_dir(PROGRAM_FOR_TASK[env_id])
+            path = self.program_folder(env_id)
         self.program = prog = load_program(path)
         meta_path = prog.path / "metadata.json"
         for field, names in (("judged_steps", [st.judged_step for st in prog.stages]),

@@ -21,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from roboseek_ms.eval.methods import method_names
+from roboseek_ms.eval.methods import load_method, method_names
 from roboseek_ms.eval.store import STORE_NAME, VARIANTS, CellKey, StepInfo, Store, config_hash, file_sha256
 from roboseek_ms.eval.tables import write_tables
 from roboseek_ms.eval.task import EvalCmd, TaskTrials
@@ -138,11 +138,16 @@ def _packages_hash(env_id: str, root: Path | None) -> str | None:
 def method_config(cfg: BenchmarkCmd, task: str, method: str, world: str) -> dict:
     """The canonical config a cell's hash is taken over (files by their sha256, never by path)."""
     attention = cfg.attention if method == "roboseek" else None
-    return {"method": method, "attention_sha256": file_sha256(attention), "reacher": cfg.reacher,
+    conf = {"method": method, "attention_sha256": file_sha256(attention), "reacher": cfg.reacher,
             "checkpoint_sha256": file_sha256(cfg.checkpoint), "registration": cfg.registration,
             "pixel_noise": cfg.pixel_noise, "wrong_part_prob": cfg.wrong_part_prob,
             "robot_gap": cfg.robot_gap if world == "proxy-real" else None,
             "packages_sha256": _packages_hash(task, cfg.packages_dir) if world == "sim" else None}
+    # a method's own files (rekep: the task's constraint program), where it names a digest of them
+    digest = getattr(load_method(method), "config_digest", None) if method != "roboseek" else None
+    if digest is not None and (d := digest(task)) is not None:
+        conf["method_files_sha256"] = d
+    return conf
 
 
 def plan(cfg: BenchmarkCmd, log=print) -> list[CellPlan]:
