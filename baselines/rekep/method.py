@@ -279,7 +279,6 @@ class _Trial:
 
     def run(self) -> dict:
         kps, perceived = self.propose()
-        self.kps0 = kps.copy()
         _, T_prev = self.track(kps, np.eye(4))
         stages = self.prog.stages
         outcomes: dict[str, StepOutcome] = {}
@@ -322,7 +321,7 @@ class _Trial:
                 stop = "stage_iterations"
                 break
             iters += 1
-            obstacles = Scene(collision_cloud(self.robot, self.reach, self.held_object is not None), _hand_points())
+            obstacles = Scene(collision_cloud(self.robot, self.reach, self.held_object is not None), hand_points())
             p_now, r_now = self.tcp()
             self.reach.seed = self.robot.joint_positions()[0].double().numpy()
             pr = Problem(p_now, r_now, kps, self.movable(), st.subgoal, st.path, st.grasp_keypoint != -1, obstacles,
@@ -374,7 +373,7 @@ class _Trial:
             self.log.append({"event": "stopped", "cause": stop, "stage": s + 1, "t": self.robot.time()})
         cause = {"backtrack_loop": "backtrack_loop", "timeout": "timeout", "stage_iterations": "timeout"}.get(stop)
         return {"steps": list(outcomes.values()), "perceived": perceived, "stopped": cause, "rekep": {
-            "stages_done": s, "backtracks": backtracks, "stopped": stop, "solver_wall_s": time.time() - t0,
+            "stages_done": s, "backtracks": backtracks, "stopped": stop, "wall_s": time.time() - t0,
             "log": self.log}}
 
     def tcp_T(self) -> np.ndarray:
@@ -382,7 +381,3 @@ class _Trial:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = r.as_matrix(), p
         return T
-
-
-def _hand_points() -> np.ndarray:
-    return hand_points()
