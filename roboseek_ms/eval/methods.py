@@ -25,7 +25,7 @@ from typing import Protocol, Sequence
 from roboseek_ms.execute.episode import KeypointSource, execute_task
 from roboseek_ms.execute.reachers import load_reacher
 from roboseek_ms.execute.robot import RobotView
-from roboseek_ms.keypoints.attention_file import read_attention, read_attention_packages
+from roboseek_ms.keypoints.attention_file import read_attention, read_attention_actuators, read_attention_packages
 from roboseek_ms.perception.registration import PackageModel
 from roboseek_ms.tasks.registry import task_class
 from roboseek_ms.tasks.steps import TaskStep
@@ -70,9 +70,14 @@ class RoboSeekMethod:
         self.offsets: dict = {}
         self.models: dict = {}
         self.aliases: dict = {}
+        self.step_actuators: dict = {}
 
     def prepare(self, env_id: str, robot: str, step_names: Sequence[str]) -> dict:
         self.residuals, self.offsets = read_attention(self.attention, list(step_names))
+        self.step_actuators = read_attention_actuators(self.attention) if self.reacher_kind != "ik" else {}
+        unknown = sorted(set(self.step_actuators) - set(step_names))
+        if unknown:
+            raise KeyError(f"{self.attention}: field 'actuators': unknown step(s) {unknown}; valid steps: {list(step_names)}")
         packages = read_attention_packages(self.attention) if self.registration else None
         cls = task_class(env_id)
         self.aliases = cls.KEYPOINT_ALIASES
@@ -80,10 +85,11 @@ class RoboSeekMethod:
             c: PackageModel.from_package(Path(packages) / c) for c in cls.SPEC.objects if (Path(packages) / c).exists()}
         return {"attention": str(self.attention) if self.attention else None, "residuals": self.residuals,
                 "offsets": {k: list(map(list, v)) for k, v in self.offsets.items()}, "reacher": self.reacher_kind,
-                "registration": sorted(self.models) or None, "packages": packages}
+                "registration": sorted(self.models) or None, "packages": packages,
+                "step_actuators": dict(self.step_actuators) or None}
 
     def run_trial(self, robot: RobotView, steps: Sequence[TaskStep], pointer, hooks: TrialHooks) -> dict:
-        reacher = load_reacher(robot.facts, self.reacher_kind, self.checkpoint)
+        reacher = load_reacher(robot.facts, self.reacher_kind, self.checkpoint, step_checkpoints=self.step_actuators)
         source = KeypointSource(pointer, dict(self.residuals), {**nominal_offsets(steps), **self.offsets},
                                 self.models, self.aliases)
         out = execute_task(robot, steps, source, reacher, after_step=hooks.after_step, before_step=hooks.before_step)

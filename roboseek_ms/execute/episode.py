@@ -141,6 +141,8 @@ def execute_task(robot: RobotView, steps: Sequence[TaskStep], keypoints: Callabl
     for step in steps:
         if before_step is not None:
             before_step(step)
+        if hasattr(reacher, "set_step"):  # a reacher with one actuator per step
+            reacher.set_step(step)
         pos, quat = keypoints(robot, step, memory)
         outcome, record = run_step(robot, step, pos, quat, reacher, previous, memory)
         if hasattr(keypoints, "hold_offset"):

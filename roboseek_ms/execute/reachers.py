@@ -125,6 +125,8 @@ class IKReacher:
 
         self.policy.solve = solve_clear
         self._via: torch.Tensor | None = None
+        self.last_used: torch.Tensor | None = None
+        """[N] bool per control step: whether the learned actuator drove (never, here)."""
 
     def reset(self) -> None:
         self.policy._key = None
@@ -141,6 +143,7 @@ class IKReacher:
 
     def arm_action(self, robot: RobotView, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
         pos_b, quat_b = to_base(robot.facts, pos.cpu(), quat.cpu())
+        self.last_used = torch.zeros(pos.shape[0], dtype=torch.bool)
         return self.policy(robot.joint_positions().cpu(), pos_b, quat_b)[:, :-1]
 
     def covers(self, pos, quat) -> torch.Tensor:
@@ -159,6 +162,7 @@ class ActuatorReacher:
         self.n = policy.cfg.num_joints
         self.spaces = list(spaces)
         self.prev: torch.Tensor | None = None
+        self.last_used: torch.Tensor | None = None
 
     def reset(self) -> None:
         self.prev = None
@@ -176,6 +180,7 @@ class ActuatorReacher:
                   "tcp_pose": torch.cat([tcp_pb, tcp_qb], -1).cpu().float()}
         a = self.policy.act(inputs, deterministic=True)[0].clamp(-1, 1)
         self.prev = a
+        self.last_used = torch.ones(q.shape[0], dtype=torch.bool)
         return a
 
     def covers(self, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
@@ -217,6 +222,44 @@ class AutoReacher:
         return torch.ones(pos.shape[0], dtype=torch.bool)
 
 
+class StepwiseReacher:
+    """The actuator trained for each step (:mod:`roboseek_ms.loop.actuator_steps`) drives that
+    step's motions (its transition in, its free-space move, its own motion); ``default`` drives a
+    step without one. The executor names the step as it starts (:meth:`set_step`)."""
+
+    name = "actuator"
+
+    def __init__(self, per_step: dict[str, ActuatorReacher], default):
+        self.per_step, self.default = dict(per_step), default
+        self.current = default
+        self.step: str | None = None
+
+    def set_step(self, step) -> None:
+        self.step = getattr(step, "name", step)
+        self.current = self.per_step.get(self.step, self.default)
+
+    def reset(self) -> None:
+        self.current.reset()
+
+    @property
+    def last_used(self):
+        return getattr(self.current, "last_used", None)
+
+    @property
+    def unreachable(self):
+        return getattr(self.current, "unreachable", None)
+
+    def set_via(self, via) -> None:
+        if hasattr(self.current, "set_via"):
+            self.current.set_via(via)
+
+    def arm_action(self, robot: RobotView, pos, quat) -> torch.Tensor:
+        return self.current.arm_action(robot, pos, quat)
+
+    def covers(self, pos, quat) -> torch.Tensor:
+        return self.current.covers(pos, quat)
+
+
 def make_reacher(facts: RobotFacts, kind: str = "auto", policy=None, spaces: Sequence[AttentionSpace] = ()):
     """``ik``, ``actuator`` (``policy`` required) or ``auto``."""
     if kind == "ik":
@@ -247,11 +290,18 @@ def training_spaces(meta: dict, robot: str) -> list[AttentionSpace]:
     return [AttentionSpace.coerce(over, default)]
 
 
-def load_reacher(facts: RobotFacts, kind: str, checkpoint: Path | None = None, extra_spaces=()):
+def load_reacher(facts: RobotFacts, kind: str, checkpoint: Path | None = None, extra_spaces=(),
+                 step_checkpoints: dict[str, Path] | None = None):
     """The executor's reacher by name; an actuator's training spaces are read from its checkpoint
-    (:func:`training_spaces`), plus ``extra_spaces`` (where it was fine-tuned)."""
+    (:func:`training_spaces`), plus ``extra_spaces`` (where it was fine-tuned). With
+    ``step_checkpoints`` ({step: checkpoint}, ``actuator`` or ``auto``) each step is driven by its
+    own actuator (:class:`StepwiseReacher`), the others by ``checkpoint``'s."""
     if kind == "ik":
         return make_reacher(facts, "ik")
+    if step_checkpoints:
+        default = load_reacher(facts, kind, checkpoint, extra_spaces)
+        per = {name: load_reacher(facts, kind, Path(path)) for name, path in step_checkpoints.items()}
+        return StepwiseReacher(per, default)
     if kind not in REACHERS:
         raise ValueError(f"unknown reacher {kind!r}; valid: {list(REACHERS)}")
     path = checkpoint or packaged_checkpoint(facts.uid)

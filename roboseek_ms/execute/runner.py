@@ -17,7 +17,6 @@ from typing import Callable
 
 import torch
 
-from roboseek_ms.execute.reachers import AutoReacher
 from roboseek_ms.execute.robot import RobotView
 from roboseek_ms.tasks.motion import OPEN, Waypoint, free_space_path, step_motion, transition
 from roboseek_ms.tasks.steps import TaskStep
@@ -61,7 +60,8 @@ class StepOutcome:
     held: list[bool]
     """The fingers stopped on something when the step ended (the robot's own reading)."""
     actuator_fraction: float | None = None
-    """With the auto reacher: the share of control steps the learned actuator drove."""
+    """The share of the step's control steps (its transition in, its free-space move and its
+    motion) the learned actuator drove; None for a reacher that does not say."""
     reach_gap: list[float] | None = None
     """Per env, metres: how far the TCP (own FK) stayed from the step's keypoint: the closest it
     came during the motion; for a grasp at least where it ended once the fingers closed."""
@@ -108,8 +108,9 @@ def run_waypoints(robot: RobotView, waypoints: list[Waypoint], reacher, active: 
         skip = torch.zeros(n, dtype=torch.bool)
         if unreachable is not None:
             skip = via_now & unreachable.cpu() & running
-        if isinstance(reacher, AutoReacher) and reacher.last_used is not None:
-            used_actuator += (reacher.last_used.cpu() & running).float()
+        used = getattr(reacher, "last_used", None)
+        if used is not None:
+            used_actuator += (used.cpu() & running).float()
         hold_grip = torch.where(running, grip, hold_grip)
         arm = torch.where(running[:, None], arm, torch.zeros_like(arm))
         robot.command(arm, hold_grip)
@@ -156,8 +157,15 @@ def run_step(robot: RobotView, step: TaskStep, pos: torch.Tensor, quat: torch.Te
     active = torch.ones(n, dtype=torch.bool) if active is None else active.cpu().bool()
     tcp_p, tcp_q = robot.tcp_pose()
     pre = transition(previous, step, tcp_p, tcp_q, pos, quat)
+    driven, total = 0.0, 0.0  # control steps the actuator drove, all control steps
+
+    def count(r: dict) -> None:
+        nonlocal driven, total
+        driven += float(r["actuator_steps"].sum())
+        total += float(r["steps"].sum())
+
     if pre:
-        run_waypoints(robot, pre, reacher, active, budget=sum(w.hold or w.max_steps for w in pre))
+        count(run_waypoints(robot, pre, reacher, active, budget=sum(w.hold or w.max_steps for w in pre)))
     motion = step_motion(step, pos, quat, memory)
     # between steps, through the free space to the first waypoint along lines rather than the
     # reacher's own path (from the rest pose, where a task starts, the direct path is clear)
@@ -165,7 +173,7 @@ def run_step(robot: RobotView, step: TaskStep, pos: torch.Tensor, quat: torch.Te
         tcp_p, tcp_q = robot.tcp_pose()
         go = free_space_path(tcp_p, tcp_q, motion[0])
         if go:
-            run_waypoints(robot, go, reacher, active, budget=sum(w.max_steps for w in go))
+            count(run_waypoints(robot, go, reacher, active, budget=sum(w.max_steps for w in go)))
 
     def miss() -> torch.Tensor:
         return torch.linalg.norm(robot.tcp_pose()[0] - pos, dim=-1)
@@ -175,9 +183,8 @@ def run_step(robot: RobotView, step: TaskStep, pos: torch.Tensor, quat: torch.Te
                       on_step=lambda: torch.minimum(gap, miss(), out=gap))
     if step.gripper == "open_then_close":  # where the hand ended once the fingers closed
         gap = torch.maximum(gap, miss())
-    frac = None
-    if isinstance(reacher, AutoReacher):
-        frac = float(r["actuator_steps"].sum() / r["steps"].sum().clamp(min=1))
+    count(r)
+    frac = driven / max(total, 1.0) if hasattr(reacher, "last_used") else None
     held = r["held"] if step.gripper == "open_then_close" else (robot.gripper_opening().cpu() - robot.facts.gripper_min
                                                                > HELD_OPENING)
     tcp_p, tcp_q = robot.tcp_pose()

@@ -9,7 +9,8 @@ Format ``roboseek-attention/2``::
                       "offset": {"position": [3], "quat": [4]},  # derived: in the frame step's end TCP frame
                       "frame": name | null,
                       "prior": {"mean": [3], "cov": [[3x3]]}, "refined": {"mean": [3], "cov": [[3x3]]},
-                      "accepted": bool, ...CEM figures}}}
+                      "accepted": bool, ...CEM figures}},
+     "actuators": {name: checkpoint path}}    # optional: the actuator trained for each step
 
 Format ``/1`` (the first stage: residuals only) still reads; its steps are taken as perceived.
 """
@@ -92,3 +93,26 @@ def read_attention_rewards(path: Path | None) -> dict | None:
     if path is None:
         return None
     return read_json(Path(path)).get("rewards", {"source": "hand-written"})
+
+
+def read_attention_actuators(path: Path | None) -> dict[str, str]:
+    """{step: checkpoint} of the actuators trained per step (``roboseek pipeline``'s
+    :mod:`~roboseek_ms.loop.actuator_steps`), from the attention file's field ``actuators``; a
+    relative path is taken from the attention file's folder. {} without a file or the field."""
+    if path is None:
+        return {}
+    d = read_json(Path(path))
+    acts = d.get("actuators")
+    if acts is None:
+        return {}
+    if not isinstance(acts, dict):
+        raise ValueError(f"{path}: field 'actuators' must map step names to checkpoint paths, got {acts!r}")
+    out = {}
+    for step, ck in acts.items():
+        if not isinstance(ck, str):
+            raise ValueError(f"{path}: field 'actuators.{step}' must be a checkpoint path, got {ck!r}")
+        f = Path(ck) if Path(ck).is_absolute() else Path(path).parent / ck
+        if not f.is_file():
+            raise FileNotFoundError(f"{path}: field 'actuators.{step}' names {str(f)!r}, which is not a file")
+        out[step] = str(f)
+    return out

@@ -50,8 +50,11 @@ class ObsIKExpert:
     Works on any env with the Reach observations (the twin, CPU or GPU vector envs). The IK runs
     on the CPU in double precision; goals and actions follow the observation's device."""
 
-    def __init__(self, uid: str, num_envs: int):
+    def __init__(self, uid: str, num_envs: int, gain: float = 1.0):
 
+        self.gain = float(gain)
+        """Share of the joint error commanded per step (1: all of it; under actuation latency a
+        delayed loop is stable only below ``execute.reachers.stable_gain``)."""
         self.model = robot_model(uid)
         self.n = self.model.chain.dof
         self.delta = torch.as_tensor(agent_class(uid).arm_delta_limit, dtype=torch.float32)
@@ -78,7 +81,7 @@ class ObsIKExpert:
     def action(self, obs: dict) -> torch.Tensor:
         q = obs["agent"]["qpos"][:, : self.n].float()
         self._follow(q.device)
-        return ((self.q_goal - q) / self.delta).clamp(-1, 1)
+        return (self.gain * (self.q_goal - q) / self.delta).clamp(-1, 1)
 
 
 class TwinIKExpert(ObsIKExpert):
@@ -111,8 +114,9 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
     uid = uid or env.uid
     n = policy.cfg.num_joints
     device = next(policy.parameters()).device
+    gain = getattr(env, "expert_gain", 1.0)
     env = DeviceEnv(env, device)
-    expert = ObsIKExpert(uid, env.num_envs)
+    expert = ObsIKExpert(uid, env.num_envs, gain=gain)
     obs, _ = env.reset(seed=seed) if seed is not None else env.reset()
     expert.replan(obs, torch.arange(env.num_envs))
     space = getattr(env, "attention_space", None)

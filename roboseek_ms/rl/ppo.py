@@ -32,6 +32,14 @@ class PPOConfig:
     target_kl: float | None = 0.02
     """Stop the epochs of an update once the approximate KL exceeds this (None: never)."""
     normalize_advantages: bool = True
+    critic_lr: float | None = None
+    """The critic head's learning rate (None: ``lr``). Fine-tuning an imitation-trained actuator,
+    whose critic was never fitted, wants a fast critic and a slow actor."""
+    value_trunk_grad: bool = True
+    """Whether the value loss trains the trunk the actor shares. Off for fine-tuning: a critic
+    still being fitted sends large gradients through the shared trunk and undoes what the actor
+    learnt (measured: a DAgger-trained Gen3 actuator, 80 % held-out success on a step's space, fell
+    to 35 % after three PPO updates at lr 1e-5 with it on)."""
 
     def __post_init__(self):
         for name in ("num_steps", "num_epochs", "num_minibatches"):
@@ -49,7 +57,14 @@ class PPO:
                  seed: int = 0):
         self.policy = policy
         self.cfg = cfg
-        self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+        critic = [p for name, p in policy.named_parameters() if name.startswith("critic")]
+        rest = [p for name, p in policy.named_parameters() if not name.startswith("critic")]
+        self.critic_params = critic
+        if cfg.critic_lr is None:  # one group (the optimiser state of earlier checkpoints)
+            self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+        else:
+            self.optimizer = torch.optim.Adam([{"params": rest, "lr": cfg.lr},
+                                               {"params": critic, "lr": cfg.critic_lr}], lr=cfg.lr)
         device = next(policy.parameters()).device  # rollouts are stored where the policy computes
         self.storage = RolloutStorage(cfg.num_steps, num_envs, input_shapes, action_dim, device=device)
         self.generator = torch.Generator().manual_seed(seed)
@@ -101,9 +116,15 @@ class PPO:
                 v_clipped = mb["values"] + (values - mb["values"]).clamp(-cfg.value_clip, cfg.value_clip)
                 v_loss = 0.5 * torch.max((values - mb["returns"]) ** 2, (v_clipped - mb["returns"]) ** 2).mean()
                 ent = entropy.mean()
-                loss = cfg.vf_coef * v_loss if value_only else pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
                 self.optimizer.zero_grad()
-                loss.backward()
+                if value_only or cfg.value_trunk_grad:
+                    loss = cfg.vf_coef * v_loss if value_only else pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+                    loss.backward()
+                else:  # the value loss trains the critic head only
+                    (pg - cfg.ent_coef * ent).backward(retain_graph=True)
+                    grads = torch.autograd.grad(cfg.vf_coef * v_loss, self.critic_params)
+                    for p, g in zip(self.critic_params, grads):
+                        p.grad = g
                 if value_only:
                     for name, p in self.policy.named_parameters():
                         if not name.startswith("critic"):

@@ -21,7 +21,7 @@ from roboseek_ms.agents.model import robot_model
 from roboseek_ms.keypoints.attention import AttentionSpace
 from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
 from roboseek_ms.tasks.rewards import ReachRewardWeights, reach_reward, reach_reward_terms
-from roboseek_ms.utils.geometry import matrix_to_quat
+from roboseek_ms.utils.geometry import matrix_to_quat, quat_mul
 
 # Fitted by least squares on 400 ManiSkill steps of random held actions per robot (relative
 # error of the fit: 0.1-9 %, Piper joint 5: 24 %).
@@ -36,6 +36,52 @@ class TwinRandomization:
     beta_scale: tuple[float, float] = (0.8, 1.2)
     rho_delta: tuple[float, float] = (-0.05, 0.05)
     init_qvel_std: float = 0.05  # rad per control step carried into the first step
+    latency: tuple[int, int] = (0, 0)
+    """Control steps between a command and the drive applying it, drawn per episode in this
+    closed range (the proxy-real robot gap draws 1-3, ``tasks/world.py``)."""
+
+    def __post_init__(self):
+        lo, hi = self.latency
+        if not (0 <= int(lo) <= int(hi)):
+            raise ValueError(f"TwinRandomization.latency must be 0 <= low <= high, got {self.latency!r}")
+
+
+@dataclass(frozen=True)
+class StartPool:
+    """Where a step's reaching starts and what it reaches for, recorded from the executor in the
+    task's scene (:mod:`roboseek_ms.loop.actuator_steps`): arm joints ``qpos`` [M, n] and the
+    waypoint then commanded, ``key_pos`` [M, 3] and ``key_quat`` [M, 4] (wxyz), in the robot base
+    frame. An episode starts from one row at random; its target is the row's waypoint moved
+    uniformly within ``pos_jitter`` (m, per axis, in the base frame), tilted within ``cone`` and
+    twisted within ``twist`` (rad, about the waypoint's own axes): the step's attention space
+    around what the executor asks for."""
+
+    qpos: torch.Tensor
+    key_pos: torch.Tensor
+    key_quat: torch.Tensor
+    pos_jitter: tuple[float, float, float] = (0.02, 0.02, 0.02)
+    cone: float = 0.1
+    twist: float = 0.1
+
+    def __post_init__(self):
+        m = self.qpos.shape[0]
+        if m == 0 or self.key_pos.shape != (m, 3) or self.key_quat.shape != (m, 4):
+            raise ValueError(f"StartPool: qpos [M, n], key_pos [M, 3] and key_quat [M, 4] with M >= 1, got "
+                             f"{list(self.qpos.shape)}, {list(self.key_pos.shape)}, {list(self.key_quat.shape)}")
+        for name in ("qpos", "key_pos", "key_quat"):
+            if not torch.isfinite(getattr(self, name)).all():
+                raise ValueError(f"StartPool.{name} holds non-finite values")
+
+    def __len__(self) -> int:
+        return self.qpos.shape[0]
+
+    def sample(self, idx: torch.Tensor, generator: torch.Generator):
+        """Rows ``idx`` [b]: their qpos and jittered targets."""
+        b = len(idx)
+        delta = AttentionSpace((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), tuple(self.pos_jitter), self.cone, self.twist)
+        dp, dq = delta.sample(b, generator)
+        q = quat_mul(self.key_quat[idx].float(), dq)
+        return self.qpos[idx].float(), self.key_pos[idx].float() + dp, q / q.norm(dim=-1, keepdim=True)
 
 
 class KinematicReachEnv:
@@ -44,7 +90,8 @@ class KinematicReachEnv:
     def __init__(self, uid: str, num_envs: int, attention_space: AttentionSpace | dict | None = None,
                  max_episode_steps: int = 100, success_pos_tol: float = 0.01, success_rot_tol: float = 0.1,
                  robot_init_qpos_noise: float = 0.02, randomization: TwinRandomization | None = TwinRandomization(),
-                 terminate_on_success: bool = True, seed: int = 0):
+                 terminate_on_success: bool = True, seed: int = 0, start_pool: StartPool | None = None,
+                 expert_gain: float = 1.0):
 
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -58,6 +105,12 @@ class KinematicReachEnv:
         self.noise = robot_init_qpos_noise
         self.randomization = randomization
         self.terminate_on_success = terminate_on_success
+        self.start_pool = start_pool
+        self.expert_gain = float(expert_gain)
+        """The gain an IK expert labelling this env's states should use (DAgger): 1 reaches in
+        one step without latency; with latency the delayed loop needs less (``stable_gain``)."""
+        if start_pool is not None and start_pool.qpos.shape[1] != self.model.chain.dof:
+            raise ValueError(f"StartPool: qpos has {start_pool.qpos.shape[1]} joints, {uid} has {self.model.chain.dof}")
         self.reward_weights = ReachRewardWeights()  # the env's own reward, as Reach-v1's default
         self.device = torch.device("cpu")
         self.delta = torch.as_tensor(agent_cls.arm_delta_limit, dtype=torch.float32)
@@ -77,6 +130,9 @@ class KinematicReachEnv:
         self.last_action = torch.zeros(N, self.action_dim)
         self.prev_action = torch.zeros(N, self.action_dim)
         self.elapsed = torch.zeros(N, dtype=torch.long)
+        max_lat = int(randomization.latency[1]) if randomization is not None else 0
+        self.queue = torch.zeros(N, max_lat + 1, n)  # commanded arm steps, newest first
+        self.latency = torch.zeros(N, dtype=torch.long)
 
     # ------------------------------------------------------------------ helpers
     def _rand(self, *shape):
@@ -86,8 +142,22 @@ class KinematicReachEnv:
         b = len(idx)
         if b == 0:
             return
-        self.q[idx] = self.rest + torch.randn(b, self.n, generator=self.generator) * self.noise
+        pool_rows = None
+        if self.start_pool is not None and not (options and "keypoint_pos" in options):
+            rows = torch.randint(len(self.start_pool), (b,), generator=self.generator)
+            q0, pool_pos, pool_quat = self.start_pool.sample(rows, self.generator)
+            self.q[idx] = torch.minimum(torch.maximum(q0 + torch.randn(b, self.n, generator=self.generator) * self.noise,
+                                                      self.lower), self.upper)
+            pool_rows = (pool_pos, pool_quat)
+        else:
+            self.q[idx] = self.rest + torch.randn(b, self.n, generator=self.generator) * self.noise
         r = self.randomization
+        self.queue[idx] = 0
+        if r is not None and r.latency[1] > 0:
+            lo, hi = int(r.latency[0]), int(r.latency[1])
+            self.latency[idx] = torch.randint(lo, hi + 1, (b,), generator=self.generator)
+        else:
+            self.latency[idx] = 0
         if r is not None:
             lo, hi = r.beta_scale
             self.beta[idx] = self.beta0 * (lo + (hi - lo) * self._rand(b, self.n))
@@ -99,6 +169,8 @@ class KinematicReachEnv:
         if options and "keypoint_pos" in options:
             self.key_pos[idx] = torch.as_tensor(options["keypoint_pos"], dtype=torch.float32).reshape(b, 3)
             self.key_quat[idx] = torch.as_tensor(options["keypoint_quat"], dtype=torch.float32).reshape(b, 4)
+        elif pool_rows is not None:
+            self.key_pos[idx], self.key_quat[idx] = pool_rows
         else:
             p, q = self.attention_space.sample(b, self.generator)
             self.key_pos[idx], self.key_quat[idx] = p, q
@@ -143,7 +215,9 @@ class KinematicReachEnv:
         a = torch.as_tensor(actions, dtype=torch.float32).clamp(-1, 1)
         self.prev_action = self.last_action
         self.last_action = a.clone()
-        dq = self.beta * a[:, : self.n] * self.delta + self.rho * self.dq
+        self.queue = torch.cat([a[:, None, : self.n], self.queue[:, :-1]], 1)
+        applied = self.queue[torch.arange(self.num_envs), self.latency]
+        dq = self.beta * applied * self.delta + self.rho * self.dq
         q_new = torch.minimum(torch.maximum(self.q + dq, self.lower), self.upper)
         self.dq = q_new - self.q
         self.q = q_new
@@ -168,7 +242,8 @@ class KinematicReachEnv:
         pass
 
     def state_dict(self) -> dict:
-        names = ("q", "dq", "beta", "rho", "key_pos", "key_quat", "last_action", "prev_action", "elapsed")
+        names = ("q", "dq", "beta", "rho", "key_pos", "key_quat", "last_action", "prev_action", "elapsed", "queue",
+                 "latency")
         return {**{k: getattr(self, k).clone() for k in names}, "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:

@@ -1,0 +1,119 @@
+"""Per-step actuator training (loop/actuator_steps.py), the twin's start pools and latency, and the
+actuator driving a roboseek trial."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from roboseek_ms.loop.actuator_steps import StepTrainConfig, pool_success, step_spaces, train_step_actuator
+from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
+from roboseek_ms.rl.ppo import PPO, PPOConfig
+from roboseek_ms.tasks.reach_twin import KinematicReachEnv, StartPool, TwinRandomization
+
+DATA = Path(__file__).parent / "data" / "drawer_placing_grasp_handle_pool.json"
+
+
+def _pool_rows(part: str) -> dict:
+    d = json.loads(DATA.read_text())[part]
+    return {k: torch.tensor(v) for k, v in d.items()}
+
+
+def test_twin_latency_delays_the_command():
+    fixed = TwinRandomization(beta_scale=(1.0, 1.0), rho_delta=(0.0, 0.0), init_qvel_std=0.0, latency=(2, 2))
+    env = KinematicReachEnv("piper", 2, randomization=fixed, robot_init_qpos_noise=0.0, seed=0)
+    env.reset(seed=0)
+    q0 = env.q.clone()
+    a = torch.zeros(2, env.action_dim)
+    a[:, 0] = 1.0
+    env.step(a)
+    assert torch.equal(env.q, q0)  # the command is in flight
+    env.step(torch.zeros(2, env.action_dim))
+    assert torch.equal(env.q, q0)
+    env.step(torch.zeros(2, env.action_dim))  # applied now, two steps late
+    assert torch.allclose(env.q[:, 0] - q0[:, 0], env.delta[0] * env.beta0[0])
+    assert torch.equal(env.q[:, 1:], q0[:, 1:])
+    with pytest.raises(ValueError, match="latency"):
+        TwinRandomization(latency=(2, 1))
+
+
+def test_start_pool_episodes_start_where_recorded():
+    rows = _pool_rows("train")
+    jitter = (0.01, 0.02, 0.03)
+    pool = StartPool(rows["qpos"][:5], rows["key_pos"][:5], rows["key_quat"][:5], jitter, 0.0, 0.0)
+    env = KinematicReachEnv("kinova_gen3", 64, randomization=None, robot_init_qpos_noise=0.0, start_pool=pool, seed=1)
+    env.reset(seed=1)
+    # every episode starts at one of the rows, its target that row's waypoint moved within the jitter
+    d = (env.q[:, None] - pool.qpos[None]).abs().amax(-1)  # [64, 5]
+    row = d.argmin(1)
+    assert d.min(1).values.max() < 1e-6
+    off = (env.key_pos - pool.key_pos[row]).abs()
+    assert (off <= torch.tensor(jitter) + 1e-6).all()
+    assert (off[:, 2] > 0.02).any()  # and the jitter is used
+    assert torch.allclose(env.key_quat.abs(), pool.key_quat[row].abs(), atol=1e-5)  # no cone, no twist
+    with pytest.raises(ValueError, match="key_pos"):
+        StartPool(rows["qpos"][:5], rows["key_pos"][:4], rows["key_quat"][:5])
+
+
+def test_step_spaces_hold_the_recorded_waypoints():
+    rows = _pool_rows("train")
+    spaces = step_spaces(rows, (0.02, 0.02, 0.02), 0.1)
+    inside = torch.stack([s.contains(rows["key_pos"], rows["key_quat"]) for s in spaces]).any(0)
+    assert inside.float().mean() > 0.95
+    far = rows["key_pos"] + torch.tensor([0.0, 0.0, 0.5])
+    assert not torch.stack([s.contains(far, rows["key_quat"]) for s in spaces]).any()
+
+
+def test_step_training_improves_heldout_success(tmp_path):
+    """The packaged Gen3 actuator (trained on top-down keypoints) reaches none of the handle
+    grasp's recorded waypoints; 16k twin steps of DAgger in that space lift it (measured: 0 -> 20 %
+    at 1 cm, median error 88 -> 17 mm, 18 s)."""
+    torch.manual_seed(0)
+    cfg = StepTrainConfig(dagger_steps=16_384, ppo_steps=2_048, ppo_num_steps=16, ppo_value_warmup=1,
+                          eval_episodes=64, seed=0, threads=1)
+    out = tmp_path / "grasp_handle.pt"
+    rep = train_step_actuator("kinova_gen3", "grasp_handle", _pool_rows("train"), _pool_rows("heldout"),
+                              packaged_checkpoint("kinova_gen3"), out, cfg)
+    assert rep["before"]["median_error_m"] > 0.05
+    assert rep["after_dagger"]["median_error_m"] < 0.6 * rep["before"]["median_error_m"]
+    assert rep["after_dagger"]["success_rate"] > rep["before"]["success_rate"] + 0.05
+    # PPO is kept only where it does not lower held-out success
+    assert rep["final"]["success_rate"] >= rep["after_dagger"]["success_rate"]
+    policy, meta = load_actuator(out, robot="kinova_gen3")
+    again = pool_success(policy, "kinova_gen3", StartPool(**_pool_rows("heldout"), pos_jitter=cfg.pos_jitter,
+                                                           cone=cfg.cone, twist=cfg.twist), cfg)
+    assert again["success_rate"] == pytest.approx(rep["final"]["success_rate"])
+    assert meta["attention_spaces"] and meta["attention_spaces"][0]["center_quat"] != [0.0, 1.0, 0.0, 0.0]
+
+
+def test_value_loss_leaves_the_shared_trunk_alone_when_told():
+    """value_trunk_grad=False: with zero advantages (no policy gradient) an update changes the
+    critic head only; with it on, the trunk moves too."""
+    policy, _ = load_actuator(packaged_checkpoint("piper"), robot="piper")
+    n = policy.cfg.num_joints
+    shapes = {"joint_sin": (n,), "joint_cos": (n,), "joint_pos": (n,), "prev_action": (n,), "keypoint_pose": (7,),
+              "tcp_pose": (7,)}
+    moved = {}
+    for flag in (False, True):
+        p = load_actuator(packaged_checkpoint("piper"), robot="piper")[0]
+        ppo = PPO(p, PPOConfig(num_steps=4, num_minibatches=1, num_epochs=1, normalize_advantages=False,
+                               critic_lr=1e-2, value_trunk_grad=flag, target_kl=None), 8, shapes, n)
+        g = torch.Generator().manual_seed(0)
+        for _ in range(4):
+            inputs = {k: torch.randn(8, *s, generator=g) for k, s in shapes.items()}
+            for key in ("keypoint_pose", "tcp_pose"):
+                inputs[key][:, 3:] = torch.nn.functional.normalize(inputs[key][:, 3:], dim=-1)
+            ppo.act(inputs)
+            ppo.process_env_step(torch.randn(8, generator=g), torch.zeros(8, dtype=torch.bool),
+                                 torch.zeros(8, dtype=torch.bool))
+        ppo.compute_returns(torch.zeros(8))
+        ppo.storage.advantages.zero_()
+        before = {k: v.clone() for k, v in p.state_dict().items()}
+        ppo.update()
+        after = p.state_dict()
+        moved[flag] = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved[False] and all(k.startswith("critic") for k in moved[False])
+    assert any(k.startswith("trunk") for k in moved[True])
