@@ -1,0 +1,236 @@
+"""IKER's training world: a stage's keypoint scene with the robot's kinematics, batched in torch.
+
+IKER trains its policies in a simulation of the scene rebuilt from the camera, with domain
+randomisation, and deploys them with IK-based control (notes/baselines.md, section 2). On this
+2-core CPU a physics simulation per stage is out of the budget, so the world here is kinematic:
+the arm is the robot's own kinematic chain driven through the twin's fitted first-order model of
+the PD drive (``roboseek_ms.tasks.reach_twin.TWIN_DYNAMICS``, its gains drawn per episode), the
+objects are their keypoints only (what is grasped moves with the hand: the program's rigid-grasp
+assumption), and there is no contact. The reward is the stage's reward program, nothing else.
+
+Scenes (domain randomisation over the keypoints): each perceived keypoint is drawn in a box of the
+table workspace for its orientation rule (not from any scene's ground truth), its frame from the
+rule with a random yaw; each derived keypoint follows from its frame step's keypoint by the step
+table's nominal offset, as at trial time, plus 1 cm of noise. The policy sees the keypoints with
+perception-like noise (per episode and per step).
+
+Actions are ``pd_ee_delta_pose``-style: a TCP twist per control step in the TCP's own frame
+(translation up to ``POS_STEP``, rotation vector up to ``ROT_STEP``), which :func:`ee_delta_to_joint` turns into
+the arm's normalised joint step by damped least squares on the robot's own Jacobian, the same
+function the trial runs (the harness's robot takes joint steps).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from roboseek_ms.agents import agent_class
+from roboseek_ms.agents.kinematics import homogeneous, solve_ik
+from roboseek_ms.agents.model import robot_model
+from roboseek_ms.tasks.reach_twin import TWIN_DYNAMICS, TwinRandomization
+from roboseek_ms.utils.geometry import quat_to_matrix
+
+POS_STEP = 0.015
+"""m of TCP translation per control step at a full action."""
+ROT_STEP = 0.06
+"""rad of TCP rotation per control step at a full action."""
+DAMPING = 0.05
+POS_SCALE = 5.0
+"""Keypoint positions in the TCP frame are fed times this, clamped to +-3 (60 cm)."""
+KEYPOINT_NOISE = (0.005, 0.002)
+"""m: the observed keypoints' noise in training, per episode and per step."""
+
+# Where perceived keypoints are drawn, by their orientation rule: the table workspace in front of
+# the base (world frame, m): a front (a handle) stands further out and higher than what lies on
+# the table. Task-agnostic boxes, wider than any one task's layout.
+WORKSPACE = {
+    "front": ((0.55, -0.20, 0.04), (0.80, 0.20, 0.20)),
+    "top_down_across": ((0.35, -0.50, 0.0), (0.65, 0.30, 0.08)),
+    "down": ((0.35, -0.50, 0.0), (0.75, 0.30, 0.20)),
+}
+FRONT_YAW = 0.25  # rad: a front's approach direction, about the base's x axis
+DERIVED_NOISE = 0.01  # m
+
+
+def ee_delta_to_joint(chain, q: torch.Tensor, action: torch.Tensor, delta_limit: torch.Tensor) -> torch.Tensor:
+    """A ``pd_ee_delta_pose`` action [N, 6] in [-1, 1] (translation and rotation vector in the
+    TCP's own frame, ManiSkill's "ee-aligned" frame) -> the arm's normalised joint step [N, dof]
+    (``pd_joint_delta_pos``'s units, clamped to [-1, 1]) by damped least squares on the Jacobian
+    at the joints ``q`` [N, dof] (the base frame, in which the Jacobian is)."""
+    a = action.double().clamp(-1, 1)
+    t, j = chain.forward_jacobian(q.double())
+    r = t[:, :3, :3]
+    v = (r @ (a[:, :3] * POS_STEP)[..., None])[..., 0]
+    w = (r @ (a[:, 3:6] * ROT_STEP)[..., None])[..., 0]
+    twist = torch.cat([v, w], -1)
+    jt = j.transpose(-1, -2)
+    eye = torch.eye(6, dtype=j.dtype)
+    dq = (jt @ torch.linalg.solve(j @ jt + DAMPING**2 * eye, twist[..., None]))[..., 0]
+    return (dq / delta_limit.double()).clamp(-1, 1).float()
+
+
+def observation(q: torch.Tensor, ee_pos: torch.Tensor, ee_rot: torch.Tensor, kps: list, frames: list,
+                gripper: torch.Tensor, rest: torch.Tensor, half_range: torch.Tensor) -> torch.Tensor:
+    """The policy's input from what the real robot has: its joints, the TCP (own FK), the gripper
+    state and the stage's keypoints (positions [N, 3] and frames [N, 3, 3], world) relative to the
+    TCP. [N, 15 + 9 K]."""
+    rt = ee_rot.transpose(-1, -2).float()
+    parts = [((q.float() - rest) / half_range).clamp(-3, 3), ee_rot[..., :, 0].float(), ee_rot[..., :, 1].float(),
+             ee_pos[:, 2:3].float() * POS_SCALE, gripper.float()[:, None]]
+    for p, f in zip(kps, frames):
+        rel = (rt @ (p.float() - ee_pos.float())[..., None])[..., 0]
+        rf = rt @ f.float()
+        parts += [(rel * POS_SCALE).clamp(-3, 3), rf[..., :, 0], rf[..., :, 2]]
+    return torch.cat(parts, -1)
+
+
+def obs_dim(num_keypoints: int) -> int:
+    return 15 + 9 * num_keypoints
+
+
+def _rule_frame(rule: str, b: int, gen: torch.Generator) -> torch.Tensor:
+    """[b, 3, 3] frames as perception's rule makes them (z the approach, x across)."""
+    if rule == "front":
+        yaw = (torch.rand(b, generator=gen) * 2 - 1) * FRONT_YAW
+        z = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros(b)], -1)
+        y = torch.tensor([0.0, 0.0, 1.0]).expand(b, 3)
+        return torch.stack([torch.linalg.cross(y, z), y, z], -1)
+    yaw = (torch.rand(b, generator=gen) * 2 - 1) * (math.pi / 2) if rule == "top_down_across" else torch.zeros(b)
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    x = torch.stack([c, s, torch.zeros(b)], -1)
+    z = torch.tensor([0.0, 0.0, -1.0]).expand(b, 3)
+    return torch.stack([x, torch.linalg.cross(z, x), z], -1)
+
+
+def sample_scene(program, steps, b: int, gen: torch.Generator) -> tuple[dict, dict]:
+    """Keypoints of ``b`` scenes (module docstring): positions [b, 3] and frames [b, 3, 3] by name."""
+    by_step = {s.name: s for s in steps}
+    pose: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+    for s in steps:  # in the task's order: a derived step's frame step comes first
+        if s.frame is None:
+            lo, hi = (torch.tensor(v) for v in WORKSPACE[s.orient])
+            pose[s.name] = (lo + (hi - lo) * torch.rand(b, 3, generator=gen), _rule_frame(s.orient, b, gen))
+        else:
+            fp, fr = pose[s.frame]
+            off_p = torch.as_tensor(s.offset[0], dtype=torch.float32)
+            off_r = quat_to_matrix(torch.as_tensor(s.offset[1], dtype=torch.float32))
+            p = fp + (fr @ off_p) + torch.randn(b, 3, generator=gen) * DERIVED_NOISE
+            pose[s.name] = (p, fr @ off_r)
+    kp = {k: pose[by_step[st].name][0] for k, st in program.keypoints.items()}
+    frame = {k: pose[by_step[st].name][1] for k, st in program.keypoints.items()}
+    return kp, frame
+
+
+class StageWorld:
+    """``num_envs`` episodes of one stage (module docstring). ``starts``: a pool of (scene, joint
+    positions) to begin from (the previous stage's ends); None: fresh scenes from the rest pose."""
+
+    def __init__(self, program, stage, steps, uid: str, num_envs: int, seed: int = 0, starts: dict | None = None,
+                 pool: int = 512, randomize: bool = True):
+        self.program, self.stage, self.steps = program, stage, list(steps)
+        self.uid, self.num_envs, self.randomize = uid, num_envs, randomize
+        self.model = robot_model(uid)
+        self.chain = self.model.chain
+        self.n = self.chain.dof
+        cls = agent_class(uid)
+        self.delta = torch.as_tensor(cls.arm_delta_limit, dtype=torch.float32)
+        self.rest = torch.as_tensor(cls.keyframes["rest"].qpos[: self.n], dtype=torch.float32)
+        self.lower, self.upper = self.model.lower.float(), self.model.upper.float()
+        self.half_range = ((self.upper - self.lower) / 2).clamp(max=math.pi)
+        beta, rho = TWIN_DYNAMICS[uid]
+        self.beta0, self.rho0 = torch.tensor(beta), torch.tensor(rho)
+        self.dr = TwinRandomization()
+        self.gen = torch.Generator().manual_seed(seed)
+        self.gripper_value = 1.0 if stage.gripper == "open" else 0.0
+        if starts is None:
+            kp, frame = sample_scene(program, self.steps, pool, self.gen)
+            q = self.rest.expand(pool, self.n).clone()
+            starts = {"kp": kp, "frame": frame, "q": q}
+        self.pool = starts
+        self.pool_size = starts["q"].shape[0]
+        N, n = num_envs, self.n
+        self.q, self.dq = torch.zeros(N, n), torch.zeros(N, n)
+        self.beta, self.rho = torch.zeros(N, n), torch.zeros(N, n)
+        self.kp = {k: torch.zeros(N, 3) for k in program.keypoints}
+        self.frame = {k: torch.eye(3).repeat(N, 1, 1) for k in program.keypoints}
+        self.obs_bias = {k: torch.zeros(N, 3) for k in stage.observe}
+        self.elapsed = torch.zeros(N, dtype=torch.long)
+        self.gripper = torch.full((N,), self.gripper_value)
+
+    def _reset_idx(self, idx: torch.Tensor) -> None:
+        b = len(idx)
+        if b == 0:
+            return
+        pick = torch.randint(self.pool_size, (b,), generator=self.gen)
+        for k in self.kp:
+            self.kp[k][idx] = self.pool["kp"][k][pick]
+            self.frame[k][idx] = self.pool["frame"][k][pick]
+        noise = 0.02 if self.randomize else 0.0
+        q = self.pool["q"][pick] + torch.randn(b, self.n, generator=self.gen) * noise
+        self.q[idx] = torch.minimum(torch.maximum(q, self.lower), self.upper)
+        if self.randomize:
+            lo, hi = self.dr.beta_scale
+            self.beta[idx] = self.beta0 * (lo + (hi - lo) * torch.rand(b, self.n, generator=self.gen))
+            lo, hi = self.dr.rho_delta
+            self.rho[idx] = (self.rho0 + lo + (hi - lo) * torch.rand(b, self.n, generator=self.gen)).clamp(0, 0.9)
+            for k in self.obs_bias:
+                self.obs_bias[k][idx] = torch.randn(b, 3, generator=self.gen) * KEYPOINT_NOISE[0]
+        else:
+            self.beta[idx], self.rho[idx] = self.beta0, self.rho0
+            for k in self.obs_bias:
+                self.obs_bias[k][idx] = 0.0
+        self.dq[idx] = 0.0
+        self.elapsed[idx] = 0
+
+    def tcp(self) -> tuple[torch.Tensor, torch.Tensor]:
+        t = self.chain.forward(self.q.double())
+        return t[:, :3, 3].float(), t[:, :3, :3].float()
+
+    def _obs(self, ee_pos, ee_rot) -> torch.Tensor:
+        step_noise = KEYPOINT_NOISE[1] if self.randomize else 0.0
+        kps = [self.kp[k] + self.obs_bias[k] + torch.randn(self.num_envs, 3, generator=self.gen) * step_noise
+               for k in self.stage.observe]
+        return observation(self.q, ee_pos, ee_rot, kps, [self.frame[k] for k in self.stage.observe], self.gripper,
+                           self.rest, self.half_range)
+
+    def _judge(self, ee_pos, ee_rot):
+        args = (ee_pos, ee_rot, self.kp, self.frame, self.gripper)
+        return self.stage.reward(*args).float(), self.stage.done(*args).bool()
+
+    def reset(self, seed: int | None = None):
+        if seed is not None:
+            self.gen.manual_seed(seed)
+        self._reset_idx(torch.arange(self.num_envs))
+        p, r = self.tcp()
+        return self._obs(p, r), {"done": self._judge(p, r)[1]}
+
+    def step(self, action: torch.Tensor):
+        arm = ee_delta_to_joint(self.chain, self.q, action, self.delta)
+        dq = self.beta * arm * self.delta + self.rho * self.dq
+        q_new = torch.minimum(torch.maximum(self.q + dq, self.lower), self.upper)
+        self.dq, self.q = q_new - self.q, q_new
+        self.elapsed += 1
+        p, r = self.tcp()
+        reward, done = self._judge(p, r)
+        obs = self._obs(p, r)
+        terminated = torch.zeros(self.num_envs, dtype=torch.bool)  # the stage's reward runs to its budget
+        truncated = self.elapsed >= self.stage.max_steps
+        info = {"done": done}
+        if truncated.any():
+            idx = torch.nonzero(truncated)[:, 0]
+            info.update(final_observation=obs.clone(), _final_info=truncated.clone(), final_done=done.clone(),
+                        final_q=self.q.clone())
+            self._reset_idx(idx)
+            p, r = self.tcp()
+            obs = self._obs(p, r)
+        return obs, reward, terminated, truncated, info
+
+
+def ik_starts(chain, lower, upper, rest, pos, rot, iters: int = 60) -> torch.Tensor:
+    """Joint positions reaching TCP poses (pos [B, 3], rot [B, 3, 3]) from the rest pose, as near
+    as IK gets (for tests and start pools)."""
+    goal = homogeneous(rot.double(), pos.double())
+    q, _, _ = solve_ik(chain, goal, rest.double().expand(len(pos), -1), lower, upper, iters=iters)
+    return q.float()
