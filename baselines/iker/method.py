@@ -79,10 +79,10 @@ def train_program(program: Program, steps: Sequence[TaskStep], robot: str, cfg: 
         for i, name in enumerate(names):
             stage = program.stage(name)
             world = StageWorld(program, stage, steps, robot, cfg.num_envs, seed=cfg.seed + i, starts=starts,
-                               pool=cfg.pool)
+                               pool=cfg.pool, workspace=cfg.workspace)
             policy, stats = train_stage(world, TrainConfig(**{**cfg.as_dict(), "seed": cfg.seed + i}))
             pool = StageWorld(program, stage, steps, robot, cfg.pool, seed=cfg.seed + 1000 + i, starts=starts,
-                              pool=cfg.pool, randomize=False)
+                              pool=cfg.pool, randomize=False, workspace=cfg.workspace)
             before = rollout(pool, None)
             after = rollout(pool, policy)
             starts = {"kp": after["kp"], "frame": after["frame"], "q": after["q"]}
@@ -115,7 +115,8 @@ class IKERMethod:
     def prepare(self, env_id: str, robot: str, step_names: Sequence[str]) -> dict:
         path = self.program_path or program_for(env_id)
         self.program = load_program(path, list(step_names), env_id)
-        key = hashlib.sha256(json.dumps({"program": self.program.digest, "train": self.train_cfg.as_dict(),
+        train = {k: v for k, v in self.train_cfg.as_dict().items() if not (k == "workspace" and v is None)}
+        key = hashlib.sha256(json.dumps({"program": self.program.digest, "train": train,
                                          "robot": robot, "env": env_id, "version": VERSION},
                                         sort_keys=True).encode()).hexdigest()[:16]
         cache = (self.cache_dir or cache_root()) / key / "policies.pt"
@@ -154,11 +155,13 @@ class IKERMethod:
     def run_trial(self, robot: RobotView, steps: Sequence[TaskStep], pointer, hooks: TrialHooks) -> dict:
         source = KeypointSource(pointer, {}, nominal_offsets(steps))
         out = self.run_steps(robot, steps, source, hooks)
+        self.last_trial = {"stages": out["stages"], "reissued": out["reissued"]}
         return {**out, "perceived": source.perceived}
 
-    def run_steps(self, robot: RobotView, steps: Sequence[TaskStep], keypoints, hooks: TrialHooks | None = None) -> dict:
+    def run_steps(self, robot: RobotView, steps: Sequence[TaskStep], keypoints, hooks: TrialHooks | None = None,
+                  stages: Sequence[str] | None = None) -> dict:
         """The program's stages for ``steps`` in order; ``keypoints(robot, step, memory) -> (pos,
-        quat)`` gives each step's keypoint when the step (re)starts."""
+        quat)`` gives each step's keypoint when the step (re)starts; ``stages``: only these."""
         hooks = hooks or TrialHooks()
         kp_name = {st: k for k, st in self.program.keypoints.items()}
         kp, frame, memory = {}, {}, {}
@@ -176,6 +179,8 @@ class IKERMethod:
                 frame[kp_name[step.name]] = quat_to_matrix(quat.float())
             n_steps, held, lost = 0, None, False
             for stage in self.program.stages_of(step.name):
+                if stages is not None and stage.name not in stages:
+                    continue
                 r = self._run_stage(robot, stage, kp, frame)
                 n_steps += r["steps"]
                 log.append({"step": step.name, "stage": stage.name, **r})
@@ -183,7 +188,7 @@ class IKERMethod:
                     held = r["held"]
                     holding_since = step.name if held else None
                 elif stage.end == "open" or stage.gripper == "open":
-                    holding_since = None if stage.end == "open" or stage.gripper == "open" else holding_since
+                    holding_since = None
                 elif holding_since is not None and not r["held"]:
                     lost = True  # the hold was lost while carrying
                     break
@@ -200,6 +205,7 @@ class IKERMethod:
             if grasp and not held and reissued.get(step.name, 0) < self.max_reissue:
                 reissued[step.name] = reissued.get(step.name, 0) + 1
                 log.append({"step": step.name, "reissue": "grasp not held"})
+                self._go_home(robot)
                 continue  # the grasp's stages again, from a fresh look
             if lost:
                 back = holding_since
@@ -207,10 +213,23 @@ class IKERMethod:
                 if back is not None and reissued.get(back, 0) < self.max_reissue:
                     reissued[back] = reissued.get(back, 0) + 1
                     log.append({"step": step.name, "reissue": f"hold lost: back to {back}"})
+                    self._go_home(robot)
                     i = [s.name for s in steps].index(back)
                     continue
             i += 1
         return {"steps": outcomes, "stages": log, "reissued": reissued}
+
+    def _go_home(self, robot: RobotView, max_steps: int = 150) -> None:
+        """Before a re-issued grasp looks again: fingers open, the arm back to its rest pose in
+        joint steps (proprioception only), so that the camera sees the scene unoccluded (IKER
+        re-queries from a fresh observation)."""
+        facts = robot.facts
+        for _ in range(max_steps):
+            err = facts.rest_qpos.float() - robot.joint_positions().cpu().float()
+            if float(err.abs().max()) < 0.02:
+                break
+            robot.command((0.4 * err / facts.arm_delta_limit.float()).clamp(-1, 1),
+                          torch.full((robot.num_envs,), OPEN))
 
     def _held(self, robot: RobotView) -> bool:
         return bool((robot.gripper_opening().cpu() - robot.facts.gripper_min > HELD_OPENING).all())
@@ -247,7 +266,7 @@ class IKERMethod:
             robot.command(torch.where(done[:, None], torch.zeros_like(arm), arm),
                           torch.full((robot.num_envs,), g_cmd))
         used = t
-        held = self._held(robot)
+        held = self._held(robot) if stage.gripper == "closed" else False  # open fingers hold nothing
         if stage.end in ("close", "open"):
             cmd = CLOSED if stage.end == "close" else OPEN
             prev = robot.gripper_opening().cpu()

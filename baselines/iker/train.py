@@ -37,6 +37,8 @@ class TrainConfig:
     init_log_std: float = -1.0
     pool: int = 512
     seed: int = 0
+    workspace: dict | None = None
+    """Boxes of perceived keypoints by orientation rule, replacing the world's (a test narrows them)."""
 
     def as_dict(self) -> dict:
         return asdict(self)

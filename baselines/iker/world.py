@@ -32,9 +32,9 @@ from roboseek_ms.agents.model import robot_model
 from roboseek_ms.tasks.reach_twin import TWIN_DYNAMICS, TwinRandomization
 from roboseek_ms.utils.geometry import quat_to_matrix
 
-POS_STEP = 0.015
+POS_STEP = 0.03
 """m of TCP translation per control step at a full action."""
-ROT_STEP = 0.06
+ROT_STEP = 0.10
 """rad of TCP rotation per control step at a full action."""
 DAMPING = 0.05
 POS_SCALE = 5.0
@@ -43,15 +43,19 @@ KEYPOINT_NOISE = (0.005, 0.002)
 """m: the observed keypoints' noise in training, per episode and per step."""
 
 # Where perceived keypoints are drawn, by their orientation rule: the table workspace in front of
-# the base (world frame, m): a front (a handle) stands further out and higher than what lies on
-# the table. Task-agnostic boxes, wider than any one task's layout.
+# the base (base frame, m): a front (a handle) stands at the table's far side, where the arm holds
+# a horizontal grasp (the Gen3 does so from about 0.42 m out and keeps it on a 15 cm pull only
+# from about 0.6 m), and higher than what lies on the table. Task-agnostic boxes, wider than any
+# one task's layout.
 WORKSPACE = {
-    "front": ((0.55, -0.20, 0.04), (0.80, 0.20, 0.20)),
+    "front": ((0.62, -0.20, 0.04), (0.80, 0.20, 0.20)),
     "top_down_across": ((0.35, -0.50, 0.0), (0.65, 0.30, 0.08)),
     "down": ((0.35, -0.50, 0.0), (0.75, 0.30, 0.20)),
 }
 FRONT_YAW = 0.25  # rad: a front's approach direction, about the base's x axis
 DERIVED_NOISE = 0.01  # m
+MAX_LATENCY = 2
+"""Control steps of actuation latency drawn per episode (0 to this) with domain randomisation."""
 
 
 def ee_delta_to_joint(chain, q: torch.Tensor, action: torch.Tensor, delta_limit: torch.Tensor) -> torch.Tensor:
@@ -104,13 +108,15 @@ def _rule_frame(rule: str, b: int, gen: torch.Generator) -> torch.Tensor:
     return torch.stack([x, torch.linalg.cross(z, x), z], -1)
 
 
-def sample_scene(program, steps, b: int, gen: torch.Generator) -> tuple[dict, dict]:
-    """Keypoints of ``b`` scenes (module docstring): positions [b, 3] and frames [b, 3, 3] by name."""
+def sample_scene(program, steps, b: int, gen: torch.Generator, workspace: dict | None = None) -> tuple[dict, dict]:
+    """Keypoints of ``b`` scenes (module docstring): positions [b, 3] and frames [b, 3, 3] by name.
+    ``workspace``: boxes by orientation rule replacing ``WORKSPACE``'s."""
+    boxes = {**WORKSPACE, **(workspace or {})}
     by_step = {s.name: s for s in steps}
     pose: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for s in steps:  # in the task's order: a derived step's frame step comes first
         if s.frame is None:
-            lo, hi = (torch.tensor(v) for v in WORKSPACE[s.orient])
+            lo, hi = (torch.tensor(v, dtype=torch.float32) for v in boxes[s.orient])
             pose[s.name] = (lo + (hi - lo) * torch.rand(b, 3, generator=gen), _rule_frame(s.orient, b, gen))
         else:
             fp, fr = pose[s.frame]
@@ -128,7 +134,7 @@ class StageWorld:
     positions) to begin from (the previous stage's ends); None: fresh scenes from the rest pose."""
 
     def __init__(self, program, stage, steps, uid: str, num_envs: int, seed: int = 0, starts: dict | None = None,
-                 pool: int = 512, randomize: bool = True):
+                 pool: int = 512, randomize: bool = True, workspace: dict | None = None):
         self.program, self.stage, self.steps = program, stage, list(steps)
         self.uid, self.num_envs, self.randomize = uid, num_envs, randomize
         self.model = robot_model(uid)
@@ -145,7 +151,7 @@ class StageWorld:
         self.gen = torch.Generator().manual_seed(seed)
         self.gripper_value = 1.0 if stage.gripper == "open" else 0.0
         if starts is None:
-            kp, frame = sample_scene(program, self.steps, pool, self.gen)
+            kp, frame = sample_scene(program, self.steps, pool, self.gen, workspace)
             q = self.rest.expand(pool, self.n).clone()
             starts = {"kp": kp, "frame": frame, "q": q}
         self.pool = starts
@@ -158,6 +164,8 @@ class StageWorld:
         self.obs_bias = {k: torch.zeros(N, 3) for k in stage.observe}
         self.elapsed = torch.zeros(N, dtype=torch.long)
         self.gripper = torch.full((N,), self.gripper_value)
+        self.latency = torch.zeros(N, dtype=torch.long)
+        self.queue = torch.zeros(MAX_LATENCY + 1, N, n)  # queue[k]: the arm command of k steps ago
 
     def _reset_idx(self, idx: torch.Tensor) -> None:
         b = len(idx)
@@ -177,11 +185,14 @@ class StageWorld:
             self.rho[idx] = (self.rho0 + lo + (hi - lo) * torch.rand(b, self.n, generator=self.gen)).clamp(0, 0.9)
             for k in self.obs_bias:
                 self.obs_bias[k][idx] = torch.randn(b, 3, generator=self.gen) * KEYPOINT_NOISE[0]
+            self.latency[idx] = torch.randint(MAX_LATENCY + 1, (b,), generator=self.gen)
         else:
+            self.latency[idx] = 0
             self.beta[idx], self.rho[idx] = self.beta0, self.rho0
             for k in self.obs_bias:
                 self.obs_bias[k][idx] = 0.0
         self.dq[idx] = 0.0
+        self.queue[:, idx] = 0.0
         self.elapsed[idx] = 0
 
     def tcp(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -208,6 +219,8 @@ class StageWorld:
 
     def step(self, action: torch.Tensor):
         arm = ee_delta_to_joint(self.chain, self.q, action, self.delta)
+        self.queue = torch.cat([arm[None], self.queue[:-1]], 0)
+        arm = self.queue[self.latency, torch.arange(self.num_envs)]  # what reaches the drive now
         dq = self.beta * arm * self.delta + self.rho * self.dq
         q_new = torch.minimum(torch.maximum(self.q + dq, self.lower), self.upper)
         self.dq, self.q = q_new - self.q, q_new

@@ -95,7 +95,7 @@ def reward_handle_pregrasp(ee_pos, ee_rot, kp, frame, gripper):
 
 
 def done_handle_pregrasp(ee_pos, ee_rot, kp, frame, gripper):
-    return reached(ee_pos, ee_rot, pregrasp_handle(kp, frame), frame["handle"], tol=0.015, align_tol=0.05)
+    return reached(ee_pos, ee_rot, pregrasp_handle(kp, frame), frame["handle"], tol=0.02, align_tol=0.1)
 
 
 def reward_handle_grasp(ee_pos, ee_rot, kp, frame, gripper):
@@ -112,7 +112,7 @@ def reward_pull(ee_pos, ee_rot, kp, frame, gripper):
 
 
 def done_pull(ee_pos, ee_rot, kp, frame, gripper):
-    return reached(ee_pos, ee_rot, kp["handle_open"], frame["handle_open"], tol=0.01, align_tol=0.05)
+    return reached(ee_pos, ee_rot, kp["handle_open"], frame["handle_open"], tol=0.015, align_tol=0.1)
 
 
 # grasp_banana: let go of the handle, back off and rise; above the banana pointing down; onto it
@@ -139,7 +139,7 @@ def reward_banana_pregrasp(ee_pos, ee_rot, kp, frame, gripper):
 
 
 def done_banana_pregrasp(ee_pos, ee_rot, kp, frame, gripper):
-    return reached(ee_pos, ee_rot, above_banana(kp), frame["banana"], tol=0.015, align_tol=0.05)
+    return reached(ee_pos, ee_rot, above_banana(kp), frame["banana"], tol=0.02, align_tol=0.1)
 
 
 def reward_banana_grasp(ee_pos, ee_rot, kp, frame, gripper):

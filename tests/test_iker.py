@@ -1,0 +1,204 @@
+"""The IKER-style baseline (baselines/iker): its reward programs are checked, its PPO learns from
+an injected keypoint reward, its machinery solves a one-step task with oracle keypoints (an upper
+bound, labelled), and in proxy-real it touches the robot's view only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from baselines.iker.program import ProgramError, load_program, program_for
+from roboseek_ms.tasks.steps import TaskStep
+
+ENV_ID = "RoboSeek-DrawerPlacing-v1"
+STEP_NAMES = ["grasp_handle", "open_drawer", "grasp_banana", "place_banana", "close_drawer"]
+BANANA = TaskStep("grasp_banana", "banana", "grasp", "open_then_close", reward=lambda e: 0, success=lambda e: 0,
+                  orient="top_down_across")
+
+REACH = '''
+TASK = "RoboSeek-DrawerPlacing-v1"
+KEYPOINTS = {"banana": "grasp_banana"}
+STAGES = [{"name": "reach", "step": "grasp_banana", "gripper": "open", "observe": ["banana"], "max_steps": 60}]
+
+
+def target(kp):
+    return kp["banana"] + torch.tensor([0.0, 0.0, 0.10])
+
+
+def reward_reach(ee_pos, ee_rot, kp, frame, gripper):
+    d = torch.linalg.norm(ee_pos - target(kp), dim=-1)
+    return -d + 0.5 * (1.0 - torch.tanh(d / 0.02))
+
+
+def done_reach(ee_pos, ee_rot, kp, frame, gripper):
+    return torch.linalg.norm(ee_pos - target(kp), dim=-1) < 0.03
+'''
+
+
+def _write(tmp_path: Path, text: str, name: str = "prog.py") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_the_shipped_program_covers_every_step_of_drawer_placing():
+    prog = load_program(program_for(ENV_ID), STEP_NAMES, ENV_ID)
+    assert {s.step for s in prog.stages} == set(STEP_NAMES)
+    assert [s.name for s in prog.stages if s.end == "close"] == ["handle_grasp", "banana_grasp"]
+    assert [s.name for s in prog.stages if s.end == "open"] == ["lower"]
+    text = program_for(ENV_ID).read_text()
+    assert "before any roboseek figure was seen" in text and "mimics the code IKER's VLM writes" in text
+
+
+@pytest.mark.parametrize("edit, where", [
+    (lambda t: t.replace("def done_reach", "def finished_reach"), "function 'done_reach' missing"),
+    (lambda t: t.replace("return -d + 0.5 * (1.0 - torch.tanh(d / 0.02))", "return d[:, None]"),
+     "function 'reward_reach' must return a [N] tensor"),
+    (lambda t: t.replace("return torch.linalg.norm(ee_pos - target(kp), dim=-1) < 0.03",
+                         "return torch.linalg.norm(ee_pos - target(kp), dim=-1)"), "function 'done_reach' must return a bool"),
+    (lambda t: t.replace("def reward_reach(ee_pos, ee_rot, kp, frame, gripper)", "def reward_reach(ee_pos, kp)"),
+     "function 'reward_reach' takes"),
+    (lambda t: t.replace('kp["banana"] + ', 'kp["bananas"] + '), "function 'reward_reach' fails on a batch of 3 (KeyError"),
+    (lambda t: "import os\n" + t, "may not contain 'import'"),
+    (lambda t: t.replace('"step": "grasp_banana"', '"step": "peel_banana"'), "field 'step' is 'peel_banana'"),
+    (lambda t: t.replace('"gripper": "open"', '"gripper": "ajar"'), "field 'gripper' is 'ajar'"),
+    (lambda t: t.replace('"observe": ["banana"]', '"observe": ["cup"]'), "field 'observe'"),
+])
+def test_a_bad_reward_program_is_refused_naming_the_file_and_function(tmp_path, edit, where):
+    path = _write(tmp_path, edit(REACH), "bad_program.py")
+    with pytest.raises(ProgramError, match="bad_program.py") as e:
+        load_program(path, STEP_NAMES, ENV_ID)
+    assert where in str(e.value), str(e.value)
+
+
+def test_a_program_for_another_task_is_refused(tmp_path):
+    path = _write(tmp_path, REACH.replace('TASK = "RoboSeek-DrawerPlacing-v1"', 'TASK = "RoboSeek-PourMilk-v1"'))
+    with pytest.raises(ProgramError, match="field 'TASK' is 'RoboSeek-PourMilk-v1'"):
+        load_program(path, STEP_NAMES, ENV_ID)
+    with pytest.raises(ProgramError, match="no reward program for task 'RoboSeek-Nothing-v1'"):
+        program_for("RoboSeek-Nothing-v1")
+
+
+def test_ppo_with_the_injected_program_reward_learns_a_one_step_reach_oracle_keypoints(tmp_path):
+    """ORACLE keypoints (the training world's own, exact): PPO with the program's reward on the
+    ee-delta action space, 32,768 env steps. Measured: done in 0 % of 256 held-out episodes before,
+    30 % after."""
+    from baselines.iker.train import TrainConfig, rollout, train_stage
+    from baselines.iker.world import StageWorld
+
+    prog = load_program(_write(tmp_path, REACH), ["grasp_banana"])
+    stage = prog.stage("reach")
+    cfg = TrainConfig(steps_per_stage=32_768, num_envs=64, num_steps=16)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        held_out = StageWorld(prog, stage, [BANANA], "kinova_gen3", 256, seed=1, randomize=False)
+        before = float(rollout(held_out, None)["done_any"].float().mean())
+        policy, stats = train_stage(StageWorld(prog, stage, [BANANA], "kinova_gen3", cfg.num_envs, seed=0), cfg)
+        after = float(rollout(held_out, policy)["done_any"].float().mean())
+    finally:
+        torch.set_num_threads(threads)
+    assert stats["env_steps"] == 32_768
+    assert before == 0.0
+    assert after >= 0.15, (before, after)
+
+
+def test_the_ee_delta_action_moves_the_tcp_as_commanded():
+    """The pd_ee_delta_pose action (TCP frame) through damped least squares: a small +z step in
+    the TCP frame moves the TCP along its own z axis."""
+    from baselines.iker.world import POS_STEP, ee_delta_to_joint
+    from roboseek_ms.agents import agent_class
+    from roboseek_ms.agents.model import robot_model
+
+    m = robot_model("kinova_gen3")
+    cls = agent_class("kinova_gen3")
+    q = torch.as_tensor(cls.keyframes["rest"].qpos[:7], dtype=torch.float64)[None]
+    delta = torch.as_tensor(cls.arm_delta_limit, dtype=torch.float64)
+    a = torch.tensor([[0.0, 0.0, 0.2, 0.0, 0.0, 0.0]])
+    arm = ee_delta_to_joint(m.chain, q, a, delta)
+    t0, t1 = m.chain.forward(q), m.chain.forward(q + arm.double() * delta)
+    moved = t1[0, :3, 3] - t0[0, :3, 3]
+    z = t0[0, :3, 2]
+    assert abs(float(moved @ z) - 0.2 * POS_STEP) < 1e-3
+    assert float(torch.linalg.norm(moved - (moved @ z) * z)) < 1e-3
+
+
+@pytest.mark.slow
+def test_iker_grasps_the_banana_in_the_library_world_oracle_keypoints_upper_bound():
+    """UPPER BOUND, ORACLE keypoints: the banana's ground-truth keypoint pose (privileged) in the
+    library world; the shipped program's two banana stages trained from the rest pose on a
+    workspace box around the task's banana layout; physical grasping. Measured: seed 0 grasps."""
+    from baselines.iker.method import IKERMethod, train_program
+    from baselines.iker.train import TrainConfig
+    from roboseek_ms.execute.robot import robot_view
+    from roboseek_ms.tasks.registry import make_task_env
+    from roboseek_ms.tasks.steps import step_keypoint_pose
+
+    env = make_task_env(ENV_ID, "kinova_gen3", "library")
+    try:
+        u = env.unwrapped
+        step = u.step_by_name("grasp_banana")
+        method = IKERMethod(progress=False)
+        method.program = load_program(program_for(ENV_ID), STEP_NAMES, ENV_ID)
+        cfg = TrainConfig(steps_per_stage=98_304, workspace={"top_down_across": ((0.42, -0.40, 0.0), (0.58, -0.26, 0.04))})
+        weights, report = train_program(method.program, u.task_steps, "kinova_gen3", cfg,
+                                        stages=["banana_pregrasp", "banana_grasp"])
+        method._load(weights, "kinova_gen3")
+        env.reset(seed=0)
+
+        def oracle(robot, st, memory):  # PRIVILEGED: the env's own keypoint (the upper bound)
+            return step_keypoint_pose(u, st)
+
+        out = method.run_steps(robot_view(env, 0), [step], oracle, stages=["banana_pregrasp", "banana_grasp"])
+        assert out["steps"][0].held == [True], (out["stages"], report)
+        assert bool(step.success(u)[0]), out["stages"]
+    finally:
+        env.close()
+
+
+class _Spy:
+    """Forwards to a RobotView and records what the method asked for."""
+
+    def __init__(self, robot):
+        object.__setattr__(self, "_robot", robot)
+        object.__setattr__(self, "asked", set())
+
+    def __getattr__(self, name):
+        self.asked.add(name)
+        return getattr(self._robot, name)
+
+
+def test_in_proxy_real_the_method_touches_the_robots_view_only(tmp_path):
+    """A trial's machinery (perception from the camera, the stage policy, the gripper) asks the
+    robot view for its public sensors and commands only (untrained weights: what it touches, not
+    how well)."""
+    from baselines.iker.method import IKERMethod
+    from baselines.iker.train import StagePolicy
+    from baselines.iker.world import obs_dim
+    from roboseek_ms.eval.methods import TrialHooks
+    from roboseek_ms.execute.robot import robot_view, true_camera
+    from roboseek_ms.perception.pointing import OraclePointer
+    from roboseek_ms.tasks.registry import make_task_env
+    from roboseek_ms.tasks.steps import step_keypoint_pose
+
+    env = make_task_env(ENV_ID, "kinova_gen3", "proxy-real")
+    try:
+        u = env.unwrapped
+        env.reset(seed=20000)
+        method = IKERMethod(program=_write(tmp_path, REACH.replace('"max_steps": 60', '"max_steps": 15')))
+        method.program = load_program(method.program_path, STEP_NAMES, ENV_ID)
+        method._load({"reach": StagePolicy(obs_dim(1)).state_dict()}, "kinova_gen3")
+        pointer = OraclePointer(lambda st, e: step_keypoint_pose(u, st)[0][e].cpu().numpy(), lambda: true_camera(env),
+                                seed=20000)
+        spy = _Spy(robot_view(env, 20000))
+        ended = []
+        out = method.run_trial(spy, [u.step_by_name("grasp_banana")], pointer,
+                               TrialHooks(None, lambda st, o: ended.append(st.name)))
+        public = {"camera", "command", "facts", "gripper_opening", "joint_positions", "num_envs", "tcp_pose", "time"}
+        assert spy.asked <= public, spy.asked - public
+        assert {"camera", "command", "tcp_pose", "joint_positions"} <= spy.asked
+        assert ended == ["grasp_banana"] and "grasp_banana" in out["perceived"]
+    finally:
+        env.close()
