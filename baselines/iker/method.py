@@ -282,4 +282,6 @@ class IKERMethod:
                 elif moving or (cmd == OPEN and used - t >= GRIP_STEPS):
                     break
             held = self._held(robot) if stage.end == "close" else False
-        return {"steps": used, "done": bool(done.all()), "held": held}
+        p, qt = robot.tcp_pose()
+        return {"steps": used, "done": bool(done.all()), "held": held,
+                "tcp": [round(float(x), 4) for x in torch.cat([p[0], qt[0]]).tolist()]}

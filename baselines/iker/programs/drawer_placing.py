@@ -17,6 +17,12 @@ offsets, like every other method's. ``ee_pos`` [N, 3], ``ee_rot`` [N, 3, 3] (the
 fingers point, x the closing direction), ``gripper`` [N] (1 open, 0 closed). The world's z is up,
 the table top at z = 0. What is held moves rigidly with the hand (a grasped keypoint is at the
 TCP), so rewards of a held object are written over the TCP.
+
+Revisions (the fairness checklist caps them; each is reported in docs/baselines-iker.md): 1, the
+first text; 2, the handle is grasped upright (the TCP's y up, as the task's steps say of a front)
+rather than either way up: a grasp turned over put every keypoint the task derives from it (the
+tray, the push) below the hand. Revision 2 followed IKER's own first 10 proxy-real trials, as a
+VLM revises its code from the execution history; no roboseek figure was looked at.
 """
 
 TASK = "RoboSeek-DrawerPlacing-v1"
@@ -75,14 +81,24 @@ def alignment_cost(ee_rot, frame):
     return z + x
 
 
-def reach_reward(ee_pos, ee_rot, target, frame, w_align=0.3):
-    d = torch.linalg.norm(ee_pos - target, dim=-1)
-    return -d - w_align * alignment_cost(ee_rot, frame) + 0.5 * (1.0 - torch.tanh(d / 0.02))
+def upright_alignment_cost(ee_rot, frame):
+    """0 when the fingers point along the keypoint's approach with the TCP's x along the
+    keypoint's x (one way: a front is grasped with the TCP's y up, as the task's steps say)."""
+    z = 1.0 - (ee_rot[..., :, 2] * approach(frame)).sum(-1)
+    x = 1.0 - (ee_rot[..., :, 0] * across(frame)).sum(-1)
+    return z + x
 
 
-def reached(ee_pos, ee_rot, target, frame, tol=0.01, align_tol=0.03):
+def reach_reward(ee_pos, ee_rot, target, frame, w_align=0.3, upright=False):
     d = torch.linalg.norm(ee_pos - target, dim=-1)
-    return (d < tol) & (alignment_cost(ee_rot, frame) < align_tol)
+    cost = upright_alignment_cost(ee_rot, frame) if upright else alignment_cost(ee_rot, frame)
+    return -d - w_align * cost + 0.5 * (1.0 - torch.tanh(d / 0.02))
+
+
+def reached(ee_pos, ee_rot, target, frame, tol=0.01, align_tol=0.03, upright=False):
+    d = torch.linalg.norm(ee_pos - target, dim=-1)
+    cost = upright_alignment_cost(ee_rot, frame) if upright else alignment_cost(ee_rot, frame)
+    return (d < tol) & (cost < align_tol)
 
 
 # grasp_handle: 8 cm in front of the handle, fingers along its approach; then onto it and close
@@ -91,28 +107,28 @@ def pregrasp_handle(kp, frame):
 
 
 def reward_handle_pregrasp(ee_pos, ee_rot, kp, frame, gripper):
-    return reach_reward(ee_pos, ee_rot, pregrasp_handle(kp, frame), frame["handle"])
+    return reach_reward(ee_pos, ee_rot, pregrasp_handle(kp, frame), frame["handle"], upright=True)
 
 
 def done_handle_pregrasp(ee_pos, ee_rot, kp, frame, gripper):
-    return reached(ee_pos, ee_rot, pregrasp_handle(kp, frame), frame["handle"], tol=0.02, align_tol=0.1)
+    return reached(ee_pos, ee_rot, pregrasp_handle(kp, frame), frame["handle"], tol=0.02, align_tol=0.1, upright=True)
 
 
 def reward_handle_grasp(ee_pos, ee_rot, kp, frame, gripper):
-    return reach_reward(ee_pos, ee_rot, kp["handle"], frame["handle"])
+    return reach_reward(ee_pos, ee_rot, kp["handle"], frame["handle"], upright=True)
 
 
 def done_handle_grasp(ee_pos, ee_rot, kp, frame, gripper):
-    return reached(ee_pos, ee_rot, kp["handle"], frame["handle"], tol=0.008)
+    return reached(ee_pos, ee_rot, kp["handle"], frame["handle"], tol=0.008, upright=True)
 
 
 # open_drawer: the held handle (at the TCP) to where the drawer is open
 def reward_pull(ee_pos, ee_rot, kp, frame, gripper):
-    return reach_reward(ee_pos, ee_rot, kp["handle_open"], frame["handle_open"]) - (1.0 - gripper)
+    return reach_reward(ee_pos, ee_rot, kp["handle_open"], frame["handle_open"], upright=True) - (1.0 - gripper)
 
 
 def done_pull(ee_pos, ee_rot, kp, frame, gripper):
-    return reached(ee_pos, ee_rot, kp["handle_open"], frame["handle_open"], tol=0.015, align_tol=0.1)
+    return reached(ee_pos, ee_rot, kp["handle_open"], frame["handle_open"], tol=0.015, align_tol=0.1, upright=True)
 
 
 # grasp_banana: let go of the handle, back off and rise; above the banana pointing down; onto it
