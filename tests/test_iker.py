@@ -152,7 +152,7 @@ def test_iker_grasps_the_banana_in_the_library_world_oracle_keypoints_upper_boun
             return step_keypoint_pose(u, st)
 
         out = method.run_steps(robot_view(env, 0), [step], oracle, stages=["banana_pregrasp", "banana_grasp"])
-        assert out["steps"][0].held == [True], (out["stages"], report)
+        assert out["steps"][-1].held == [True], (out["stages"], report)
         assert bool(step.success(u)[0]), out["stages"]
     finally:
         env.close()

@@ -192,8 +192,8 @@ class IKERMethod:
                 elif holding_since is not None and not r["held"]:
                     lost = True  # the hold was lost while carrying
                     break
-            if held is None:
-                held = self._held(robot)
+            if held is None:  # no grasp in this step: what the fingers hold at its end (open: nothing)
+                held = log[-1].get("held", False) if log and "stage" in log[-1] else False
             tcp_p, tcp_q = robot.tcp_pose()
             held_t = torch.full((robot.num_envs,), bool(held))
             memory[step.name] = StepRecord(step.name, pos, quat, tcp_p, tcp_q, held_t)
