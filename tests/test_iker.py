@@ -128,8 +128,9 @@ def test_the_ee_delta_action_moves_the_tcp_as_commanded():
 @pytest.mark.slow
 def test_iker_grasps_the_banana_in_the_library_world_oracle_keypoints_upper_bound():
     """UPPER BOUND, ORACLE keypoints: the banana's ground-truth keypoint pose (privileged) in the
-    library world; the shipped program's two banana stages trained from the rest pose on a
-    workspace box around the task's banana layout; physical grasping. Measured: seed 0 grasps."""
+    library world; the shipped program's two banana stages trained from the rest pose (the default
+    budget, 245,760 env steps each) on a workspace box around the task's banana layout; physical
+    grasping. Measured: seed 0 grasps (with 98,304 steps per stage it did not)."""
     from baselines.iker.method import IKERMethod, train_program
     from baselines.iker.train import TrainConfig
     from roboseek_ms.execute.robot import robot_view
@@ -142,7 +143,7 @@ def test_iker_grasps_the_banana_in_the_library_world_oracle_keypoints_upper_boun
         step = u.step_by_name("grasp_banana")
         method = IKERMethod(progress=False)
         method.program = load_program(program_for(ENV_ID), STEP_NAMES, ENV_ID)
-        cfg = TrainConfig(steps_per_stage=98_304, workspace={"top_down_across": ((0.42, -0.40, 0.0), (0.58, -0.26, 0.04))})
+        cfg = TrainConfig(workspace={"top_down_across": ((0.42, -0.40, 0.0), (0.58, -0.26, 0.04))})
         weights, report = train_program(method.program, u.task_steps, "kinova_gen3", cfg,
                                         stages=["banana_pregrasp", "banana_grasp"])
         method._load(weights, "kinova_gen3")
