@@ -171,35 +171,73 @@ class _Spy:
         return getattr(self._robot, name)
 
 
-def test_in_proxy_real_the_method_touches_the_robots_view_only(tmp_path):
-    """A trial's machinery (perception from the camera, the stage policy, the gripper) asks the
-    robot view for its public sensors and commands only (untrained weights: what it touches, not
-    how well)."""
+@pytest.fixture(scope="module")
+def proxy_env():
+    from roboseek_ms.tasks.registry import make_task_env
+
+    env = make_task_env(ENV_ID, "kinova_gen3", "proxy-real")
+    yield env
+    env.close()
+
+
+def _untrained(tmp_path, text):
+    """The method on a test program with untrained stage weights (what the machinery does, not how
+    well)."""
     from baselines.iker.method import IKERMethod
     from baselines.iker.train import StagePolicy
     from baselines.iker.world import obs_dim
+
+    method = IKERMethod(program=_write(tmp_path, text))
+    method.program = load_program(method.program_path, STEP_NAMES, ENV_ID)
+    method._load({s.name: StagePolicy(obs_dim(len(s.observe))).state_dict() for s in method.program.stages},
+                 "kinova_gen3")
+    return method
+
+
+def test_in_proxy_real_the_method_touches_the_robots_view_only(tmp_path, proxy_env):
+    """A trial's machinery (perception from the camera, the stage policy, the gripper) asks the
+    robot view for its public sensors and commands only (untrained weights: what it touches, not
+    how well)."""
     from roboseek_ms.eval.methods import TrialHooks
     from roboseek_ms.execute.robot import robot_view, true_camera
     from roboseek_ms.perception.pointing import OraclePointer
-    from roboseek_ms.tasks.registry import make_task_env
     from roboseek_ms.tasks.steps import step_keypoint_pose
 
-    env = make_task_env(ENV_ID, "kinova_gen3", "proxy-real")
-    try:
-        u = env.unwrapped
-        env.reset(seed=20000)
-        method = IKERMethod(program=_write(tmp_path, REACH.replace('"max_steps": 60', '"max_steps": 15')))
-        method.program = load_program(method.program_path, STEP_NAMES, ENV_ID)
-        method._load({"reach": StagePolicy(obs_dim(1)).state_dict()}, "kinova_gen3")
-        pointer = OraclePointer(lambda st, e: step_keypoint_pose(u, st)[0][e].cpu().numpy(), lambda: true_camera(env),
-                                seed=20000)
-        spy = _Spy(robot_view(env, 20000))
-        ended = []
-        out = method.run_trial(spy, [u.step_by_name("grasp_banana")], pointer,
-                               TrialHooks(None, lambda st, o: ended.append(st.name)))
-        public = {"camera", "command", "facts", "gripper_opening", "joint_positions", "num_envs", "tcp_pose", "time"}
-        assert spy.asked <= public, spy.asked - public
-        assert {"camera", "command", "tcp_pose", "joint_positions"} <= spy.asked
-        assert ended == ["grasp_banana"] and "grasp_banana" in out["perceived"]
-    finally:
-        env.close()
+    env = proxy_env
+    u = env.unwrapped
+    env.reset(seed=20000)
+    method = _untrained(tmp_path, REACH.replace('"max_steps": 60', '"max_steps": 15'))
+    pointer = OraclePointer(lambda st, e: step_keypoint_pose(u, st)[0][e].cpu().numpy(), lambda: true_camera(env),
+                            seed=20000)
+    spy = _Spy(robot_view(env, 20000))
+    ended = []
+    out = method.run_trial(spy, [u.step_by_name("grasp_banana")], pointer,
+                           TrialHooks(None, lambda st, o: ended.append(st.name)))
+    public = {"camera", "command", "facts", "gripper_opening", "joint_positions", "num_envs", "tcp_pose", "time"}
+    assert spy.asked <= public, spy.asked - public
+    assert {"camera", "command", "tcp_pose", "joint_positions"} <= spy.asked
+    assert ended == ["grasp_banana"] and "grasp_banana" in out["perceived"]
+
+
+def test_a_grasp_on_nothing_is_detected_from_the_gripper_and_reissued_a_bounded_number_of_times(tmp_path, proxy_env):
+    """The fingers close on nothing (a keypoint in free space): the gripper's reading says so, the
+    grasp is re-issued (MAX_REISSUE times, each from a fresh look), then the trial moves on."""
+    from baselines.iker.method import MAX_REISSUE
+    from roboseek_ms.execute.robot import robot_view
+
+    env = proxy_env
+    u = env.unwrapped
+    env.reset(seed=0)
+    text = REACH.replace('"max_steps": 60}', '"max_steps": 5, "end": "close"}')
+    method = _untrained(tmp_path, text)
+    asked = []
+
+    def in_the_air(robot, st, memory):
+        asked.append(st.name)
+        return torch.tensor([[0.45, 0.25, 0.30]]), torch.tensor([[0.0, 1.0, 0.0, 0.0]])
+
+    out = method.run_steps(robot_view(env, 0), [u.step_by_name("grasp_banana")], in_the_air)
+    assert out["reissued"] == {"grasp_banana": MAX_REISSUE}
+    assert [o.held for o in out["steps"]] == [[False]] * (MAX_REISSUE + 1)
+    assert asked == ["grasp_banana"] * (MAX_REISSUE + 1)
+    assert sum(r.get("reissue") == "grasp not held" for r in out["stages"]) == MAX_REISSUE
