@@ -80,7 +80,8 @@ def test_step_training_improves_heldout_success(tmp_path):
     assert rep["before"]["median_error_m"] > 0.05
     assert rep["after_dagger"]["median_error_m"] < 0.6 * rep["before"]["median_error_m"]
     assert rep["after_dagger"]["success_rate"] > rep["before"]["success_rate"] + 0.05
-    # PPO is kept only where it does not lower held-out success
+    # PPO ran (and moved the actor), and is kept only where it does not lower held-out success
+    assert rep["ppo_actor_iterations"] >= 1 and rep["ppo_last"]["minibatches"] >= 1
     assert rep["final"]["success_rate"] >= rep["after_dagger"]["success_rate"]
     policy, meta = load_actuator(out, robot="kinova_gen3")
     again = pool_success(policy, "kinova_gen3", StartPool(**_pool_rows("heldout"), pos_jitter=cfg.pos_jitter,
@@ -117,3 +118,39 @@ def test_value_loss_leaves_the_shared_trunk_alone_when_told():
         moved[flag] = {k for k in before if not torch.equal(before[k], after[k])}
     assert moved[False] and all(k.startswith("critic") for k in moved[False])
     assert any(k.startswith("trunk") for k in moved[True])
+
+
+def test_ablation_variants_really_differ(tmp_path):
+    """`w/o DR`: no latency or dynamics draws on the twin and no input noise; `w/o TE`: the actuator
+    reads raw joint angles (its joint encoder's first layer takes 2 features, not 3)."""
+    rows, held = _pool_rows("train"), _pool_rows("heldout")
+    tiny = dict(dagger_steps=256, ppo_steps=0, num_envs=16, eval_episodes=8, eval_steps=5, threads=1)
+    reps = {}
+    for name, extra in (("full", {}), ("no_dr", {"domain_randomization": False}), ("no_te", {"joint_encoding": "raw"})):
+        cfg = StepTrainConfig(**tiny, **extra)
+        reps[name] = train_step_actuator("kinova_gen3", "grasp_handle", rows, held, packaged_checkpoint("kinova_gen3"),
+                                         tmp_path / f"{name}.pt", cfg)
+    full, _ = load_actuator(tmp_path / "full.pt", robot="kinova_gen3")
+    no_dr, _ = load_actuator(tmp_path / "no_dr.pt", robot="kinova_gen3")
+    no_te, _ = load_actuator(tmp_path / "no_te.pt", robot="kinova_gen3")
+    assert full.cfg.obs_noise_std > 0 and no_dr.cfg.obs_noise_std == 0
+    assert full.cfg.joint_encoding == "trig" and no_te.cfg.joint_encoding == "raw"
+    assert no_te.joint_encoder[0].in_features == 2 and full.joint_encoder[0].in_features == 3
+    # the raw-angle actuator's output depends on the angle itself, not on its sine and cosine
+    n = full.cfg.num_joints
+    q = torch.zeros(1, n)
+    inputs = {"joint_sin": q.sin(), "joint_cos": q.cos(), "joint_pos": q, "prev_action": torch.zeros(1, n),
+              "keypoint_pose": torch.tensor([[0.5, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0]]),
+              "tcp_pose": torch.tensor([[0.4, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0]])}
+    turned = dict(inputs, joint_pos=q + 2 * torch.pi)  # the same angles, a turn apart
+    with torch.no_grad():
+        assert torch.allclose(full(inputs)[0], full(turned)[0])
+        assert not torch.allclose(no_te(inputs)[0], no_te(turned)[0])
+    # the twins the variants train on: randomised (latency 0-3) or not
+    pool = StartPool(**rows)
+    dr = KinematicReachEnv("kinova_gen3", 256, randomization=TwinRandomization(latency=(0, 3)), start_pool=pool, seed=0)
+    plain = KinematicReachEnv("kinova_gen3", 256, randomization=None, start_pool=pool, seed=0)
+    dr.reset(seed=0)
+    plain.reset(seed=0)
+    assert set(dr.latency.tolist()) == {0, 1, 2, 3} and set(plain.latency.tolist()) == {0}
+    assert dr.beta.std(0).min() > 0 and torch.equal(plain.beta, plain.beta0.expand_as(plain.beta))

@@ -96,6 +96,8 @@ def rollout_candidates(env, start: StepStart, reacher, rows: torch.Tensor, ids: 
     step: TaskStep = u.step_by_name(start.step_name)
     previous = u.step_by_name(start.previous) if start.previous else None
     grasp = step.gripper == "open_then_close"
+    if hasattr(reacher, "set_step"):  # one actuator per step
+        reacher.set_step(step)
     out = []
     for row, i in zip(rows, ids):
         start.restore(env)

@@ -55,6 +55,8 @@ class EnvSpec:
     rewards: Path | None = None
     """A reward file (:mod:`roboseek_ms.rewardgen.reward_file`) the worker's env uses, as this
     process's does; None: the hand-written rewards."""
+    step_checkpoints: dict = field(default_factory=dict)
+    """{step: checkpoint} of the actuators trained per step (:mod:`roboseek_ms.loop.actuator_steps`)."""
 
 
 def state_fingerprint(env) -> torch.Tensor:
@@ -79,7 +81,8 @@ def _serve(conn, spec: EnvSpec) -> None:
                         domain_randomization=spec.domain_randomization or None)
     try:
         use_reward_file(env, spec.rewards)
-        reacher = load_reacher(robot_view(env).facts, spec.reacher, spec.checkpoint, spec.extra_spaces)
+        reacher = load_reacher(robot_view(env).facts, spec.reacher, spec.checkpoint, spec.extra_spaces,
+                               step_checkpoints=spec.step_checkpoints)
         conn.send(("ok", None))
         start = None
         while True:

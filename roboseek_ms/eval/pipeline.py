@@ -34,7 +34,9 @@ from roboseek_ms.execute.reachers import REACHERS, load_reacher
 from roboseek_ms.execute.robot import robot_view
 from roboseek_ms.keypoints.attention_file import write_attention
 from roboseek_ms.loop.commands import DEFAULT_BUDGET, CemCmd
-from roboseek_ms.loop.refine_task import MIN_GAIN, refine_task
+from roboseek_ms.loop.actuator_steps import StepTrainConfig, merge_pools, record_targets, train_step_actuator
+from roboseek_ms.loop.refine_task import MIN_GAIN, nominal_source, refine_task, sim_pointer
+from roboseek_ms.policy.checkpoint import packaged_checkpoint
 from roboseek_ms.reconstruct.articulation import ArticulationConfig, build_articulated_package, ground_truth_joint
 from roboseek_ms.reconstruct.build import reconstruct_capture
 from roboseek_ms.reconstruct.capture import CaptureConfig, library_scene, render_capture
@@ -99,12 +101,20 @@ class PipelineCmd:
     much on CEM's return, in its scene and in the validation scenes (a twentieth of a grasp: a
     refinement from a flat landscape does not carry over)."""
     no_finetune: bool = False
-    """Kept for scripts of the first stage: actuator fine-tuning per step is not part of the
-    pipeline under the boundary yet (the actuator issue builds it); the packaged actuator is used
-    as it is."""
-    finetune_steps: int = 0
+    """With an actuator reacher: use the packaged actuator as it is for every step, no per-step
+    training."""
+    finetune_steps: int = StepTrainConfig.dagger_steps
+    """Per step: twin steps of DAgger from the IK expert (the imitation warm start)."""
+    finetune_ppo_steps: int = StepTrainConfig.ppo_steps
+    """Per step: twin steps of batched PPO after DAgger (kept only where it does not lower the
+    step's held-out success)."""
+    finetune_episodes: PositiveInt = 6
+    """Sim-world episodes (seeds --seed + 100, ...) whose executor states and waypoints make each
+    step's training ground; the last is held out for the before/after figures."""
     reacher: str = "ik"
-    """ik (the default), auto or actuator: what drives the TCP in CEM's rollouts and the trials."""
+    """ik (the default), auto or actuator: what drives the TCP in CEM's rollouts and the trials.
+    With auto or actuator each step's actuator is first trained in the step's attention space
+    (``--no-finetune``: the packaged one as it is)."""
     rollout_workers: int = -1
     """Processes that share CEM's rollouts with this one (``roboseek cem --help``); -1: auto."""
     rewards: Path | None = None
@@ -208,6 +218,44 @@ def claim_out(out: Path, overwrite: bool) -> None:
                               f"--overwrite to let the pipeline replace its captures/, packages/, cem/ and reports there")
 
 
+def finetune_actuators(cfg: PipelineCmd, env, report: dict) -> dict[str, str]:
+    """Stage 3a: with an actuator reacher, each step's actuator trained in the step's attention
+    space in the sim world (:mod:`roboseek_ms.loop.actuator_steps`); {step: checkpoint}."""
+    if cfg.reacher == "ik" or cfg.no_finetune:
+        why = "the IK reacher drives" if cfg.reacher == "ik" else "--no-finetune: the packaged actuator as it is"
+        report["stages"]["finetune"] = {"skipped": True, "why": why}
+        return {}
+    t0 = time.time()
+    u = env.unwrapped
+    folder = Path(cfg.out) / "actuators"
+    folder.mkdir(exist_ok=True)
+    source = nominal_source(env, sim_pointer(env, cfg.pixel_noise, seed=cfg.seed), registration=True)
+    seeds = [cfg.seed + 100 + i for i in range(cfg.finetune_episodes)]
+    episodes = record_targets(env, source, load_reacher(robot_view(env).facts, "ik"), seeds, progress=cfg.progress)
+    held = episodes[-1:] if len(episodes) > 1 else episodes
+    train_eps = episodes[:-1] if len(episodes) > 1 else episodes
+    tcfg = StepTrainConfig(dagger_steps=cfg.finetune_steps, ppo_steps=cfg.finetune_ppo_steps, seed=cfg.seed,
+                           domain_randomization=True)
+    out, per_step = {}, {}
+    for step in u.task_steps:
+        rows, held_rows = merge_pools(train_eps, step.name), merge_pools(held, step.name)
+        if rows is None or held_rows is None:
+            continue
+        t1 = time.time()
+        ck = folder / f"{step.name}.pt"
+        rep = train_step_actuator(cfg.robot, step.name, rows, held_rows, packaged_checkpoint(cfg.robot), ck, tcfg,
+                                  progress=cfg.progress)
+        rep["seconds"] = round(time.time() - t1, 1)
+        save_atomic(rep, folder / f"{step.name}.json")
+        out[step.name] = str(ck)
+        per_step[step.name] = {k: rep[k] for k in ("before", "after_dagger", "final", "ppo_kept", "seconds")}
+        print(f"[pipeline] actuator {step.name}: held-out success {rep['before']['success_rate']:.2f} -> "
+              f"{rep['final']['success_rate']:.2f} ({rep['seconds']:.0f} s)", flush=True)
+    _stage(report, "finetune", t0, steps=len(out), episodes=len(seeds))
+    report["stages"]["finetune"]["per_step"] = per_step
+    return out
+
+
 def run_pipeline(cfg: PipelineCmd) -> dict:
     t_all = time.time()
     env_id = tasks()[cfg.task][0]
@@ -231,13 +279,14 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         ccfg = CEMConfig(m=cfg.cem_m, n=1, k=cfg.cem_k, max_iters=cfg.cem_iters, eps=DEFAULT_BUDGET.eps,
                          noise_std=cfg.cem_noise_std, noise_decay=cfg.cem_noise_decay, keep_elites=cfg.cem_keep_elites,
                          seed=cfg.seed)
-        report["stages"]["finetune"] = {"skipped": "True", "why": "per-step actuator training is the actuator issue's"}
-        reacher = load_reacher(robot_view(env).facts, cfg.reacher)
+        step_checkpoints = finetune_actuators(cfg, env, report)
+        reacher = load_reacher(robot_view(env).facts, cfg.reacher, step_checkpoints=step_checkpoints)
         t0 = time.time()
         cem_dir = out / "cem"
         cem_dir.mkdir(exist_ok=True)
         pool = RolloutPool(EnvSpec(env_id, cfg.robot, "sim", pk, cfg.reacher,
-                                   domain_randomization=cfg.domain_randomization, rewards=cfg.rewards),
+                                   domain_randomization=cfg.domain_randomization, rewards=cfg.rewards,
+                                   step_checkpoints=step_checkpoints),
                            auto_workers(cfg.rollout_workers, cfg.cem_m))
         stack.callback(pool.close)
 
@@ -257,7 +306,10 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         env.close()
     write_attention(out / "attention.json", {"env": env_id, "robot": cfg.robot, "packages": pk.name,
                                              "prior": {"kind": "oracle", "pixel_noise_px": cfg.pixel_noise},
-                                             "sigma0_m": cfg.sigma0, "rewards": report["rewards"]}, entries)
+                                             "sigma0_m": cfg.sigma0, "rewards": report["rewards"],
+                                             **({"actuators": {k: str(Path(v).relative_to(out))
+                                                               for k, v in step_checkpoints.items()}}
+                                                if step_checkpoints else {})}, entries)
     report["cem"] = entries
 
     # 4: both worlds, under the boundary

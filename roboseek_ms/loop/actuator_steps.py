@@ -33,7 +33,7 @@ from roboseek_ms.execute.reachers import stable_gain
 from roboseek_ms.execute.robot import robot_view, to_base
 from roboseek_ms.keypoints.attention import AttentionSpace
 from roboseek_ms.policy.actor_critic import actuator_inputs
-from roboseek_ms.policy.checkpoint import check_checkpoint, checkpoint_config, read_checkpoint
+from roboseek_ms.policy.checkpoint import check_checkpoint, checkpoint_config, checkpoint_weights, read_checkpoint
 from roboseek_ms.rl.curriculum import RewardCurriculum
 from roboseek_ms.rl.imitation import ImitationConfig, pretrain_from_ik
 from roboseek_ms.rl.ppo import PPOConfig
@@ -151,6 +151,7 @@ class StepTrainConfig:
     """The action log-std PPO explores with (None: the checkpoint's; the packaged actuators carry
     -1, a std of 0.37 of the action range, made for learning from scratch)."""
     ppo_value_warmup: int = 10
+    """(At most half the PPO iterations: the actor must get some.)"""
     ppo_critic_lr: float = 1e-3
     ppo_value_trunk_grad: bool = False
     """PPO iterations that fit only the critic first (the imitation-trained checkpoint has none)."""
@@ -163,6 +164,9 @@ class StepTrainConfig:
     pos_jitter: tuple[float, float, float] = (0.02, 0.02, 0.02)
     cone: float = 0.1
     twist: float = 0.1
+    joint_encoding: str | None = None
+    """None: the checkpoint's; "raw": joint angles instead of (sin, cos) (the `w/o TE` ablation;
+    from a (sin, cos) checkpoint the joint encoder's first layer starts afresh, the rest is kept)."""
     eval_episodes: int = 128
     eval_steps: int = 80
     seed: int = 0
@@ -172,6 +176,8 @@ class StepTrainConfig:
         for name in ("dagger_steps", "ppo_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"StepTrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.joint_encoding not in (None, "trig", "raw"):
+            raise ValueError(f"StepTrainConfig.joint_encoding must be None, 'trig' or 'raw', got {self.joint_encoding!r}")
         if self.ppo_curriculum not in ("paper", "late"):
             raise ValueError(f"StepTrainConfig.ppo_curriculum must be 'paper' or 'late', got {self.ppo_curriculum!r}")
         if self.num_envs < 1 or self.eval_episodes < 1:
@@ -228,8 +234,11 @@ def _train(uid, step, train_rows, heldout_rows, checkpoint, out, cfg, progress) 
     n_joints = train_rows["qpos"].shape[1]
     check_checkpoint(state, checkpoint, robot=uid, num_joints=n_joints)
     actuator = checkpoint_config(state, checkpoint)
+    base_cfg = actuator
     if not cfg.domain_randomization:
         actuator = type(actuator)(**{**actuator.as_dict(), "obs_noise_std": 0.0})
+    if cfg.joint_encoding is not None:
+        actuator = type(actuator)(**{**actuator.as_dict(), "joint_encoding": cfg.joint_encoding})
     train_pool, held_pool = _pool(train_rows, cfg), _pool(heldout_rows, cfg)
     spaces = step_spaces(train_rows, tuple(cfg.pos_jitter), cfg.cone)
     gain = stable_gain() if cfg.domain_randomization and cfg.latency[1] > 0 else stable_gain(max(0, cfg.latency[1]))
@@ -241,11 +250,19 @@ def _train(uid, step, train_rows, heldout_rows, checkpoint, out, cfg, progress) 
     runner = OnPolicyRunner(twin, actuator, ppo, curriculum,
                             RunnerConfig(total_steps=cfg.ppo_steps, log_dir=str(Path(out).parent / f".{step}-ppo"),
                                          seed=cfg.seed, save_every=10**9, progress=progress,
-                                         value_warmup_iters=cfg.ppo_value_warmup,
+                                         value_warmup_iters=min(cfg.ppo_value_warmup,
+                                                                max(1, cfg.ppo_steps // (cfg.ppo_num_steps * cfg.num_envs)) // 2),
                                          extra_config={"robot": uid, "step": step, "step_training": asdict(cfg),
                                                        "attention_spaces": [_space_dict(s) for s in spaces]}),
                             device="cpu")
-    runner.load(checkpoint, resume=False, state=state)
+    if actuator.joint_encoding == base_cfg.joint_encoding:
+        runner.load(checkpoint, resume=False, state=state)
+    else:  # another joint encoding: all but the joint encoder's first layer carries over
+        weights = {k: v for k, v in checkpoint_weights(state).items() if not k.startswith("joint_encoder.0.")}
+        missing, unexpected = runner.policy.load_state_dict(weights, strict=False)
+        if set(missing) != {"joint_encoder.0.weight", "joint_encoder.0.bias"} or unexpected:
+            raise ValueError(f"checkpoint {checkpoint}: weights do not fit a {actuator.joint_encoding!r}-encoded "
+                             f"actuator (missing {missing[:4]}, unexpected {unexpected[:4]})")
     report = {"step": step, "robot": uid, "from": str(checkpoint), "config": asdict(cfg),
               "train_rows": len(train_pool), "heldout_rows": len(held_pool), "expert_gain": gain,
               "attention_spaces": [_space_dict(s) for s in spaces]}
@@ -270,6 +287,8 @@ def _train(uid, step, train_rows, heldout_rows, checkpoint, out, cfg, progress) 
         runner._obs = None
         last = runner.learn(Path(out).parent / f".{step}-ppo" / "checkpoint.pt")
         report["ppo_last"] = {k: float(v) for k, v in last.items() if isinstance(v, (int, float))}
+        report["ppo_iterations"] = runner.iteration
+        report["ppo_actor_iterations"] = runner.iteration - runner.cfg.value_warmup_iters
         report["after_ppo"] = pool_success(runner.policy, uid, held_pool, cfg)
         if report["after_ppo"]["success_rate"] >= report["after_dagger"]["success_rate"]:
             report["ppo_kept"] = True
