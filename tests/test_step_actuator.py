@@ -154,3 +154,84 @@ def test_ablation_variants_really_differ(tmp_path):
     plain.reset(seed=0)
     assert set(dr.latency.tolist()) == {0, 1, 2, 3} and set(plain.latency.tolist()) == {0}
     assert dr.beta.std(0).min() > 0 and torch.equal(plain.beta, plain.beta0.expand_as(plain.beta))
+
+
+@pytest.mark.slow
+def test_the_actuator_drives_every_control_step_of_a_roboseek_step(tmp_path):
+    """From the step's record: with the actuator reacher (a per-step checkpoint for grasp_handle)
+    every control step of the step, its transition and free-space moves included, is the
+    actuator's; with IK none is."""
+    import gymnasium as gym
+
+    from roboseek_ms.execute.episode import execute_task
+    from roboseek_ms.execute.reachers import StepwiseReacher, load_reacher
+    from roboseek_ms.execute.robot import robot_view
+    from roboseek_ms.loop.refine_task import nominal_source, sim_pointer
+
+    ck = tmp_path / "grasp_handle.pt"
+    train_step_actuator("kinova_gen3", "grasp_handle", _pool_rows("train"), _pool_rows("heldout"),
+                        packaged_checkpoint("kinova_gen3"), ck,
+                        StepTrainConfig(dagger_steps=256, ppo_steps=0, num_envs=16, eval_episodes=4, eval_steps=2,
+                                        threads=1))
+    env = gym.make("RoboSeek-DrawerPlacing-v1", world="library", robot_uids="kinova_gen3")
+    try:
+        fractions = {}
+        for kind in ("actuator", "ik"):
+            env.reset(seed=3)
+            robot = robot_view(env, 3)
+            reacher = load_reacher(robot.facts, kind, step_checkpoints={"grasp_handle": ck} if kind != "ik" else None)
+            assert isinstance(reacher, StepwiseReacher) == (kind == "actuator")
+            source = nominal_source(env, sim_pointer(env, 0.0))
+            out = execute_task(robot, env.unwrapped.task_steps[:1], source, reacher)
+            o = out["steps"][0]
+            assert sum(o.steps) > 0
+            fractions[kind] = o.actuator_fraction
+            if kind == "actuator":
+                assert reacher.current is reacher.per_step["grasp_handle"]
+        assert fractions == {"actuator": 1.0, "ik": 0.0}
+    finally:
+        env.close()
+
+
+def test_attention_file_actuators_are_checked(tmp_path):
+    from roboseek_ms.keypoints.attention_file import read_attention_actuators
+
+    (tmp_path / "a.pt").write_bytes(b"x")
+    f = tmp_path / "attention.json"
+    f.write_text(json.dumps({"steps": {}, "actuators": {"grasp_handle": "a.pt"}}))
+    assert read_attention_actuators(f) == {"grasp_handle": str(tmp_path / "a.pt")}
+    f.write_text(json.dumps({"steps": {}, "actuators": {"grasp_handle": "missing.pt"}}))
+    with pytest.raises(FileNotFoundError, match=r"attention.json: field 'actuators.grasp_handle' names .*missing.pt"):
+        read_attention_actuators(f)
+    f.write_text(json.dumps({"steps": {}, "actuators": ["a.pt"]}))
+    with pytest.raises(ValueError, match="field 'actuators' must map step names"):
+        read_attention_actuators(f)
+    assert read_attention_actuators(None) == {}
+
+
+@pytest.mark.slow
+def test_pipeline_trains_an_actuator_per_step(tmp_path):
+    """The pipeline's stage 3a on a scene (the library world here, for speed; the pipeline hands it
+    the sim world of its reconstruction): a checkpoint and a before/after report per step."""
+    import gymnasium as gym
+
+    from roboseek_ms.eval.pipeline import PipelineCmd, finetune_actuators
+
+    cfg = PipelineCmd(reacher="actuator", finetune_steps=256, finetune_ppo_steps=0, finetune_episodes=2,
+                      finetune_eval_episodes=4, out=tmp_path, progress=False)
+    env = gym.make("RoboSeek-DrawerPlacing-v1", world="library", robot_uids="kinova_gen3")
+    try:
+        report = {"stages": {}}
+        cks = finetune_actuators(cfg, env, report)
+    finally:
+        env.close()
+    steps = ["grasp_handle", "open_drawer", "grasp_banana", "place_banana", "close_drawer"]
+    assert sorted(cks) == sorted(steps)
+    for s in steps:
+        assert Path(cks[s]).is_file()
+        rep = json.loads((tmp_path / "actuators" / f"{s}.json").read_text())
+        assert rep["train_rows"] > 0 and rep["heldout_rows"] > 0
+        assert set(report["stages"]["finetune"]["per_step"][s]) >= {"before", "final", "seconds"}
+    skipped = {"stages": {}}
+    assert finetune_actuators(PipelineCmd(reacher="ik", out=tmp_path), None, skipped) == {}
+    assert skipped["stages"]["finetune"]["skipped"] is True

@@ -111,6 +111,8 @@ class PipelineCmd:
     finetune_episodes: PositiveInt = 6
     """Sim-world episodes (seeds --seed + 100, ...) whose executor states and waypoints make each
     step's training ground; the last is held out for the before/after figures."""
+    finetune_eval_episodes: PositiveInt = 128
+    """Per step: held-out twin episodes of the before/after figures."""
     reacher: str = "ik"
     """ik (the default), auto or actuator: what drives the TCP in CEM's rollouts and the trials.
     With auto or actuator each step's actuator is first trained in the step's attention space
@@ -235,7 +237,7 @@ def finetune_actuators(cfg: PipelineCmd, env, report: dict) -> dict[str, str]:
     held = episodes[-1:] if len(episodes) > 1 else episodes
     train_eps = episodes[:-1] if len(episodes) > 1 else episodes
     tcfg = StepTrainConfig(dagger_steps=cfg.finetune_steps, ppo_steps=cfg.finetune_ppo_steps, seed=cfg.seed,
-                           domain_randomization=True)
+                           domain_randomization=True, eval_episodes=cfg.finetune_eval_episodes)
     out, per_step = {}, {}
     for step in u.task_steps:
         rows, held_rows = merge_pools(train_eps, step.name), merge_pools(held, step.name)

@@ -68,11 +68,15 @@ class RecordingReacher:
         return getattr(self.inner, name)
 
     def pools(self) -> dict[str, dict[str, torch.Tensor]]:
-        """Per step: ``qpos`` [M, n], ``key_pos`` [M, 3], ``key_quat`` [M, 4]."""
+        """Per step: ``qpos`` [M, n], ``key_pos`` [M, 3], ``key_quat`` [M, 4] and ``first`` [M]
+        (the row where its waypoint was first commanded: where a reach starts from afar)."""
         out = {}
         for step, rows in self.rows.items():
             q, p, r = (torch.cat([row[i] for row in rows]) for i in range(3))
-            out[step] = {"qpos": q, "key_pos": p, "key_quat": r}
+            key = torch.stack([torch.cat([row[1], row[2]], -1) for row in rows])  # [T, N, 7]
+            first = torch.ones(key.shape[:2], dtype=torch.bool)
+            first[1:] = (key[1:] - key[:-1]).abs().amax(-1) > 1e-6
+            out[step] = {"qpos": q, "key_pos": p, "key_quat": r, "first": first.reshape(-1)}
         return out
 
 
@@ -94,9 +98,17 @@ def record_targets(env, source, reacher, seeds, steps=None, progress: bool = Fal
 
 
 def merge_pools(episodes: list[dict], step: str) -> dict[str, torch.Tensor] | None:
-    rows = [e[step] for e in episodes if step in e]
+    """One step's rows over episodes (``first`` derived from consecutive rows where a record of
+    one env lacks it)."""
+    rows = [dict(e[step]) for e in episodes if step in e]
     if not rows:
         return None
+    for r in rows:
+        if "first" not in r:
+            key = torch.cat([r["key_pos"], r["key_quat"]], -1)
+            first = torch.ones(len(key), dtype=torch.bool)
+            first[1:] = (key[1:] - key[:-1]).abs().amax(-1) > 1e-6
+            r["first"] = first
     return {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
 
 
@@ -167,6 +179,11 @@ class StepTrainConfig:
     joint_encoding: str | None = None
     """None: the checkpoint's; "raw": joint angles instead of (sin, cos) (the `w/o TE` ablation;
     from a (sin, cos) checkpoint the joint encoder's first layer starts afresh, the rest is kept)."""
+    first_share: float = 0.5
+    """Share of episodes that start where a waypoint was first commanded (a reach from afar: the
+    executor's long moves, such as the turn from the rest pose to a side grasp, are few of the
+    recorded control steps; with uniform draws the actuator learnt them last and stalled 2-4 cm
+    short)."""
     eval_episodes: int = 128
     eval_steps: int = 80
     seed: int = 0
@@ -190,7 +207,12 @@ def _randomization(cfg: StepTrainConfig) -> TwinRandomization | None:
 
 
 def _pool(rows: dict, cfg: StepTrainConfig) -> StartPool:
-    return StartPool(rows["qpos"], rows["key_pos"], rows["key_quat"], tuple(cfg.pos_jitter), cfg.cone, cfg.twist)
+    weights = None
+    if "first" in rows and cfg.first_share > 0 and bool(rows["first"].any()) and not bool(rows["first"].all()):
+        first = rows["first"].bool()
+        weights = torch.where(first, cfg.first_share / first.sum(), (1 - cfg.first_share) / (~first).sum())
+    return StartPool(rows["qpos"], rows["key_pos"], rows["key_quat"], tuple(cfg.pos_jitter), cfg.cone, cfg.twist,
+                     weights)
 
 
 @torch.no_grad()

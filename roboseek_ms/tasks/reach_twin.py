@@ -62,9 +62,14 @@ class StartPool:
     pos_jitter: tuple[float, float, float] = (0.02, 0.02, 0.02)
     cone: float = 0.1
     twist: float = 0.1
+    weights: torch.Tensor | None = None
+    """[M] relative chances of the rows (None: uniform)."""
 
     def __post_init__(self):
         m = self.qpos.shape[0]
+        if self.weights is not None and (self.weights.shape != (m,) or not (self.weights >= 0).all()
+                                         or not self.weights.sum() > 0):
+            raise ValueError(f"StartPool.weights must be [M={m}] non-negative numbers with a positive sum")
         if m == 0 or self.key_pos.shape != (m, 3) or self.key_quat.shape != (m, 4):
             raise ValueError(f"StartPool: qpos [M, n], key_pos [M, 3] and key_quat [M, 4] with M >= 1, got "
                              f"{list(self.qpos.shape)}, {list(self.key_pos.shape)}, {list(self.key_quat.shape)}")
@@ -144,7 +149,9 @@ class KinematicReachEnv:
             return
         pool_rows = None
         if self.start_pool is not None and not (options and "keypoint_pos" in options):
-            rows = torch.randint(len(self.start_pool), (b,), generator=self.generator)
+            w = self.start_pool.weights
+            rows = (torch.multinomial(w.float(), b, replacement=True, generator=self.generator) if w is not None
+                    else torch.randint(len(self.start_pool), (b,), generator=self.generator))
             q0, pool_pos, pool_quat = self.start_pool.sample(rows, self.generator)
             self.q[idx] = torch.minimum(torch.maximum(q0 + torch.randn(b, self.n, generator=self.generator) * self.noise,
                                                       self.lower), self.upper)
