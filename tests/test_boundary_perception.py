@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from roboseek_ms.perception.camera import CameraView, PerceptionError, project
-from roboseek_ms.perception.geometry import front_quat, orientation, top_down_across_quat
+from roboseek_ms.perception.geometry import front_quat, orientation, pitched, top_down_across_quat
 from roboseek_ms.perception.pointing import FilePointer, OraclePointer
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.tasks.world import RobotGap, check_world
@@ -31,6 +31,15 @@ def test_front_quat_approaches_against_the_normal_that_faces_the_robot_level_wit
     np.testing.assert_allclose(R[:, 1], [0, 0, 1], atol=1e-6)  # the TCP's y up
     with pytest.raises(PerceptionError, match="faces up"):
         front_quat(np.c_[rng.uniform(-0.05, 0.05, (200, 2)), np.zeros(200)], np.zeros(3))
+
+
+def test_a_pitched_front_approach_points_down_into_the_wall_about_the_bar():
+    """The step's ``tilt`` (the Piper's handle grasp): the approach pitched down from the level
+    one, the TCP's x (along a handle's bar) kept."""
+    q = np.array([0.5, 0.5, 0.5, 0.5])  # approach +x, y up, x along y: a front facing the robot
+    R0, R = _R(q), _R(pitched(q, 0.47))
+    np.testing.assert_allclose(R[:, 0], R0[:, 0], atol=1e-9)
+    np.testing.assert_allclose(R[:, 2], [np.cos(0.47), 0.0, -np.sin(0.47)], atol=1e-9)
 
 
 def test_top_down_across_closes_the_fingers_across_the_long_axis():

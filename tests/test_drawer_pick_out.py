@@ -11,7 +11,7 @@ import sapien
 import torch
 
 import roboseek_ms  # noqa: F401
-from roboseek_ms.tasks.piper.drawer_pick_out import CLEAR_HEIGHT, ENV_ID, RELEASE_CLEARANCE
+from roboseek_ms.tasks.piper.drawer_pick_out import ENV_ID
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
 
@@ -61,51 +61,70 @@ def _ik(poses):
     return model, bq, bpe, bre
 
 
-@pytest.fixture(scope="module")
-def reach_search(env):
-    """The reach search the layout was found by, kept as tests: over 6 seeds' placements, IK (six
-    starts) on each step's keypoint and the points of its motion: the handle and its back-off point
-    (closed), the pull's pieces to the opened handle, the item's high entry over the front panel,
-    its back-off point and the grasp (drawer open), the plate's release point and the point above
-    it. Returns rows (seed, point, position error m, rotation error rad, inside-the-carcass links)."""
-    from roboseek_ms.utils.geometry import quat_mul
+def reach_rows(env, seeds=range(6)) -> list:
+    """The reach search the layout was found by (kept as tests, see ``reach_search``): over the
+    placements of ``seeds``, IK (six starts) on each step's keypoint and the points of its motion,
+    as the task's own motion functions give them: the handle and its back-off point (closed), the
+    pull's pieces to the opened handle, the retreat along the pull and the rise over the front
+    panel, the item's entry, back-off point, the line in and the grasp (drawer open), the point
+    over the plate and the release. Returns rows (seed, point, position error m, rotation error
+    rad, links inside the carcass or the drawer's front panel, the drawer where it is then)."""
+    from types import SimpleNamespace
+
+    from roboseek_ms.tasks.piper.drawer_pick_out import item_grasp_points, release_points, retreat_points, turn_points
 
     u = env.unwrapped
     poses, where = [], []
-    up = torch.tensor([0.0, 0.0, 1.0])
-    for seed in range(6):
+    D, W, H = u.packages["drawer_cabinet"]["size"]
+    for seed in seeds:
         env.reset(seed=seed)
         hp, hq = step_keypoint_pose(u, "grasp_handle")
         a = quat_to_matrix(hq)[0, :, 2]
         op, _ = step_keypoint_pose(u, "open_drawer")
-        pts = [("handle back-off", hp[0] - 0.08 * a, hq[0]), ("handle", hp[0], hq[0])]
-        pts += [(f"pull {f}", hp[0] + (op[0] - hp[0]) * f, hq[0]) for f in (0.25, 0.5, 0.75, 1.0)]
+        carcass = u.cabinet.pose.to_transformation_matrix()[0].double()
+        closed = u.drawer_link.pose.to_transformation_matrix()[0].double()
+        axis = (closed[:3, :3] @ torch.as_tensor(u.drawer_model.axis, dtype=torch.float64))
+
+        def drawer_at(opening):
+            T = closed.clone()
+            T[:3, 3] += axis * opening
+            return T
+
+        pts = [("handle back-off", hp[0] - 0.08 * a, hq[0], 0.0), ("handle", hp[0], hq[0], 0.0)]
+        pts += [(f"pull {f}", hp[0] + (op[0] - hp[0]) * f, hq[0], f) for f in (0.25, 0.5, 0.75, 1.0)]
+        memory = {"grasp_handle": SimpleNamespace(tcp_pos=hp), "open_drawer": SimpleNamespace(tcp_pos=op)}
+        pts += [(n, p[0], q[0], 1.0) for n, p, q in retreat_points(op, hq, memory)]
         u.set_drawer_opening(u.drawer_target, carry_banana=True)
         bp, bq = step_keypoint_pose(u, "grasp_item")
-        back = bp[0] - 0.08 * quat_to_matrix(bq)[0, :, 2]
-        over = back.clone()
-        over[2] = max(float(over[2]), CLEAR_HEIGHT)
-        pts += [("item entry", over, bq[0]), ("item back-off", back, bq[0]), ("item", bp[0], bq[0])]
-        pc, _ = step_keypoint_pose(u, "place_item")
-        turn = math.atan2(float(pc[0, 1]), float(pc[0, 0])) - math.atan2(float(bp[0, 1]), float(bp[0, 0]))
-        qr = quat_mul(torch.tensor([[math.cos(turn / 2), 0.0, 0.0, math.sin(turn / 2)]]), bq)[0]
-        rel = pc[0] + RELEASE_CLEARANCE * up
-        pts += [("release", rel, qr), ("over the plate", rel + 0.12 * up, qr)]
-        poses += [(p, q) for _, p, q in pts]
-        carcass = u.cabinet.pose.to_transformation_matrix()[0].double()
-        where += [(seed, name, carcass) for name, _, _ in pts]
+        item = item_grasp_points(bp, bq)
+        (_, pu, qu) = retreat_points(op, hq, memory)[-1]
+        pts += [(f"turn {i}", p[0], q[0], 1.0) for i, (p, q) in enumerate(turn_points(pu, qu, bp, bq))]
+        pts += [(f"item {n}", p[0], q[0], 1.0) for n, p, q in item]
+        pc, pq = step_keypoint_pose(u, "place_item")
+        memory["grasp_item"] = SimpleNamespace(tcp_pos=item[-1][1], tcp_quat=item[-1][2])
+        pts += [(n, p[0], q[0], 1.0) for n, p, q in release_points(pc, pq, memory)]
+        poses += [(p, q) for _, p, q, _ in pts]
+        where += [(seed, name, carcass, drawer_at(f * u.drawer_target)) for name, _, _, f in pts]
     model, q, pe, re = _ik(poses)
-    D, W, H = u.packages["drawer_cabinet"]["size"]
     links = model.chain.forward(q, all_links=True)
     rows = []
-    for i, (seed, point, C) in enumerate(where):
+    for i, (seed, point, C, Dr) in enumerate(where):
         inside = []
         for name, T in links.items():
-            p = torch.linalg.solve(C, torch.cat([T[i, :3, 3], torch.ones(1, dtype=torch.float64)]))[:3]
+            x = torch.cat([T[i, :3, 3], torch.ones(1, dtype=torch.float64)])
+            p = torch.linalg.solve(C, x)[:3]
             if abs(float(p[0])) < D / 2 and abs(float(p[1])) < W / 2 and 0 < float(p[2]) < H:
                 inside.append(name)
+            p = torch.linalg.solve(Dr, x)[:3]  # the front panel: drawer frame x 0 to 12 mm, H tall
+            if -0.005 < float(p[0]) < 0.017 and abs(float(p[1])) < W / 2 and abs(float(p[2])) < H / 2:
+                inside.append(name + " (panel)")
         rows.append((seed, point, float(pe[i]), float(re[i]), inside))
     return rows
+
+
+@pytest.fixture(scope="module")
+def reach_search(env):
+    return reach_rows(env)
 
 
 def _misses(rows, points):
@@ -117,9 +136,10 @@ def test_layout_the_piper_reaches_the_handle_and_the_whole_pull_clear_of_the_cab
     assert not _misses(reach_search, ("handle", "pull")), _misses(reach_search, ("handle", "pull"))
 
 
-@pytest.mark.xfail(strict=True, reason="layout not yet found: IK misses the item grasp's tilted pose, its entry "
-                   "over the front panel and the release over the plate by 4-14 mm / 0.2-1.1 rad on every seed "
-                   "(the executor gets within 4 mm there, with the orientation off)")
+def test_layout_the_piper_reaches_the_retreat_from_the_handle_clear_of_the_drawer(reach_search):
+    assert not _misses(reach_search, ("retreat", "rise")), _misses(reach_search, ("retreat", "rise"))
+
+
 def test_layout_the_piper_reaches_the_item_and_the_plate_clear_of_the_cabinet(reach_search):
     points = ("item", "release", "over")
     assert not _misses(reach_search, points), _misses(reach_search, points)

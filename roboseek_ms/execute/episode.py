@@ -117,7 +117,7 @@ class KeypointSource:
                     row["registration"] = {"fitness": reg.fitness, "rmse": reg.rmse, "surface_gap_m": gap, "used": used}
                     if used:
                         p = k
-            q = orientation(step.orient, view, p, base)
+            q = orientation(step.orient, view, p, base, getattr(step, "tilt", 0.0))
             ps.append(p)
             qs.append(q)
             rows.append(row | {"point": np.asarray(p).tolist(), "quat": np.asarray(q).tolist()})

@@ -155,7 +155,7 @@ def run_step(robot: RobotView, step: TaskStep, pos: torch.Tensor, quat: torch.Te
     pos, quat = pos.cpu().float(), quat.cpu().float()
     active = torch.ones(n, dtype=torch.bool) if active is None else active.cpu().bool()
     tcp_p, tcp_q = robot.tcp_pose()
-    pre = transition(previous, step, tcp_p, tcp_q, pos, quat)
+    pre = transition(previous, step, tcp_p, tcp_q, pos, quat, memory)
     if pre:
         run_waypoints(robot, pre, reacher, active, budget=sum(w.hold or w.max_steps for w in pre))
     motion = step_motion(step, pos, quat, memory)

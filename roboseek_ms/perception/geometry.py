@@ -4,7 +4,8 @@ A VLM's answer is a pixel; lifted with depth it is a 3-D point. How the hand sho
 object there follows from the local geometry, which the robot's own camera sees:
 
 - :func:`front_quat`: approach against the normal of the surface around the point (a plane fit),
-  level, the TCP's y up: a handle on a cabinet's front;
+  level, the TCP's y up: a handle on a cabinet's front; pitched down by the step's ``tilt``
+  where the robot reaches no level approach (:func:`pitched`);
 - :func:`top_down_across_quat`: the TCP pointing down, the fingers closing across the long axis
   of what lies on the table around the point (the principal axis of those points);
 - ``down``: pointing down, no yaw.
@@ -96,13 +97,24 @@ def snap_to_object(view: CameraView, at: np.ndarray, table_z: float = 0.0, radiu
     return above[int(np.argmin(d))]
 
 
-def orientation(rule: str, view: CameraView, at: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
-    """The orientation (wxyz) of a keypoint at ``at`` by ``rule`` (module docstring)."""
+def pitched(q: np.ndarray, tilt: float) -> np.ndarray:
+    """wxyz ``q`` turned by ``tilt`` rad about its own x: a ``front`` approach pitched down (the TCP's
+    x runs along the bar)."""
+    qx, qy, qz, qw = (Rotation.from_quat([q[1], q[2], q[3], q[0]]) * Rotation.from_rotvec([tilt, 0.0, 0.0])).as_quat()
+    return np.array([qw, qx, qy, qz])
+
+
+def orientation(rule: str, view: CameraView, at: np.ndarray, base: np.ndarray | None = None,
+                tilt: float = 0.0) -> np.ndarray:
+    """The orientation (wxyz) of a keypoint at ``at`` by ``rule`` (module docstring); ``front`` with
+    its approach pitched ``tilt`` rad down from the horizontal (the robot's reach: the Piper reaches
+    no level approach at a drawer handle's height)."""
     if rule == "down":
         return DOWN.copy()
     pts = view_points(view)
     if rule == "front":
-        return front_quat(pts, at, base)
+        q = front_quat(pts, at, base)
+        return pitched(q, tilt) if tilt else q
     if rule == "top_down_across":
         return top_down_across_quat(pts, at)
     raise PerceptionError(f"unknown orientation rule {rule!r}; valid: ['front', 'top_down_across', 'down']")

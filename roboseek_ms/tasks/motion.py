@@ -108,14 +108,16 @@ def line(p0: torch.Tensor, p1: torch.Tensor, quat: torch.Tensor, gripper: float,
 
 
 def transition(previous, step, tcp_p: torch.Tensor, tcp_q: torch.Tensor, pos_next: torch.Tensor | None = None,
-               quat_next: torch.Tensor | None = None) -> list[Waypoint]:
+               quat_next: torch.Tensor | None = None, memory: dict | None = None) -> list[Waypoint]:
     """Safe moves between two steps, from the TCP pose (``tcp_p`` [N, 3], ``tcp_q`` [N, 4], the
     robot's own FK): before a new grasp the TCP turns, while it rises, to the next keypoint's
     orientation ``quat_next``, so that the arm does not sweep through what it just let go of; what
     is carried to a release keypoint ``pos_next`` is first lifted straight up to the height it
-    will travel at."""
+    will travel at. A step with its own ``transition`` gets that instead."""
     if previous is None:
         return []
+    if getattr(step, "transition", None) is not None:  # the step's own
+        return list(step.transition(previous, tcp_p.clone(), tcp_q.clone(), pos_next, quat_next, memory or {}))
     p, q = tcp_p.clone(), tcp_q.clone()
     back = -approach_axis(q)
     up = torch.tensor([0.0, 0.0, 1.0], device=p.device)

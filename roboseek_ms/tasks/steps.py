@@ -58,6 +58,13 @@ class TaskStep:
     """None: the keypoint is perceived; else the earlier step in whose end TCP frame it is derived."""
     orient: str = "down"
     """For a perceived keypoint: how its orientation follows from the point cloud (ORIENT_RULES)."""
+    transition: Callable | None = None
+    """``transition(previous, tcp_p, tcp_q, pos, quat, memory) -> [Waypoint]``: the step's own safe
+    move from the step before, when :func:`roboseek_ms.tasks.motion.transition`'s default (let
+    go, back off along the approach, rise, turn) does not fit the scene."""
+    tilt: float = 0.0
+    """For a perceived ``front`` keypoint: rad its approach is pitched down from the horizontal,
+    the robot's reach (a layout's reach search), not the object's."""
     offset: tuple | None = None
     """For a derived keypoint: the task's nominal ((x, y, z) m, (w, x, y, z)) in ``frame``'s end TCP
     frame, what a method starts from (the task designer's plan: "pull 15 cm back")."""

@@ -12,12 +12,12 @@ from mani_skill.utils.structs.pose import Pose
 from roboseek_ms.rewardgen.runtime import Quantity, state_reward
 from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
-from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, line, step_motion
+from roboseek_ms.tasks.motion import APPROACH_BACKOFF, APPROACH_PIECES, CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, line
 from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, DrawerTask, surface_points
 from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
-from roboseek_ms.utils.geometry import axis_angle_to_quat, quat_mul, quat_to_matrix, yaw_quat
+from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_slerp, quat_to_matrix, yaw_quat
 
 ENV_ID = "RoboSeek-DrawerPickOut-v1"
 SPEC = TaskSpec(ENV_ID, objects=("drawer_cabinet", "banana", "plate"), robots=("piper",),
@@ -25,20 +25,29 @@ SPEC = TaskSpec(ENV_ID, objects=("drawer_cabinet", "banana", "plate"), robots=("
 HANDLE_TILT = 0.47
 """rad the handle grasp's approach is pitched down from the horizontal (1.1 rad from vertical):
 the Piper reaches no horizontal approach at a drawer handle's height (tasks.md, 4.2)."""
-ITEM_TILT = 0.4
-"""rad the item grasp's approach leans from straight down toward +x (away from the robot), about
-the closing axis (across the banana, which lies along the drawer): the Piper turns from the
-handle grasp to a straight-down one near its base poorly (measured: the turn in place ended far
-off and the hand swept the drawer shut)."""
-GRASP_DEPTH = {"handle": 0.016, "banana": 0.012}
+ITEM_TILT = 0.5
+"""rad the item grasp's approach leans from straight down away from the robot, about the closing
+axis (level, across the banana, which lies along the drawer), and so on the way to the plate.
+Closing level, the Piper reaches only one of the two half-turns about the approach broadly (the
+other needs its last joint past its +-2.09 rad: a band about 0.1 rad wide at each height; the
+reach search found 0.3 to 1.1 rad of lean reached at x 0.3-0.45 m, z 0.04-0.2 m in the first,
+and straight down nowhere in either): :func:`lean` picks it."""
+ITEM_TURN_PIECES = 6  # the transition's turn to the item grasp's orientation, over the drawer
+PANEL_CLEAR = 0.22  # m: the TCP's height over the drawer's front panel (its top at 0.18 to 0.22)
+ENTRY_RISE = 0.10  # m above the item grasp's back-off point where the hand comes in from
+RETREAT = 0.03  # m the hand backs off along the pull after letting go of the handle
+RETREAT_RISE = 0.12  # m it then rises, over the drawer's front panel
+RETREAT_PITCH = (0.2, 0.7)
+"""rad the retreat (and then the rise) pitches the handle grasp's approach further down (about the bar): near its
+base the Piper reaches the handle's own pitch only within a few cm (its reach search)."""
+GRASP_DEPTH = {"handle": 0.016, "banana": -0.005}
 """m the grasps' TCP goes past the keypoint along the approach: the Piper's TCP lies on its
 fingertips' plane, and a bar (or a banana) held at the very tips is squeezed out of them (measured:
 the drawer's square bar slipped out at the first pull)."""
-BANANA_BEHIND = 0.05
+BANANA_BEHIND = 0.035
 """m from the carcass's front (at the target opening) to the banana's middle: the fingers' 56 mm
 width and a margin in front of the carcass."""
 RELEASE_CLEARANCE = 0.06  # m above the plate's centre keypoint where the banana is let go
-CLEAR_HEIGHT = 0.27  # m: the TCP's height over the drawer's front panel (its top at most 0.22)
 PULL_PIECE = 0.03  # m: open_drawer's pull goes along a line in pieces of at most this
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 ON_PLATE_MARGIN = 0.03  # m inside the plate's rim
@@ -60,27 +69,114 @@ def pull_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Way
             Waypoint(pos, quat, CLOSED, 0.005, 60), Waypoint(pos, quat, CLOSED, hold=6)]
 
 
+def lean(pos: torch.Tensor, quat: torch.Tensor, tilt: float = ITEM_TILT) -> torch.Tensor:
+    """Orientations [N, 4] at ``pos`` [N, 3] closing along ``quat``'s closing axis (TCP y), levelled,
+    the approach leaning ``tilt`` rad from straight down away from the robot's base, in the
+    half-turn about the approach the Piper reaches (the TCP's y = up x the lean's direction)."""
+    R = quat_to_matrix(quat)
+    y = R[:, :, 1].clone()
+    y[:, 2] = 0.0
+    y = y / torch.linalg.norm(y, dim=-1, keepdim=True).clamp(min=1e-9)
+    up = torch.zeros_like(y)
+    up[:, 2] = 1.0
+    d = torch.cross(y, up, dim=-1)
+    d = torch.where(((d[:, :2] * pos[:, :2]).sum(-1) < 0)[:, None], -d, d)
+    y = torch.cross(up, d, dim=-1)
+    z = float(np.sin(tilt)) * d - float(np.cos(tilt)) * up
+    return matrix_to_quat(torch.stack([torch.cross(y, z, dim=-1), y, z], -1))
+
+
+def item_grasp_points(pos: torch.Tensor, quat: torch.Tensor) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+    """grasp_item's poses (name, pos, quat): in from ``ENTRY_RISE`` above the back-off point, the
+    back-off point ``APPROACH_BACKOFF`` out along the approach, in along it, the grasp; each
+    leaning as the Piper reaches at its height (:func:`reach_lean`), closing as ``quat``."""
+    q = lean(pos, quat)
+    pos = pos + GRASP_DEPTH["banana"] * quat_to_matrix(q)[:, :, 2]
+    back = pos - APPROACH_BACKOFF * quat_to_matrix(q)[:, :, 2]
+    up = torch.zeros_like(pos)
+    up[:, 2] = 1.0
+    pts = [("entry", back + ENTRY_RISE * up), ("back-off", back)]
+    pts += [(f"in {i}", back + (pos - back) * (i / APPROACH_PIECES)) for i in range(1, APPROACH_PIECES)]
+    return [(n, p, lean(p, quat)) for n, p in pts] + [("grasp", pos, q)]
+
+
 def item_grasp_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Waypoint]:
-    """grasp_item's waypoints: up over the drawer's front panel first (``CLEAR_HEIGHT``, above
-    where the pull ended, the robot's own record), level to above the grasp, then the default
-    grasp (the back-off point along the approach, in, close). The default way there goes level
-    at the height the hand let go of the handle, through the front panel (measured: drawers
-    pushed shut)."""
-    grasp = step_motion(_DefaultGrasp, pos, quat)
-    if "open_drawer" not in memory:
-        return grasp
-    start = memory["open_drawer"].tcp_pos.to(pos).clone()
-    start[:, 2] = torch.clamp(start[:, 2], min=CLEAR_HEIGHT)
-    over = grasp[0].pos.clone()
-    over[:, 2] = torch.clamp(over[:, 2], min=CLEAR_HEIGHT)
-    return [Waypoint(start, quat, OPEN, 0.03, 60, via=True), Waypoint(over, quat, OPEN, 0.03, 60, via=True), *grasp]
+    """grasp_item's waypoints (:func:`item_grasp_points`), then close."""
+    pts = item_grasp_points(pos, quat)
+    (_, pe, qe), (_, pb, qb), *line_in, (_, pg, qg) = pts
+    return [Waypoint(pe, qe, OPEN, 0.02, 60, via=True), Waypoint(pb, qb, OPEN, 0.015, 60),
+            *[Waypoint(p, q, OPEN, 0.008, 20) for _, p, q in line_in],
+            Waypoint(pg, qg, OPEN, 0.006, 40), Waypoint(pg, qg, CLOSED, hold=GRIP_STEPS, grasp=True)]
+
+
+def pull_axis(tcp_p: torch.Tensor, memory: dict) -> torch.Tensor:
+    """[N, 3] the pull's direction, level, from the robot's own record (where the handle grasp and
+    the pull ended); toward the base where there is none."""
+    if "grasp_handle" in memory and "open_drawer" in memory:
+        u = memory["open_drawer"].tcp_pos.to(tcp_p) - memory["grasp_handle"].tcp_pos.to(tcp_p)
+    else:
+        u = -tcp_p.clone()
+    u[:, 2] = 0.0
+    return u / torch.linalg.norm(u, dim=-1, keepdim=True).clamp(min=1e-9)
+
+
+def retreat_points(tcp_p: torch.Tensor, tcp_q: torch.Tensor, memory: dict) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+    """From the let-go handle: ``RETREAT`` back along the pull (level: the open fingers slide
+    off the bar toward the robot, and whatever they catch pulls the drawer further open, never
+    shut), pitching down ``RETREAT_PITCH``, then ``RETREAT_RISE`` up over the front panel."""
+    back = tcp_p + RETREAT * pull_axis(tcp_p, memory)
+    up = back.clone()
+    up[:, 2] += RETREAT_RISE
+    x = torch.zeros_like(tcp_p)
+    x[:, 0] = 1.0
+    q = [quat_mul(tcp_q, axis_angle_to_quat(x, torch.full((len(tcp_p),), a, dtype=tcp_p.dtype))) for a in RETREAT_PITCH]
+    return [("retreat", back, q[0]), ("rise", up, q[1])]
+
+
+def turn_points(pu: torch.Tensor, qu: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor) -> list:
+    """From the top of the retreat (``pu``, ``qu``) over the front panel to the item grasp's
+    entry, turning on the way, climbing to ``PANEL_CLEAR`` (the finger blocks hang below a leaning
+    TCP: 20 mm under the TCP they dragged the panel shut, measured), the entry below that point
+    where it is lower."""
+    (_, pe, qe), *_ = item_grasp_points(pos, quat)
+    top = torch.clamp(torch.maximum(pu[:, 2:], pe[:, 2:]), min=PANEL_CLEAR)
+    b = torch.cat([pe[:, :2], top], -1)
+    return [(pu + (b - pu) * (i / ITEM_TURN_PIECES), quat_slerp(qu, qe, i / ITEM_TURN_PIECES))
+            for i in range(1, ITEM_TURN_PIECES + 1)]
+
+
+def item_transition(previous, tcp_p, tcp_q, pos, quat, memory) -> list[Waypoint]:
+    """grasp_item's transition from the pulled handle: let go, :func:`retreat_points` (the
+    default backs off along the tilted approach and rises turning in place near the Piper's
+    base, which swept the open drawer shut: 6 of 10 seeds)."""
+    (_, pr, qr), (_, pu, qu) = retreat_points(tcp_p, tcp_q, memory)
+    w = [Waypoint(tcp_p, tcp_q, OPEN, hold=GRIP_STEPS // 2 + 2)]
+    w += line(tcp_p, pr, qr, OPEN, 0.02, tol=0.01, max_steps=20)
+    # up in pieces, pitching on the way (not via points: a joint-space jump to the top swept the
+    # drawer 4 cm shut)
+    w += [Waypoint(pr + (pu - pr) * (i / 4), quat_slerp(qr, qu, i / 4), OPEN, 0.015, 25) for i in range(1, 5)]
+    # then over to the item's entry, turning on the way, high (not via points either: dropped
+    # where the turn's middle is out of reach, the jump to the item came down through the panel)
+    for p, q in turn_points(pu, qu, pos, quat):
+        w.append(Waypoint(p, q, OPEN, 0.02, 25))
+    return w
 
 
 def release_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Waypoint]:
     """place_item's waypoints for the plate's centre keypoint: over it, down to RELEASE_CLEARANCE
     above it, let go. The hand keeps the pitch it grasped the item with (the Piper holds a
     straight-down pose poorly near its base), turned about the vertical toward the plate."""
-    up = torch.tensor([0.0, 0.0, 1.0], device=pos.device)
+    (_, po, qo), (_, pa, qa) = release_points(pos, quat, memory)
+    return [Waypoint(po, qo, CLOSED, 0.02, 60), Waypoint(pa, qa, CLOSED, 0.01, 40),
+            Waypoint(pa, qa, OPEN, hold=GRIP_STEPS)]
+
+
+def release_points(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+    """place_item's poses (name, pos, quat): ``RELEASE_HEIGHT`` over the release point, and the
+    release point ``RELEASE_CLEARANCE`` above the plate's centre keypoint; the closing axis the
+    grasp's turned about the vertical toward the plate, leaning as the Piper reaches there."""
+    up = torch.zeros_like(pos)
+    up[:, 2] = 1.0
     q = quat
     if "grasp_item" in memory:
         g = memory["grasp_item"]
@@ -88,15 +184,8 @@ def release_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[
         turn = torch.atan2(pos[:, 1], pos[:, 0]) - torch.atan2(p_grasp[:, 1], p_grasp[:, 0])
         q = quat_mul(yaw_quat(turn), q_grasp)
     at = pos + RELEASE_CLEARANCE * up
-    return [Waypoint(at + RELEASE_HEIGHT * up, q, CLOSED, 0.02, 60), Waypoint(at, q, CLOSED, 0.01, 40),
-            Waypoint(at, q, OPEN, hold=GRIP_STEPS)]
-
-
-class _DefaultGrasp:
-    """The gripper mode grasp_item's own motion starts from (:func:`step_motion`'s default)."""
-
-    motion = None
-    gripper = "open_then_close"
+    over = at + RELEASE_HEIGHT * up
+    return [("over the plate", over, lean(over, q)), ("release", at, lean(at, q))]
 
 
 def _part(e, which: str):
@@ -189,7 +278,7 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
                         "plate": {"center": ("center", "top")}}
     DERIVED_KEYPOINTS = {"drawer_cabinet": ("handle_open",), "banana": (), "plate": ()}
 
-    def __init__(self, *args, robot_uids: str = "piper", drawer_target: float = 0.18, handle_x: float = 0.47,
+    def __init__(self, *args, robot_uids: str = "piper", drawer_target: float = 0.20, handle_x: float = 0.47,
                  placement_jitter: tuple = (0.015, 0.03, 0.08), **kwargs):
         self.placement_jitter = tuple(map(float, placement_jitter))
         self.handle_x = float(handle_x)
@@ -200,7 +289,7 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
         self.drawer_model = DrawerModel(self.packages["drawer_cabinet"])
         self.drawer_target = float(min(self._drawer_target, self.drawer_model.limits[1]))
         return (
-            TaskStep("grasp_handle", "drawer_cabinet", "handle", "open_then_close", orient="front",
+            TaskStep("grasp_handle", "drawer_cabinet", "handle", "open_then_close", orient="front", tilt=HANDLE_TILT,
                      reward=reward_grasp_handle, success=lambda e: e.handle_grasped_at_handle(), budget=170,
                      doc="the fingers closed on the drawer's handle, holding the drawer"),
             TaskStep("open_drawer", "drawer_cabinet", "handle_open", "closed", frame="grasp_handle",
@@ -209,7 +298,7 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
                      doc="the drawer pulled open to drawer_target (within 1 cm)"),
             TaskStep("grasp_item", "banana", "grasp", "open_then_close", orient="top_down_across",
                      reward=reward_grasp_item, success=lambda e: e.grasped(e.banana), budget=260,
-                     motion=item_grasp_motion,
+                     motion=item_grasp_motion, transition=item_transition,
                      doc="the banana held in the gripper"),
             TaskStep("place_item", "plate", "center", "release", reward=reward_place_item,
                      success=lambda e: e.banana_on_plate & ~e.banana_in_drawer & ~e.grasped(e.banana), budget=150,
@@ -294,8 +383,7 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
             if kp is None:
                 return {}
             q = np.asarray(kp.get("orientation") or (0.0, 1.0, 0.0, 0.0), float)
-            q = _turn_about(q, 1, ITEM_TILT)
-            return {"grasp": (kp["link"], np.asarray(kp["position"], float) + GRASP_DEPTH["banana"] * _approach(q), q)}
+            return {"grasp": (kp["link"], np.asarray(kp["position"], float), q)}
         return {}
 
     def derived_keypoint(self, obj: str, name: str):
