@@ -71,7 +71,8 @@ def reach_rows(env, seeds=range(6)) -> list:
     rad, links inside the carcass or the drawer's front panel, the drawer where it is then)."""
     from types import SimpleNamespace
 
-    from roboseek_ms.tasks.piper.drawer_pick_out import item_grasp_points, release_points, retreat_points, turn_points
+    from roboseek_ms.tasks.piper.drawer_pick_out import (item_grasp_points, place_transition, release_points, retreat_points,
+                                                         turn_points)
 
     u = env.unwrapped
     poses, where = [], []
@@ -100,6 +101,8 @@ def reach_rows(env, seeds=range(6)) -> list:
         (_, pu, qu) = retreat_points(op, hq, memory)[-1]
         pts += [(f"turn {i}", p[0], q[0], 1.0) for i, (p, q) in enumerate(turn_points(pu, qu, bp, bq))]
         pts += [(f"item {n}", p[0], q[0], 1.0) for n, p, q in item]
+        g = item[-1]
+        pts += [(f"lift {i}", w.pos[0], w.quat[0], 1.0) for i, w in enumerate(place_transition(None, g[1], g[2], None, None, {}))]
         pc, pq = step_keypoint_pose(u, "place_item")
         memory["grasp_item"] = SimpleNamespace(tcp_pos=item[-1][1], tcp_quat=item[-1][2])
         pts += [(n, p[0], q[0], 1.0) for n, p, q in release_points(pc, pq, memory)]
@@ -136,12 +139,13 @@ def test_layout_the_piper_reaches_the_handle_and_the_whole_pull_clear_of_the_cab
     assert not _misses(reach_search, ("handle", "pull")), _misses(reach_search, ("handle", "pull"))
 
 
-def test_layout_the_piper_reaches_the_retreat_from_the_handle_clear_of_the_drawer(reach_search):
-    assert not _misses(reach_search, ("retreat", "rise")), _misses(reach_search, ("retreat", "rise"))
+def test_layout_the_piper_reaches_the_retreat_from_the_handle_and_the_turn_clear_of_the_drawer(reach_search):
+    points = ("retreat", "rise", "turn")
+    assert not _misses(reach_search, points), _misses(reach_search, points)
 
 
 def test_layout_the_piper_reaches_the_item_and_the_plate_clear_of_the_cabinet(reach_search):
-    points = ("item", "release", "over")
+    points = ("item", "lift", "release", "over")
     assert not _misses(reach_search, points), _misses(reach_search, points)
 
 

@@ -1,5 +1,6 @@
 """Models of what a task needs of an object's package, whatever its link and joint names: a
-drawer (a prismatic joint), and the link collision vertices that shaped rewards measure against.
+drawer (a prismatic joint), a door (a revolute joint), and the link collision vertices that
+shaped rewards measure against.
 
 They read a package (ground-truth or reconstructed) once, at env construction; they hold geometry
 in the package's own frames and never read the simulator.
@@ -96,6 +97,39 @@ class DrawerModel:
         x = np.cross(y, z)
         qx, qy, qz, qw = Rotation.from_matrix(np.stack([x, y, z], -1)).as_quat()
         return (float(qw), float(qx), float(qy), float(qz))
+
+
+class DoorModel:
+    """What a task needs of a hinged door's package (an oven's bottom-hinged door, a microwave's
+    side-hinged one), whatever its link and joint names: the revolute joint, its moving link, the
+    hinge axis and origin (parent frame), the range, and the door link's keypoints. ``point_at``
+    carries a door-link point to a door angle, in the parent (carcass) frame."""
+
+    def __init__(self, pkg: dict):
+        joints = [j for j in pkg.get("joints", []) if j["type"] == "revolute"]
+        if not joints:
+            raise ValueError(f"{pkg['root']}: the door package has no revolute joint")
+        j = joints[0]
+        self.joint_name, self.link_name, self.parent_name = j["name"], j["child"], j["parent"]
+        axis = np.asarray(j["axis"], dtype=float)
+        self.axis = axis / np.linalg.norm(axis)
+        self.origin = np.asarray(j["origin"]["xyz"], dtype=float)
+        if any(abs(float(a)) > 1e-9 for a in j["origin"].get("rpy", (0.0, 0.0, 0.0))):
+            raise ValueError(f"{pkg['root']}: joint {self.joint_name!r}: origin rpy {j['origin']['rpy']}; "
+                             f"the door model takes a joint frame aligned with its parent's")
+        self.limits = tuple(map(float, j["limits"]))
+        self.keypoints: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
+        for name, kp in pkg["keypoints"].items():
+            quat = kp.get("orientation") or DOWN_QUAT
+            self.keypoints[name] = (kp["link"], np.asarray(kp["position"], float), np.asarray(quat, float))
+
+    def rotation(self, angle: float) -> np.ndarray:
+        """[3, 3] the door link's rotation in the parent frame at ``angle`` rad."""
+        return Rotation.from_rotvec(self.axis * float(angle)).as_matrix()
+
+    def point_at(self, point, angle: float) -> np.ndarray:
+        """A door-link point [3] where it is at door ``angle`` rad, in the parent frame."""
+        return self.origin + self.rotation(angle) @ np.asarray(point, float)
 
 
 class DrawerTask:

@@ -44,9 +44,11 @@ GRASP_DEPTH = {"handle": 0.016, "banana": -0.005}
 """m the grasps' TCP goes past the keypoint along the approach: the Piper's TCP lies on its
 fingertips' plane, and a bar (or a banana) held at the very tips is squeezed out of them (measured:
 the drawer's square bar slipped out at the first pull)."""
-BANANA_BEHIND = 0.035
-"""m from the carcass's front (at the target opening) to the banana's middle: the fingers' 56 mm
-width and a margin in front of the carcass."""
+PANEL_THICKNESS = 0.012  # m: the library drawer's front panel
+"""The banana's middle lies in the middle of the gap between the front panel and the carcass at
+the target opening: lifted straight up out of it, its ends clear both (the seed-0 banana is 19 cm
+long: nearer the carcass, its end under the carcass top caught, and backing out first, the panel
+held it; measured: the banana wrenched out of the fingers)."""
 RELEASE_CLEARANCE = 0.06  # m above the plate's centre keypoint where the banana is let go
 PULL_PIECE = 0.03  # m: open_drawer's pull goes along a line in pieces of at most this
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
@@ -160,6 +162,20 @@ def item_transition(previous, tcp_p, tcp_q, pos, quat, memory) -> list[Waypoint]
     for p, q in turn_points(pu, qu, pos, quat):
         w.append(Waypoint(p, q, OPEN, 0.02, 25))
     return w
+
+
+LIFT_TO = 0.25  # m: the TCP's height the banana is lifted to, straight up, before it is carried
+LIFT_PIECES = 4
+
+
+def place_transition(previous, tcp_p, tcp_q, pos, quat, memory) -> list[Waypoint]:
+    """place_item's transition from the item grasp: the banana lifted straight up to ``LIFT_TO``
+    (its ends clear the front panel and the carcass top), in pieces, holding the orientation (the
+    default lifts along the leaning approach, back toward the robot: the banana's front end
+    caught the panel, measured)."""
+    top = tcp_p.clone()
+    top[:, 2] = torch.clamp(top[:, 2], min=LIFT_TO)
+    return [Waypoint(tcp_p + (top - tcp_p) * (i / LIFT_PIECES), tcp_q, CLOSED, 0.015, 25) for i in range(1, LIFT_PIECES + 1)]
 
 
 def release_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Waypoint]:
@@ -278,7 +294,7 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
                         "plate": {"center": ("center", "top")}}
     DERIVED_KEYPOINTS = {"drawer_cabinet": ("handle_open",), "banana": (), "plate": ()}
 
-    def __init__(self, *args, robot_uids: str = "piper", drawer_target: float = 0.20, handle_x: float = 0.47,
+    def __init__(self, *args, robot_uids: str = "piper", drawer_target: float = 0.22, handle_x: float = 0.47,
                  placement_jitter: tuple = (0.015, 0.03, 0.08), **kwargs):
         self.placement_jitter = tuple(map(float, placement_jitter))
         self.handle_x = float(handle_x)
@@ -302,7 +318,7 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
                      doc="the banana held in the gripper"),
             TaskStep("place_item", "plate", "center", "release", reward=reward_place_item,
                      success=lambda e: e.banana_on_plate & ~e.banana_in_drawer & ~e.grasped(e.banana), budget=150,
-                     motion=release_motion, doc="the banana let go on the plate, out of the drawer"),
+                     motion=release_motion, transition=place_transition, doc="the banana let go on the plate, out of the drawer"),
         )
 
     # ------------------------------------------------------------------ scene
@@ -337,16 +353,16 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
         self.cabinet.set_qvel(torch.zeros(b, self.cabinet.max_dof))
         # the banana in the closed drawer's frame (x into the cabinet, the front face at x 0), along
         # the drawer (lying across it, it rolled over at the pull's start: measured), its middle
-        # BANANA_BEHIND in front of the carcass at the target opening, where the hand reaches it,
+        # in the middle of the gap between the front panel and the carcass at the target opening,
         # on the tray's floor; composed with the cabinet's pose by hand (link poses follow
         # set_qpos only after a physics step)
         origin = np.asarray(self._drawer_joint["origin"]["xyz"], float)
         floor = float(dm.keypoints["inside"][1][2]) - 0.03
-        behind = np.asarray(self.drawer_target - BANANA_BEHIND + rng.uniform(-0.008, 0.008)).reshape(b, 1)
+        behind = np.asarray((self.drawer_target + PANEL_THICKNESS) / 2 + rng.uniform(-0.004, 0.004)).reshape(b, 1)
         local = (dm.body_front - behind) * dm.axis[None]
         local[:, 1] += rng.uniform(-jy, jy)
         local[:, 2] = floor + 0.002
-        ban_yaw = np.asarray(rng.uniform(-0.26, 0.26)).reshape(b)
+        ban_yaw = np.asarray(rng.uniform(-0.15, 0.15)).reshape(b)
         in_cab = Pose.create_from_pq(p=torch.as_tensor(origin[None] + local, **f32),
                                      q=yaw_quat(torch.as_tensor(ban_yaw, **f32)))
         ban_pose = cab_pose * in_cab
