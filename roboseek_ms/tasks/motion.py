@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
-from roboseek_ms.utils.geometry import quat_slerp, quat_to_matrix
+from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_slerp, quat_to_matrix
 
 OPEN, CLOSED = 1.0, -1.0
 APPROACH_BACKOFF = 0.08  # m before a grasp keypoint, along its approach axis
@@ -105,6 +105,37 @@ def line(p0: torch.Tensor, p1: torch.Tensor, quat: torch.Tensor, gripper: float,
     holding ``quat``: a joint-space move to the far end would leave the line on the way."""
     n = int(torch.ceil(torch.linalg.norm(p1 - p0, dim=-1).max() / piece).clamp(min=1))
     return [Waypoint(p0 + (p1 - p0) * (i / n), quat, gripper, tol, max_steps) for i in range(1, n + 1)]
+
+
+ARC_PIECE = 0.17  # rad (about 10 degrees): a pull along an arc goes in pieces of at most this
+
+
+def arc(p0: torch.Tensor, q0: torch.Tensor, p1: torch.Tensor, q1: torch.Tensor, gripper: float,
+        piece: float = ARC_PIECE, tol: float = 0.01, max_steps: int = 25) -> list[Waypoint]:
+    """Waypoints (excluding the start, including the end) along the circular arc that carries the
+    pose (p0 [N, 3], q0 [N, 4]) rigidly to (p1, q1): the rotation q1 q0^-1 about its own axis
+    through the centre that maps p0 to p1, in pieces of at most ``piece`` rad. What the hand
+    holds turns with it (a door about its hinge, pulled by its handle). The centre is the point
+    of that axis nearest p0 along the axis; a rotation of almost nothing is a straight line."""
+    R0, R1 = quat_to_matrix(q0), quat_to_matrix(q1)
+    R = R1 @ R0.transpose(-1, -2)
+    dq = matrix_to_quat(R)
+    angle = 2 * torch.atan2(torch.linalg.norm(dq[:, 1:], dim=-1), dq[:, 0])  # [N], in [0, pi]
+    axis = dq[:, 1:] / torch.linalg.norm(dq[:, 1:], dim=-1, keepdim=True).clamp(min=1e-9)
+    if float(angle.max()) < 1e-3:
+        return line(p0, p1, q1, gripper, 0.03, tol, max_steps)
+    # the centre c: (I - R) c = p1 - R p0, solved in the plane across the axis, c . axis = p0 . axis
+    eye = torch.eye(3, dtype=p0.dtype).expand_as(R)
+    A = torch.cat([eye - R, axis[:, None, :]], 1)  # [N, 4, 3]
+    b = torch.cat([p1 - (R @ p0[..., None])[..., 0], (axis * p0).sum(-1, keepdim=True)], -1)
+    c = torch.linalg.lstsq(A, b[..., None]).solution[..., 0]
+    n = int(torch.ceil(angle.max() / piece).clamp(min=1))
+    out = []
+    for i in range(1, n + 1):
+        qi = axis_angle_to_quat(axis, angle * (i / n))
+        Ri = quat_to_matrix(qi)
+        out.append(Waypoint(c + (Ri @ (p0 - c)[..., None])[..., 0], quat_mul(qi, q0), gripper, tol, max_steps))
+    return out
 
 
 def transition(previous, step, tcp_p: torch.Tensor, tcp_q: torch.Tensor, pos_next: torch.Tensor | None = None,

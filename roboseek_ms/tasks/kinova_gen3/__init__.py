@@ -1,5 +1,6 @@
 """Tasks of the Kinova Gen3 (registered on import)."""
 
 from roboseek_ms.tasks.kinova_gen3.drawer_placing import DrawerPlacingEnv
+from roboseek_ms.tasks.kinova_gen3.oven_placing import OvenPlacingEnv
 
-__all__ = ["DrawerPlacingEnv"]
+__all__ = ["DrawerPlacingEnv", "OvenPlacingEnv"]

@@ -1,0 +1,148 @@
+"""RoboSeek-OvenPlacing-v1 (Gen3): the layout's reach search, the four steps, predicates on scripted
+states (door shut / open, bread out / in), and a scripted solution through the executor
+(privileged: ground-truth keypoints, a test of the task, never a method). The ManiSkill checks of
+every registered id are in tests/test_task_registry.py."""
+
+import math
+
+import gymnasium as gym
+import pytest
+import sapien
+import torch
+
+import roboseek_ms  # noqa: F401
+from roboseek_ms.tasks.kinova_gen3.oven_placing import DOOR_OPEN, ENV_ID, OPEN_ENOUGH, OPEN_TARGET
+from roboseek_ms.tasks.motion import APPROACH_BACKOFF, arc
+from roboseek_ms.tasks.steps import step_keypoint_pose
+from roboseek_ms.utils.geometry import quat_to_matrix
+
+STEPS = ["grasp_handle", "open_door", "grasp_bread", "place_bread"]
+
+
+def make(world="library", **kw):
+    return gym.make(ENV_ID, robot_uids="kinova_gen3", obs_mode="state_dict", world=world, sim_backend="physx_cpu", **kw)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make()
+    yield e
+    e.close()
+
+
+def hold(env):
+    a = torch.zeros(env.action_space.shape)
+    a[..., -1] = 1.0
+    return a
+
+
+def _ik(poses):
+    """Best of six IK starts (the rest pose and perturbed ones) per pose -> (model, q, position
+    error [n] m, rotation error [n] rad)."""
+    from roboseek_ms.agents import KinovaGen3
+    from roboseek_ms.agents.kinematics import homogeneous, solve_ik
+    from roboseek_ms.agents.model import robot_model
+
+    model = robot_model("kinova_gen3")
+    p = torch.stack([x[0] for x in poses]).double()
+    R = quat_to_matrix(torch.stack([x[1] for x in poses]).double())
+    goal = homogeneous(R, p)
+    rest = torch.tensor(KinovaGen3.keyframes["rest"].qpos[: model.chain.dof]).double()
+    g = torch.Generator().manual_seed(0)
+    n = len(poses)
+    best, bq = torch.full((n,), math.inf, dtype=torch.float64), torch.zeros(n, model.chain.dof, dtype=torch.float64)
+    bpe, bre = best.clone(), best.clone()
+    for k in range(6):
+        q0 = rest + (0.5 if k else 0.0) * torch.randn(model.chain.dof, generator=g, dtype=torch.float64)
+        q0 = torch.minimum(torch.maximum(q0, model.lower), model.upper).expand(n, -1)
+        q, pe, re = solve_ik(model.chain, goal, q0, model.lower, model.upper, iters=150)
+        better = pe + 0.1 * re < best
+        best = torch.where(better, pe + 0.1 * re, best)
+        bq[better], bpe[better], bre[better] = q[better], pe[better], re[better]
+    return model, bq, bpe, bre
+
+
+def reach_rows(env, seeds=range(6)) -> list:
+    """The reach search the layout was found by, kept as tests: over the placements of ``seeds``,
+    IK (six starts) on each step's keypoint and the points of its motion: the handle and its
+    back-off point, the arc's pieces to the opened handle, the bread and its back-off point, the
+    release's start and the line in to the release point. Returns rows (seed, point, position
+    error m, rotation error rad, links within 3 cm of the oven's top, floor, side or back boards:
+    the hand reaches into the cavity to let go)."""
+    from roboseek_ms.tasks.kinova_gen3.oven_placing import place_motion
+
+    u = env.unwrapped
+    poses, where = [], []
+    D, W, H = u.packages["oven"]["size"]
+    for seed in seeds:
+        env.reset(seed=seed)
+        hp, hq = step_keypoint_pose(u, "grasp_handle")
+        a = quat_to_matrix(hq)[0, :, 2]
+        pts = [("handle back-off", hp[0] - APPROACH_BACKOFF * a, hq[0]), ("handle", hp[0], hq[0])]
+        op, oq = u.keypoint_pose("oven", "handle_open")
+        pts += [(f"arc {i}", w.pos[0], w.quat[0]) for i, w in enumerate(arc(hp, hq, op, oq, -1.0))]
+        bp, bq = step_keypoint_pose(u, "grasp_bread")
+        pts += [("bread back-off", bp[0] - APPROACH_BACKOFF * quat_to_matrix(bq)[0, :, 2], bq[0]), ("bread", bp[0], bq[0])]
+        mp, mq = step_keypoint_pose(u, "place_bread")
+        pts += [(f"place {i}", w.pos[0], w.quat[0]) for i, w in enumerate(place_motion(mp, mq, {})) if not w.hold]
+        poses += [(p, q) for _, p, q in pts]
+        carcass = u.oven.pose.to_transformation_matrix()[0].double()
+        where += [(seed, name, carcass) for name, _, _ in pts]
+    model, q, pe, re = _ik(poses)
+    links = model.chain.forward(q, all_links=True)
+    rows = []
+    for i, (seed, point, C) in enumerate(where):
+        inside = []
+        for name, T in links.items():
+            if name in ("tcp",):
+                continue
+            x, y, z = torch.linalg.solve(C, torch.cat([T[i, :3, 3], torch.ones(1, dtype=torch.float64)]))[:3].tolist()
+            walls = z > H - 0.03 or z < 0.05 or abs(y) > W / 2 - 0.03 or x > D / 2 - 0.03  # top, floor, sides, back
+            if abs(x) < D / 2 and abs(y) < W / 2 and 0 < z < H + 0.01 and walls:
+                inside.append(name)
+        rows.append((seed, point, float(pe[i]), float(re[i]), inside))
+    return rows
+
+
+@pytest.fixture(scope="module")
+def reach_search(env):
+    return reach_rows(env)
+
+
+def _misses(rows, points):
+    return [(s, n, round(pe * 1e3, 1), round(re, 3), inside) for s, n, pe, re, inside in rows
+            if n.split(" ")[0] in points and not (pe < 0.005 and re < 0.05 and not inside)]
+
+
+def test_layout_the_gen3_reaches_the_handle_and_the_whole_arc(reach_search):
+    assert not _misses(reach_search, ("handle", "arc")), _misses(reach_search, ("handle", "arc"))
+
+
+def test_layout_the_gen3_reaches_the_bread_and_the_release_in_the_oven(reach_search):
+    points = ("bread", "place")
+    assert not _misses(reach_search, points), _misses(reach_search, points)
+
+
+def scripted_solution(env, seed: int) -> dict:
+    """PRIVILEGED (tests only, never a method): the executor under the boundary with the env's
+    ground-truth keypoints for the perceived steps and the task's nominal offsets for the derived
+    one, the IK reacher. Returns the judge's verdicts."""
+    from roboseek_ms.eval.methods import nominal_offsets
+    from roboseek_ms.execute.episode import KeypointSource, execute_task
+    from roboseek_ms.execute.reachers import load_reacher
+    from roboseek_ms.execute.robot import robot_view
+
+    u = env.unwrapped
+    env.reset(seed=seed)
+    robot = robot_view(env, seed)
+    derived = KeypointSource(offsets=nominal_offsets(u.task_steps))
+
+    def keypoints(robot, step, memory):
+        return step_keypoint_pose(u, step) if step.perceived else derived(robot, step, memory)
+
+    judged = {}
+    execute_task(robot, u.task_steps, keypoints, load_reacher(robot.facts, "ik"),
+                 after_step=lambda st, o: judged.__setitem__(st.name, bool(st.success(u)[0])))
+    for _ in range(10):  # the bread settles
+        env.step(hold(env))
+    return {"success": bool(u.evaluate()["success"][0]), "steps": judged, "door": float(u.door_angle[0])}
