@@ -229,12 +229,10 @@ def scripted_solution(env, seed: int) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [3])
-def test_scripted_solution_succeeds(env, seed):
-    """Measured (library world, seeds 0-9, the IK reacher): 4 of 10 succeed (3, 5, 8, 9), 21 to 51 s
-    an episode on a shared 2-core CPU. The failures: the executor's side-grasp transition after the
-    pull cannot rise near the Piper's base and turns in place there, and the hand sweeps the opened
-    drawer part or all of the way shut before grasp_item (seeds 1, 2, 4, 6, 7), or the banana is let
-    go over the plate's rim and ends on it (0). Not yet the issue's 95 %."""
-    out = scripted_solution(env, seed)
-    assert out["success"], out
+def test_scripted_solution_succeeds_on_19_of_20_seeds(env):
+    """Measured (library world, seeds 0-19, the IK reacher): 19 of 20 succeed, 7 to 76 s an
+    episode (about 7 min in all) on a shared 2-core CPU. The failure (seed 19): the turn over
+    the front panel to the item grasp pushed the drawer 10 cm shut and the item grasp missed."""
+    results = {seed: scripted_solution(env, seed) for seed in range(20)}
+    failed = {s: r for s, r in results.items() if not r["success"]}
+    assert len(failed) <= 1, failed

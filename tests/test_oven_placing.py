@@ -146,3 +146,88 @@ def scripted_solution(env, seed: int) -> dict:
     for _ in range(10):  # the bread settles
         env.step(hold(env))
     return {"success": bool(u.evaluate()["success"][0]), "steps": judged, "door": float(u.door_angle[0])}
+
+
+def test_both_worlds_build_reset_and_expose_the_four_steps(env):
+    real = make("proxy-real")
+    try:
+        for e in (env, real):
+            u = e.unwrapped
+            assert u.step_names == STEPS
+            obs, info = e.reset(seed=0)
+            assert set(obs["extra"]) >= {"tcp_pose", "door_angle", "bread_pose", "handle_pose"}
+            assert not bool(info["success"][0]) and not bool(info["bread_in_oven"][0])
+            assert float(u.door_angle[0]) == pytest.approx(0.0, abs=1e-4)
+            handle, hq = u.keypoint_pose("oven", "handle")
+            approach = quat_to_matrix(hq)[0, :, 2]
+            assert 0.45 < -float(approach[2]) < 0.55, "pitched down 0.52 rad about the bar"
+            opened, _ = u.keypoint_pose("oven", "handle_open")
+            assert float(opened[0, 0]) < float(handle[0, 0]) - 0.05 and float(opened[0, 2]) < float(handle[0, 2])
+        assert real.unwrapped.world_params["world"] == "proxy-real"
+        assert set(real.unwrapped.world_params["physics"]) >= {"friction_scale", "mass_scale"}
+    finally:
+        real.close()
+    with pytest.raises(ValueError, match=r"runs on \['kinova_gen3'\].*'piper'"):
+        gym.make(ENV_ID, robot_uids="piper", obs_mode="state_dict", sim_backend="physx_cpu")
+
+
+def test_the_handle_open_keypoint_is_the_handle_carried_about_the_hinge(env):
+    """The derived keypoint at the door's own angle is the handle itself; teleported to
+    OPEN_TARGET the handle is where the keypoint was."""
+    u = env.unwrapped
+    env.reset(seed=2)
+    target, tq = u.keypoint_pose("oven", "handle_open")
+    u.set_door_angle(OPEN_TARGET)
+    env.step(hold(env))
+    now, nq = u.keypoint_pose("oven", "handle")
+    torch.testing.assert_close(now, target, atol=0.01, rtol=0)
+    assert float((nq * tq).sum().abs()) > 0.995
+
+
+def test_predicates_on_scripted_states(env):
+    """Door shut / open, bread out / in, let go: success only with the door open and the bread
+    inside."""
+    u = env.unwrapped
+    env.reset(seed=3)
+    info = u.get_info()
+    assert not bool(info["door_open"][0]) and not bool(info["step_success/open_door"][0])
+    assert not bool(info["bread_in_oven"][0]) and not bool(info["success"][0])
+    # the bread inside, the door shut: not a success
+    mouth, _ = u.keypoint_pose("oven", "mouth")
+    p = u.bread.pose
+    u.bread.set_pose(sapien.Pose([float(mouth[0, 0]) + 0.03, float(mouth[0, 1]), 0.045], p.q[0].tolist()))
+    info = u.get_info()
+    assert bool(info["bread_in_oven"][0]) and not bool(info["success"][0])
+    # the door open: success, and it stays open under physics (at its stop)
+    u.set_door_angle(DOOR_OPEN + 0.2)
+    for _ in range(10):
+        env.step(hold(env))
+    info = u.get_info()
+    assert bool(info["step_success/open_door"][0]) and float(u.door_angle[0]) > DOOR_OPEN
+    assert bool(info["bread_in_oven"][0]) and bool(info["success"][0])
+    # a door left at rest just past the open step's threshold stays there (the joint's friction;
+    # pulled, it keeps falling to its stop): the step done, the task's door not yet open
+    u.set_door_angle(OPEN_ENOUGH + 0.05)
+    for _ in range(20):
+        env.step(hold(env))
+    info = u.get_info()
+    assert OPEN_ENOUGH < float(u.door_angle[0]) < DOOR_OPEN
+    assert bool(info["step_success/open_door"][0]) and not bool(info["door_open"][0]) and not bool(info["success"][0])
+    # the bread back on the table beside the oven: out
+    u.bread.set_pose(sapien.Pose([0.45, -0.3, 0.002]))
+    info = u.get_info()
+    assert not bool(info["bread_in_oven"][0]) and not bool(info["success"][0])
+    # a shut door stays shut (its centre of mass behind the hinge)
+    u.set_door_angle(0.0)
+    for _ in range(20):
+        env.step(hold(env))
+    assert float(u.door_angle[0]) < 0.05 and not bool(u.get_info()["door_open"][0])
+
+
+@pytest.mark.slow
+def test_scripted_solution_succeeds_on_19_of_20_seeds(env):
+    """The privileged scripted solution (library world, seeds 0-19, the IK reacher); the figure
+    and its time are in docs/tasks.md."""
+    results = {seed: scripted_solution(env, seed) for seed in range(20)}
+    failed = {s: r for s, r in results.items() if not r["success"]}
+    assert len(failed) <= 1, failed

@@ -89,12 +89,12 @@ def place_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Wa
     """place_bread's waypoints: ``PLACE_BACK`` out along the release's approach (in front of the
     mouth, over the open door, the hand above the oven's top: 10 cm out the gripper met the top
     board's edge, measured), in along the approach to the release point, let go, back out 6 cm
-    (the fingers off the bread)."""
+    (the fingers off the bread) and wait while it settles."""
     a = quat_to_matrix(quat)[:, :, 2]
     start = pos - PLACE_BACK * a
     return [Waypoint(start, quat, CLOSED, 0.02, 60), *line(start, pos, quat, CLOSED, 0.03, tol=0.01, max_steps=25),
             Waypoint(pos, quat, CLOSED, 0.008, 30), Waypoint(pos, quat, OPEN, hold=GRIP_STEPS),
-            Waypoint(pos - 0.06 * a, quat, OPEN, 0.02, 30)]
+            Waypoint(pos - 0.06 * a, quat, OPEN, 0.02, 30), Waypoint(pos - 0.06 * a, quat, OPEN, hold=8)]
 
 
 def _part(e, which: str):

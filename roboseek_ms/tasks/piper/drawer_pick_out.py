@@ -267,13 +267,16 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
     **Steps** (``task_steps``, in order): ``grasp_handle`` (perceived: the handle, approached
     pitched ``HANDLE_TILT`` down, fingers closing across the bar), ``open_drawer`` (derived: a level
     pull in the handle grasp's frame), ``grasp_item`` (perceived: the banana, from above leaning
-    ``ITEM_TILT`` away from the robot, fingers across it), ``place_item`` (perceived: the plate's
-    centre; let go ``RELEASE_CLEARANCE`` above it). No close: the paper's task ends with the item out.
+    ``ITEM_TILT`` away from the robot, fingers across it; its own transition backs off along the
+    pull, rises and turns over the front panel), ``place_item`` (perceived: the plate's centre;
+    lifted straight up first, let go ``RELEASE_CLEARANCE`` above it). No close: the paper's task
+    ends with the item out.
 
     **Randomizations:** the cabinet's x/y/yaw (its handle ``handle_x`` = 0.47 m in front of the
-    base with the drawer closed, 0.29 m when open by 0.18 m: where the Piper reaches the bar from
-    the front); the banana in the tray, along the drawer (yaw +- 15 degrees), its middle 4.2 to 5.8 cm
-    in front of the carcass once the drawer is open by ``drawer_target``; the plate's
+    base with the drawer closed, 0.25 m when open by 0.22 m: where the Piper reaches the bar from
+    the front); the banana in the tray, along the drawer (yaw +- 9 degrees), its middle in the
+    middle of the gap between the front panel and the carcass (+- 4 mm) once the drawer is open
+    by ``drawer_target``; the plate's
     x/y on the table beside the opened drawer; the robot's rest pose plus small joint noise.
     Proxy-real also draws the objects' and the robot's physics per episode.
 
