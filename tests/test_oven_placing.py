@@ -143,8 +143,6 @@ def scripted_solution(env, seed: int) -> dict:
     judged = {}
     execute_task(robot, u.task_steps, keypoints, load_reacher(robot.facts, "ik"),
                  after_step=lambda st, o: judged.__setitem__(st.name, bool(st.success(u)[0])))
-    for _ in range(10):  # the bread settles
-        env.step(hold(env))
     return {"success": bool(u.evaluate()["success"][0]), "steps": judged, "door": float(u.door_angle[0])}
 
 

@@ -93,7 +93,7 @@ def place_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Wa
     a = quat_to_matrix(quat)[:, :, 2]
     start = pos - PLACE_BACK * a
     return [Waypoint(start, quat, CLOSED, 0.02, 60), *line(start, pos, quat, CLOSED, 0.03, tol=0.01, max_steps=25),
-            Waypoint(pos, quat, CLOSED, 0.008, 30), Waypoint(pos, quat, OPEN, hold=GRIP_STEPS),
+            Waypoint(pos, quat, CLOSED, 0.008, 30), Waypoint(pos, quat, OPEN, hold=2 * GRIP_STEPS),
             Waypoint(pos - 0.06 * a, quat, OPEN, 0.02, 30), Waypoint(pos - 0.06 * a, quat, OPEN, hold=8)]
 
 
@@ -199,7 +199,7 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
                      reward=reward_grasp_bread, success=lambda e: e.grasped(e.bread), budget=170,
                      transition=let_go_transition, doc="the bread held in the gripper"),
             TaskStep("place_bread", "oven", "mouth", "release", reward=reward_place_bread,
-                     success=lambda e: e.bread_in_oven & ~e.grasped(e.bread), budget=150, motion=place_motion,
+                     success=lambda e: e.bread_in_oven & ~e.grasped(e.bread), budget=300, motion=place_motion,
                      doc="the bread let go inside the oven's cavity"),
         )
 
