@@ -191,9 +191,9 @@ def test_predicates_on_scripted_states(env):
     assert not bool(info["door_open"][0]) and not bool(info["step_success/open_door"][0])
     assert not bool(info["bread_in_oven"][0]) and not bool(info["success"][0])
     # the bread inside, the door shut: not a success
-    mouth, _ = u.keypoint_pose("oven", "mouth")
+    inside, _ = u.keypoint_pose("oven", "inside")
     p = u.bread.pose
-    u.bread.set_pose(sapien.Pose([float(mouth[0, 0]) + 0.03, float(mouth[0, 1]), 0.045], p.q[0].tolist()))
+    u.bread.set_pose(sapien.Pose([float(inside[0, 0]), float(inside[0, 1]), 0.045], p.q[0].tolist()))
     info = u.get_info()
     assert bool(info["bread_in_oven"][0]) and not bool(info["success"][0])
     # the door open: success, and it stays open under physics (at its stop)

@@ -34,13 +34,17 @@ offset is the handle grasp carried about it by ``OPEN_TARGET``. CEM refines it."
 DOOR_OPEN = 1.2  # rad (69 degrees): the door counts as open at this angle (its stop at pi/2)
 OPEN_ENOUGH = 0.2  # rad: open_door has done its part when the door is past this (it falls on)
 INSIDE_MARGIN = 0.01  # m inside the cavity's walls
-PLACE_IN = 0.10  # m: the bread's centre goes this far behind the front face
+PLACE_FROM_INSIDE = (0.083, 0.083)
+"""m: the release point from the oven's perceived ``inside`` keypoint (the cavity's middle, 3 cm
+over its floor): this far back toward the robot, level, and up, the task designer's plan (on the
+library oven: 10 cm behind the front face, the bread's middle bottom ``BREAD_ABOVE`` over the
+floor). CEM refines the perceived point by its residual."""
 PLACE_PITCH = 1.0
 """rad the release's approach leans from straight down into the oven (the reach search: at 0.6
 the wrist met the oven's top board)"""
 PLACE_BACK = 0.20  # m back along the release's approach where the line in starts: out of the mouth
 BREAD_ABOVE = 0.05  # m the bread's middle bottom clears the cavity floor when let go (it hangs tilted)
-IDENTITY = (1.0, 0.0, 0.0, 0.0)
+PLACE_DOWN = (0.0, 1.0, 0.0, 0.0)  # wxyz: pointing down, the TCP's x along the world's xIDENTITY = (1.0, 0.0, 0.0, 0.0)
 
 
 def nominal_open_offset(angle: float = OPEN_TARGET, pitch: float = HANDLE_PITCH,
@@ -85,11 +89,30 @@ def let_go_transition(previous, tcp_p, tcp_q, pos, quat, memory) -> list[Waypoin
     return w
 
 
+def release_pose(pos: torch.Tensor, quat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The release pose from the perceived ``inside`` point ``pos`` [N, 3] (its orientation is not
+    used): ``PLACE_FROM_INSIDE`` back toward the robot's base and up; pointing down, the bread's
+    length (the TCP's x) along the line from the base, the fingers closing level across it,
+    leaning ``PLACE_PITCH`` into the oven about the closing axis (turned a quarter, the bread
+    across the mouth, the upper finger met the top board: measured)."""
+    d = pos.clone()
+    d[:, 2] = 0.0
+    d = d / torch.linalg.norm(d, dim=-1, keepdim=True).clamp(min=1e-9)
+    back, up = PLACE_FROM_INSIDE
+    at = pos - back * d
+    at[:, 2] += up
+    yaw = torch.atan2(d[:, 1], d[:, 0])
+    lean = axis_angle_to_quat(torch.tensor([[0.0, 1.0, 0.0]], dtype=pos.dtype), torch.tensor([PLACE_PITCH], dtype=pos.dtype))
+    down = torch.tensor([PLACE_DOWN], dtype=pos.dtype)
+    return at, quat_mul(yaw_quat(yaw), quat_mul(down, lean).expand(len(pos), 4))
+
+
 def place_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Waypoint]:
-    """place_bread's waypoints: ``PLACE_BACK`` out along the release's approach (in front of the
-    mouth, over the open door, the hand above the oven's top: 10 cm out the gripper met the top
-    board's edge, measured), in along the approach to the release point, let go, back out 6 cm
-    (the fingers off the bread) and wait while it settles."""
+    """place_bread's waypoints for the perceived ``inside`` point: to :func:`release_pose` from
+    ``PLACE_BACK`` out along its approach (in front of the mouth, over the open door, the hand
+    above the oven's top: 10 cm out the gripper met the top board's edge, measured), in along the
+    approach, let go, back out 6 cm (the fingers off the bread) and wait while it settles."""
+    pos, quat = release_pose(pos, quat)
     a = quat_to_matrix(quat)[:, :, 2]
     start = pos - PLACE_BACK * a
     return [Waypoint(start, quat, CLOSED, 0.02, 60), *line(start, pos, quat, CLOSED, 0.03, tol=0.01, max_steps=25),
@@ -156,7 +179,7 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
     (derived: the grasp carried along the door's arc by ``OPEN_TARGET``, in the handle grasp's
     frame; the door's weight takes it on to its stop once let go), ``grasp_bread`` (perceived: the
     bread, from above, across its width), ``place_bread`` (perceived: the oven's ``inside``; let go
-    ``PLACE_IN`` behind the front, leaning ``PLACE_PITCH`` into the oven).
+    ``PLACE_FROM_INSIDE`` from it toward the mouth, leaning ``PLACE_PITCH`` into the oven).
 
     **Randomizations:** the oven's x/y/yaw (its front face ``front_x`` in front of the base), the
     bread's x/y/yaw on the table beside it, the robot's rest pose plus small joint noise.
@@ -177,7 +200,7 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
     TASK_CAMERA = ([0.05, -0.5, 0.75], [0.5, -0.12, 0.1])
     RENDER_CAMERA = ([0.1, -1.05, 0.8], [0.55, -0.05, 0.12])
     KEYPOINT_ALIASES = {"oven": {"handle": ("handle", "moving_front")}, "bread": {"grasp": ("grasp", "top")}}
-    DERIVED_KEYPOINTS = {"oven": ("handle_open", "mouth"), "bread": ()}
+    DERIVED_KEYPOINTS = {"oven": ("handle_open",), "bread": ()}
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", front_x: float = 0.62,
                  placement_jitter: tuple = (0.015, 0.03, 0.08), **kwargs):
@@ -198,7 +221,7 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
             TaskStep("grasp_bread", "bread", "grasp", "open_then_close", orient="top_down_across",
                      reward=reward_grasp_bread, success=lambda e: e.grasped(e.bread), budget=170,
                      transition=let_go_transition, doc="the bread held in the gripper"),
-            TaskStep("place_bread", "oven", "mouth", "release", reward=reward_place_bread,
+            TaskStep("place_bread", "oven", "inside", "release", reward=reward_place_bread,
                      success=lambda e: e.bread_in_oven & ~e.grasped(e.bread), budget=300, motion=place_motion,
                      doc="the bread let go inside the oven's cavity"),
         )
@@ -257,9 +280,7 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
 
     def derived_keypoint(self, obj: str, name: str):
         """``handle_open``: the handle grasp where it is with the door at ``OPEN_TARGET`` (ground
-        truth, about the door's hinge); ``mouth``: the release point ``PLACE_IN`` behind the front
-        face, the bread's bottom ``BREAD_ABOVE`` over the cavity floor, the approach leaning
-        ``PLACE_PITCH`` into the oven, the bread's length into it."""
+        truth, about the door's hinge)."""
         dm = self.door_model
         cab = self.oven.pose
         if name == "handle_open":
@@ -269,22 +290,7 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
             turn = axis_angle_to_quat(axis, (OPEN_TARGET - self.door_angle))
             R = quat_to_matrix(turn)
             return hinge + (R @ (p - hinge)[..., None])[..., 0], quat_mul(turn, q)
-        D, W, H = self.packages["oven"]["size"]
-        lo, _ = self._cavity
-        grasp_h = float(self.packages["bread"]["keypoints"]["grasp"]["position"][2])
-        local = torch.tensor([[-D / 2 + PLACE_IN, 0.0, float(lo[2]) + BREAD_ABOVE + grasp_h]], device=self.device)
-        p = (cab * Pose.create_from_pq(p=local.expand(len(cab.p), 3))).p
-        # down, the bread's length (the TCP's x) into the oven, the fingers closing level across it,
-        # leaning about the closing axis into the oven (turned a quarter, the bread across the
-        # mouth, the upper finger met the top board: measured)
-        down = torch.tensor([[0.0, 1.0, 0.0, 0.0]], device=self.device)
-        lean = axis_angle_to_quat(torch.tensor([[0.0, 1.0, 0.0]], device=self.device), torch.tensor([PLACE_PITCH], device=self.device))
-        q = quat_mul(yaw_quat(self._yaw()), quat_mul(down, lean).expand(len(p), 4))
-        return p, q
-
-    def _yaw(self) -> torch.Tensor:
-        R = quat_to_matrix(self.oven.pose.q)
-        return torch.atan2(R[:, 1, 0], R[:, 0, 0])
+        raise KeyError(f"{ENV_ID}: no derived keypoint {name!r} of {obj!r}; valid: {self.DERIVED_KEYPOINTS[obj]}")
 
     # ------------------------------------------------------------------ state
     @property
