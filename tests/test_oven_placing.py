@@ -225,7 +225,7 @@ def test_predicates_on_scripted_states(env):
 @pytest.mark.slow
 def test_scripted_solution_succeeds_on_19_of_20_seeds(env):
     """The privileged scripted solution. Measured (library world, seeds 0-19, the IK reacher): 19
-    of 20 succeed, 10 to 24 s an episode (282 s in all) on a shared 2-core CPU. The failure (seed
+    of 20 succeed, 5 to 35 s an episode (239 s in all) on a shared 2-core CPU. The failure (seed
     13): the bread grasp missed."""
     results = {seed: scripted_solution(env, seed) for seed in range(20)}
     failed = {s: r for s, r in results.items() if not r["success"]}

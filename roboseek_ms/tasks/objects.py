@@ -122,6 +122,11 @@ class DoorModel:
         for name, kp in pkg["keypoints"].items():
             quat = kp.get("orientation") or DOWN_QUAT
             self.keypoints[name] = (kp["link"], np.asarray(kp["position"], float), np.asarray(quat, float))
+        if "inside" not in self.keypoints:  # a reconstruction: the carcass's middle, 7 cm up
+            pts = surface_points(pkg, self.parent_name)
+            c = (pts.min(0) + pts.max(0)) / 2
+            c[2] = pts.min(0)[2] + 0.07
+            self.keypoints["inside"] = (self.parent_name, c, np.asarray(DOWN_QUAT))
 
     def rotation(self, angle: float) -> np.ndarray:
         """[3, 3] the door link's rotation in the parent frame at ``angle`` rad."""

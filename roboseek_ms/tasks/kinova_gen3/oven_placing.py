@@ -120,6 +120,16 @@ def place_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Wa
             Waypoint(pos - 0.06 * a, quat, OPEN, 0.02, 30), Waypoint(pos - 0.06 * a, quat, OPEN, hold=8)]
 
 
+def oven_size(pkg: dict, door: DoorModel) -> tuple[float, float, float]:
+    """(D, W, H) m of the oven's carcass: the library's own ``size``, or a reconstruction's
+    carcass (the door's parent link) bounding box, its height over the table."""
+    if "size" in pkg:
+        return tuple(float(x) for x in pkg["size"])
+    pts = surface_points(pkg, door.parent_name)
+    lo, hi = pts.min(0), pts.max(0)
+    return float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(hi[2])
+
+
 def _part(e, which: str):
     return e.door_link if which == "door" else e.bread
 
@@ -238,7 +248,7 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
         self._door_qidx = self.oven.active_joints_map[dm.joint_name].active_index[0]
         self._surface = {"door": torch.as_tensor(surface_points(self.packages["oven"], dm.link_name), device=self.device),
                          "bread": torch.as_tensor(surface_points(self.packages["bread"]), device=self.device)}
-        D, W, H = self.packages["oven"]["size"]
+        D, W, H = self.oven_size = oven_size(self.packages["oven"], self.door_model)
         self._cavity = self._cavity_box(D, W, H)
 
     def _cavity_box(self, D, W, H):
@@ -253,7 +263,7 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
     def _place(self, env_idx: torch.Tensor, rng) -> None:
         b = len(env_idx)
         jx, jy, jyaw = self.placement_jitter
-        D = float(self.packages["oven"]["size"][0])
+        D = float(self.oven_size[0])
         f32 = dict(dtype=torch.float32)
         oven = np.stack([self.front_x + D / 2 + rng.uniform(-jx, jx), rng.uniform(-jy, jy), np.zeros(b)], -1)
         oven_yaw = np.asarray(rng.uniform(-jyaw, jyaw)).reshape(b)
@@ -273,9 +283,13 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
         if obj != "oven":
             return {}
         kps = dict(self.door_model.keypoints)
-        link, p, q = kps["handle"]
         t = axis_angle_to_quat(torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64), torch.tensor([HANDLE_PITCH], dtype=torch.float64))
-        kps["handle"] = (link, p, quat_mul(torch.as_tensor(q, dtype=torch.float64)[None], t)[0].numpy())
+        for name in ("handle", "moving_front"):  # the library's name, a reconstruction's
+            if name in kps:
+                link, p, q = kps[name]
+                if "orientation" not in self.packages["oven"]["keypoints"][name]:  # level, from the front
+                    q = np.array([0.5, 0.5, 0.5, 0.5])
+                kps[name] = (link, p, quat_mul(torch.as_tensor(q, dtype=torch.float64)[None], t)[0].numpy())
         return kps
 
     def derived_keypoint(self, obj: str, name: str):
