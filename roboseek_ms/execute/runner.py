@@ -156,7 +156,7 @@ def run_step(robot: RobotView, step: TaskStep, pos: torch.Tensor, quat: torch.Te
     pos, quat = pos.cpu().float(), quat.cpu().float()
     active = torch.ones(n, dtype=torch.bool) if active is None else active.cpu().bool()
     tcp_p, tcp_q = robot.tcp_pose()
-    pre = transition(previous, step, tcp_p, tcp_q, pos, quat)
+    pre = transition(previous, step, tcp_p, tcp_q, pos, quat, memory)
     driven, total = 0.0, 0.0  # control steps the actuator drove, all control steps
 
     def count(r: dict) -> None:
