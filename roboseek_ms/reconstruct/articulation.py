@@ -233,6 +233,81 @@ def register_moving_part(pa, na, pb, nb, cfg: ArticulationConfig, free_in_b=None
     return JointEstimate("revolute", axis, p, ang, fitness, rmse, T)
 
 
+DOOR_TEMPLATES = ("door_bottom", "door_left", "door_right")
+
+
+def _principal_direction(d: np.ndarray) -> np.ndarray:
+    """Unit direction of the largest spread of the points ``d`` about their mean."""
+    _, _, vt = np.linalg.svd(d - d.mean(0), full_matrices=False)
+    return vt[0]
+
+
+def door_hinge(est: JointEstimate, pa, na, pb, up, template: str, axis_tol_deg: float = 20.0):
+    """The hinge of a door (a panel turning about one of its edges) from its moving points closed
+    (``pa``, normals ``na``) and opened (``pb``), given the registration's estimate ``est``.
+
+    Why not the registration alone: a door opened far seen from above shows its inner face only,
+    the closed one its outer face only. No surface is seen in both states, and the registration
+    lays the outer face onto the inner one: the panel turned over, right in its opened plane,
+    about an axis parallel to the hinge but through the panel's middle, turned the other way
+    (measured on the library oven at 1.2 rad: 1.94 rad the wrong way, the hinge 123 mm off).
+
+    The axis direction is the registration's (a flip about a parallel axis keeps it), or the
+    template's (``door_bottom``: level along the front face; ``door_left`` / ``door_right``:
+    vertical) where the two disagree by more than ``axis_tol_deg``. The hinge line lies in the
+    closed panel's front face at one of its two edges along the axis; the opened angle turns the
+    closed panel's direction from that edge onto the opened panel's (its points' principal
+    direction, seen from either face). Of the two edges, the one that carries the closed panel
+    nearest the opened points wins. Returns (the door's JointEstimate, a report of both edges)."""
+    from scipy.spatial import cKDTree
+
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    # the closed panel's outward face normal: the dominant normal of its moving points
+    n0 = na.mean(0)
+    f = na[na @ (n0 / max(np.linalg.norm(n0), 1e-9)) > 0.8].mean(0)
+    f -= (f @ up) * up if template == "door_bottom" else 0.0
+    f /= np.linalg.norm(f)
+    tmpl_axis = np.cross(up, f) if template == "door_bottom" else up
+    tmpl_axis /= np.linalg.norm(tmpl_axis)
+    a = np.asarray(est.axis, float) if est.type == "revolute" else tmpl_axis
+    a = a / np.linalg.norm(a)
+    axis_source = "registration"
+    if math.degrees(math.acos(min(1.0, abs(float(a @ tmpl_axis))))) > axis_tol_deg:
+        a, axis_source = tmpl_axis, "template"
+    f = f - (f @ a) * a
+    f /= np.linalg.norm(f)
+    w = np.cross(a, f)  # in the face, across the axis
+    face_pts = pa[na @ f > 0.8]
+    face = float(np.median((face_pts if len(face_pts) >= 20 else pa) @ f))
+    sw = pa @ w
+    edges = np.percentile(sw, [1, 99])
+    mid_a = float(pa.mean(0) @ a)
+    tree = cKDTree(pb)
+    cands = []
+    for e, inward in ((edges[0], w), (edges[1], -w)):
+        o = face * f + e * w + mid_a * a
+        d = pb - o
+        d -= np.outer(d @ a, a)
+        u_b = _principal_direction(d)
+        if u_b @ d.mean(0) < 0:
+            u_b = -u_b
+        theta = math.atan2(float(np.cross(inward, u_b) @ a), float(inward @ u_b))
+        R = _rot(a, theta)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, o - R @ o
+        dist, _ = tree.query(pa @ R.T + T[:3, 3])
+        cands.append({"edge_m": float(e), "origin": o, "theta": theta, "T": T,
+                      "median_gap_m": float(np.median(dist)), "fitness": float((dist < 0.01).mean())})
+    best = min(cands, key=lambda c: c["median_gap_m"])
+    axis, theta = (a, best["theta"]) if best["theta"] >= 0 else (-a, -best["theta"])
+    out = JointEstimate("revolute", axis, best["origin"], theta, best["fitness"], best["median_gap_m"], best["T"])
+    report = {"template": template, "axis_from": axis_source,
+              "registration": est.as_dict(),
+              "edges": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in c.items() if k != "T"}
+                        for c in cands]}
+    return out, report
+
+
 def _nearest(ref, q):
     from scipy.spatial import cKDTree
 
@@ -269,7 +344,11 @@ def estimate_joint(capture_closed, capture_open, cfg: ArticulationConfig = Artic
                            f"({len(pa)} / {len(pb)} changed surface points); is the joint moved in the second?")
     est = register_moving_part(pa, na, pb, nb, cfg,
                                lambda q: seen_free(cap_b, q, cfg.fusion) >= cfg.fusion.carve_min_views)
-    return est, {"cap_a": cap_a, "cap_b": cap_b, "seg_a": seg_a, "seg_b": seg_b, "plane": plane,
+    hinge = None
+    if cfg.template in DOOR_TEMPLATES:
+        up = plane.normal if plane is not None else np.array([0.0, 0.0, 1.0])
+        est, hinge = door_hinge(est, pa, na, pb, up, cfg.template)
+    return est, {"hinge": hinge, "cap_a": cap_a, "cap_b": cap_b, "seg_a": seg_a, "seg_b": seg_b, "plane": plane,
                  "surf_a": surf_a, "surf_b": surf_b, "moving_a": pa, "moving_b": pb}
 
 
@@ -480,5 +559,5 @@ def ground_truth_joint(capture) -> dict | None:
     return None
 
 
-__all__ = ["ArticulationConfig", "JointEstimate", "TEMPLATES", "build_articulated_package", "estimate_joint",
+__all__ = ["ArticulationConfig", "DOOR_TEMPLATES", "door_hinge", "JointEstimate", "TEMPLATES", "build_articulated_package", "estimate_joint",
            "fit_template", "ground_truth_joint"]
