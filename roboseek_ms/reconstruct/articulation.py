@@ -242,7 +242,7 @@ def _principal_direction(d: np.ndarray) -> np.ndarray:
     return vt[0]
 
 
-def door_hinge(est: JointEstimate, pa, na, pb, up, template: str, axis_tol_deg: float = 20.0):
+def door_hinge(est: JointEstimate, pa, na, pb, up, template: str, axis_tol_deg: float = 20.0, inner: float = 0.2):
     """The hinge of a door (a panel turning about one of its edges) from its moving points closed
     (``pa``, normals ``na``) and opened (``pb``), given the registration's estimate ``est``.
 
@@ -252,7 +252,9 @@ def door_hinge(est: JointEstimate, pa, na, pb, up, template: str, axis_tol_deg: 
     about an axis parallel to the hinge but through the panel's middle, turned the other way
     (measured on the library oven at 1.2 rad: 1.94 rad the wrong way, the hinge 123 mm off).
 
-    The axis direction is the registration's (a flip about a parallel axis keeps it), or the
+    The registration's estimate stands where its hinge line lies at the closed panel's edges or
+    beyond (not within the middle ``1 - 2 * inner`` of the panel's extent across the axis) and its
+    axis agrees with the template's. Otherwise the axis direction is the registration's (a flip about a parallel axis keeps it), or the
     template's (``door_bottom``: level along the front face; ``door_left`` / ``door_right``:
     vertical) where the two disagree by more than ``axis_tol_deg``. The hinge line lies in the
     closed panel's front face at one of its two edges along the axis; the opened angle turns the
@@ -281,6 +283,11 @@ def door_hinge(est: JointEstimate, pa, na, pb, up, template: str, axis_tol_deg: 
     face = float(np.median((face_pts if len(face_pts) >= 20 else pa) @ f))
     sw = pa @ w
     edges = np.percentile(sw, [1, 99])
+    # where the registration's hinge line crosses the closed panel (0, 1: its edges)
+    across = float((np.asarray(est.origin, float) @ w - edges[0]) / max(edges[1] - edges[0], 1e-9))
+    report = {"template": template, "registration": est.as_dict(), "registration_hinge_across": across}
+    if est.type == "revolute" and axis_source == "registration" and not (inner < across < 1 - inner):
+        return est, {**report, "hinge_from": "registration"}
     mid_a = float(pa.mean(0) @ a)
     tree = cKDTree(pb)
     cands = []
@@ -301,8 +308,7 @@ def door_hinge(est: JointEstimate, pa, na, pb, up, template: str, axis_tol_deg: 
     best = min(cands, key=lambda c: c["median_gap_m"])
     axis, theta = (a, best["theta"]) if best["theta"] >= 0 else (-a, -best["theta"])
     out = JointEstimate("revolute", axis, best["origin"], theta, best["fitness"], best["median_gap_m"], best["T"])
-    report = {"template": template, "axis_from": axis_source,
-              "registration": est.as_dict(),
+    report = {**report, "hinge_from": "panel edge", "axis_from": axis_source,
               "edges": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in c.items() if k != "T"}
                         for c in cands]}
     return out, report
