@@ -12,6 +12,7 @@ import trimesh
 
 import roboseek_ms  # noqa: F401
 from roboseek_ms.reconstruct.articulation import (
+    ArticulationConfig,
     build_articulated_package,
     estimate_joint,
     fit_template,
@@ -295,6 +296,56 @@ def test_two_state_revolute_estimate_of_a_side_hinged_door(tmp_path):
     err = joint_errors(est.as_dict(), ground_truth_joint(caps[1]))
     assert est.type == "revolute" and err["axis_error_deg"] < 2.0 and err["origin_error_mm"] < 5.0, err
     assert abs(est.value - 1.0) < 0.03
+
+
+@pytest.fixture(scope="module")
+def oven_captures(tmp_path_factory):
+    """The library oven closed and with its bottom-hinged door at 1.2 rad, as the pipeline captures it."""
+    root = tmp_path_factory.mktemp("oven")
+    caps = []
+    for tag, q in (("closed", 0.0), ("open", 1.2)):
+        objs = library_scene(["oven"], library_dir=root / "library", qpos={"oven": {"door_joint": q}})
+        caps.append(render_capture(objs, root / tag, CaptureConfig(views=12, width=320, height=240), progress=False))
+    return caps
+
+
+def test_a_far_opened_bottom_hinged_door_hinges_at_its_bottom_edge(oven_captures):
+    # opened 1.2 rad the door shows its inner face only: the registration alone turns the panel
+    # over about its middle (the hinge 123 mm off, 1.94 rad the wrong way); the template's panel
+    # edge puts it back within 20 mm
+    est, det = estimate_joint(*oven_captures, ArticulationConfig(template="door_bottom"))
+    truth = ground_truth_joint(oven_captures[1])
+    err = joint_errors(est.as_dict(), truth)
+    assert est.type == "revolute" and err["axis_error_deg"] < 2.0 and err["origin_error_mm"] < 20.0, err
+    assert det["hinge"]["hinge_from"] == "panel edge", det["hinge"]
+    assert abs(est.value - 1.2) < 0.05, est.value
+    assert float(np.dot(est.axis, truth["axis"])) > 0.99  # the same turning sense: positive opens
+
+
+@pytest.mark.slow
+def test_reconstructed_oven_door_rests_shut_like_the_truth(oven_captures, tmp_path):
+    rep = build_articulated_package(*oven_captures, tmp_path / "oven", name="oven",
+                                    cfg=ArticulationConfig(template="door_bottom"), progress=False)
+    recon = read_package(rep["package"])
+    assert recon["joints"][0]["limits"] == pytest.approx([0.0, np.pi / 2])
+    truth = load_capture(oven_captures[0]).ground_truth()["objects"][0]
+    dirs = [truth["package"], rep["package"]]
+
+    class Env(ReachEnv):
+        def _load_scene(self, options):
+            super()._load_scene(options)
+            self.assets = [build_asset(self.scene, d, name=f"a{i}", initial_pose=sapien.Pose([0.55, -0.4 + 0.8 * i, 0.0]))
+                           for i, d in enumerate(dirs)]
+
+    env = Env(robot_uids="piper", obs_mode="state_dict", num_envs=1, sim_backend="physx_cpu")
+    try:
+        env.reset(seed=0)
+        for _ in range(100):  # 1 s untouched: the door's weight must not open it
+            env.scene.step()
+        q = [float(a.get_qpos()[0, 0]) for a in env.assets]
+        assert max(abs(x) for x in q) < 0.01, q
+    finally:
+        env.close()
 
 
 # ------------------------------------------------------------------------------------ import
