@@ -35,7 +35,7 @@ from roboseek_ms.reconstruct.capture import (
 from roboseek_ms.reconstruct.fusion import FusionConfig, segment, tsdf_fuse, tsdf_mesh
 from roboseek_ms.reconstruct.import_mesh import import_mesh
 from roboseek_ms.reconstruct.metrics import joint_errors, sample_mesh, sample_parts_surface, surface_metrics
-from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, read_package, write_package
+from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, link_poses, read_package, write_package
 from roboseek_ms.tasks.assets import build_asset, collision_shape_count
 from roboseek_ms.tasks.reach import ReachEnv
 
@@ -329,6 +329,17 @@ def test_reconstructed_oven_door_rests_shut_like_the_truth(oven_captures, tmp_pa
     recon = read_package(rep["package"])
     assert recon["joints"][0]["limits"] == pytest.approx([0.0, np.pi / 2])
     truth = load_capture(oven_captures[0]).ground_truth()["objects"][0]
+    # the handle (a reconstruction's moving_front), the cavity's inside and the carcass's size
+    # where the library's are, the door shut
+    lib = read_package(truth["package"])
+    t_poses = link_poses(lib, np.asarray(truth["pose"]), {})
+    r_poses = link_poses(recon, np.asarray(recon["capture_pose"]), {})
+    for lib_name, rec_name, tol in (("handle", "moving_front", 0.02), ("inside", "inside", 0.03)):
+        kt, kr = lib["keypoints"][lib_name], recon["keypoints"][rec_name]
+        pt = t_poses[kt["link"]][:3, :3] @ kt["position"] + t_poses[kt["link"]][:3, 3]
+        pr = r_poses[kr["link"]][:3, :3] @ kr["position"] + r_poses[kr["link"]][:3, 3]
+        assert np.linalg.norm(pt - pr) < tol, (lib_name, pt, pr)
+    assert np.allclose(recon["size"], lib["size"], atol=0.03), (recon["size"], lib["size"])
     dirs = [truth["package"], rep["package"]]
 
     class Env(ReachEnv):

@@ -391,6 +391,9 @@ def _link_geometry(details: dict, est: JointEstimate, cfg: ArticulationConfig):
     m_a[inside] = m_b[mi[inside, 0], mi[inside, 1], mi[inside, 2]]
     m_a = ndimage.binary_closing(m_a.reshape(dims), iterations=1) & occ_a
     fixed = occ_a & occ_b & ~ndimage.binary_dilation(m_a, iterations=1) & ~m_b
+    # what the closed part hid and the opened state shows free: the cavity behind a door
+    revealed = ndimage.binary_opening(occ_a & ~occ_b & ~ndimage.binary_dilation(m_a, iterations=1), iterations=1)
+    details["revealed"] = lo + (np.argwhere(revealed) + 0.5) * vs  # table frame
     return fixed, m_a, lo, T
 
 
@@ -410,14 +413,20 @@ def build_articulated_package(capture_closed, capture_open, out_dir, name: str =
     if m_fixed is None or m_mov is None:
         raise CaptureError(f"{capture_closed} / {capture_open}: the {'fixed' if m_fixed is None else 'moving'} "
                            f"part carves away to nothing")
+    method = "two-state registration" + (f", hinge from the {det['hinge']['hinge_from']}" if det["hinge"] else "")
     return _write_two_link(out_dir, name, m_fixed, m_mov, surf_a_t, est, T, cfg, density, t0,
                            {"kind": "reconstructed", "captures": [str(capture_closed), str(capture_open)],
-                            "method": "two-state registration"}, decompose, CoacdConfig, inertia_of, AssetSpec,
-                           LinkSpec, write_package)
+                            "method": method, **({"hinge": det["hinge"]} if det["hinge"] else {})},
+                           decompose, CoacdConfig, inertia_of, AssetSpec, LinkSpec, write_package,
+                           revealed=det.get("revealed"))
+
+
+INSIDE_ABOVE_FLOOR = 0.03
+"""m: a door's ``inside`` keypoint this far over the floor of the cavity it hid (the library's)."""
 
 
 def _write_two_link(out_dir, name, m_fixed, m_mov, surf_t, est: JointEstimate, T, cfg, density, t0, provenance,
-                    decompose, CoacdConfig, inertia_of, AssetSpec, LinkSpec, write_package) -> dict:
+                    decompose, CoacdConfig, inertia_of, AssetSpec, LinkSpec, write_package, revealed=None) -> dict:
     # package frame: table axes, origin under the fixed part's footprint centre
     b = m_fixed.bounds
     origin = np.array([(b[0, 0] + b[1, 0]) / 2, (b[0, 1] + b[1, 1]) / 2, b[0, 2]])
@@ -451,15 +460,33 @@ def _write_two_link(out_dir, name, m_fixed, m_mov, surf_t, est: JointEstimate, T
              "axis": [float(x) for x in axis_p], "origin": {"xyz": [float(x) for x in o_p], "rpy": [0.0, 0.0, 0.0]},
              "limits": limits, "damping": tmpl["damping"], "friction": tmpl["friction"]}
     top = mov_c.bounds
-    kp = {"moving_front": {"link": "moving", "position": [float(top[0, 0]), float((top[0, 1] + top[1, 1]) / 2),
-                                                         float((top[0, 2] + top[1, 2]) / 2)]},
+    front = [float(top[0, 0]), float((top[0, 1] + top[1, 1]) / 2), float((top[0, 2] + top[1, 2]) / 2)]
+    if est.type == "revolute":
+        # a door's handle need not sit mid-panel (an oven's bar is near the top): what stands out
+        # furthest toward the front (-x), within 1 cm of it, its middle across and its median
+        # height (the carving leaves a skirt under a bar that the cameras above do not see past)
+        v = mov_c.vertices[mov_c.vertices[:, 0] < top[0, 0] + 0.01]
+        front = [float(top[0, 0]), float((v[:, 1].min() + v[:, 1].max()) / 2), float(np.median(v[:, 2]))]
+    kp = {"moving_front": {"link": "moving", "position": front},
           "base_top": {"link": "base", "position": [0.0, 0.0, float(fixed_p.bounds[1, 2])]}}
+    if est.type == "revolute" and revealed is not None and len(revealed) >= 20:
+        # the cavity the door hid: across, the middle of what the opened state shows of it; in
+        # depth, from its front to the back of the fixed part (the cameras see only its front);
+        # up, over its floor
+        r = revealed - origin  # package frame (the base link's)
+        lo_r, hi_r = np.percentile(r, 5, 0), np.percentile(r, 95, 0)
+        back = float(fixed_p.bounds[1, 0])
+        kp["inside"] = {"link": "base", "position": [float((lo_r[0] + back) / 2), float((lo_r[1] + hi_r[1]) / 2),
+                                                     float(np.percentile(r[:, 2], 2) + INSIDE_ABOVE_FLOOR)]}
+    fb = fixed_p.bounds
     capture_pose = T @ np.linalg.inv(shift)
     metrics = {"joint": est.as_dict(), "hulls": len(hull_f) + len(hull_m),
                "volume_m3": {"base": float(fixed_p.volume), "moving": float(mov_c.volume)}}
     spec = AssetSpec(name, "articulated", links, keypoints=kp, joints=[joint], density=density,
                      provenance={**provenance, "articulation": asdict(cfg), "metrics": metrics},
-                     extra={"capture_pose": capture_pose.tolist()})
+                     extra={"capture_pose": capture_pose.tolist(),
+                            # the fixed part's extents (D, W, H over the table), as the library gives them
+                            "size": [float(fb[1, 0] - fb[0, 0]), float(fb[1, 1] - fb[0, 1]), float(fb[1, 2])]})
     path = write_package(spec, Path(out_dir), overwrite=True)
     return {"package": str(path), "joint": joint, "estimate_world": est.as_dict(), "capture_pose": capture_pose.tolist(),
             "metrics": metrics, "seconds": round(time.time() - t0, 2)}
