@@ -10,7 +10,10 @@ Two captures (the first at the joint's closed end, the second opened; same objec
    fit. A rotation under ``prismatic_max_deg`` means a prismatic joint: the axis is the
    translation's direction, the travel its length. Otherwise a revolute joint: the axis is the
    rotation's, its origin the point on the axis nearest the moving part (solving (I - R) p = t).
-3. Geometry: both states are carved on one grid. The moving link is what the opened state occupies
+3. With a door template (``door_bottom`` / ``door_left`` / ``door_right``), a hinge line that
+   crosses the closed panel's middle is a panel turned over (a door opened far shows its other
+   face only): the hinge goes onto the panel's edge (:func:`door_hinge`).
+4. Geometry: both states are carved on one grid. The moving link is what the opened state occupies
    and the closed one does not (M_B), moved back to the closed pose (M_A); the fixed link is what
    both states occupy, less the moving part in either pose.
 
@@ -267,7 +270,7 @@ def door_hinge(est: JointEstimate, pa, na, pb, up, template: str, axis_tol_deg: 
     # the closed panel's outward face normal: the dominant normal of its moving points
     n0 = na.mean(0)
     f = na[na @ (n0 / max(np.linalg.norm(n0), 1e-9)) > 0.8].mean(0)
-    f -= (f @ up) * up if template == "door_bottom" else 0.0
+    f -= (f @ up) * up  # a door's front face stands upright
     f /= np.linalg.norm(f)
     tmpl_axis = np.cross(up, f) if template == "door_bottom" else up
     tmpl_axis /= np.linalg.norm(tmpl_axis)
