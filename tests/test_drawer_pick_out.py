@@ -3,7 +3,6 @@ scripted states, and a scripted solution through the executor (privileged: groun
 keypoints, a test of the task, never a method). The ManiSkill checks of every registered id are
 in tests/test_task_registry.py."""
 
-import math
 
 import gymnasium as gym
 import pytest
@@ -14,6 +13,8 @@ import roboseek_ms  # noqa: F401
 from roboseek_ms.tasks.piper.drawer_pick_out import ENV_ID
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
+
+from reach_search import best_ik  # noqa: E402
 
 STEPS = ["grasp_handle", "open_drawer", "grasp_item", "place_item"]
 
@@ -33,32 +34,6 @@ def hold(env):
     a = torch.zeros(env.action_space.shape)
     a[..., -1] = 1.0
     return a
-
-
-def _ik(poses):
-    """Best of six IK starts (the rest pose and perturbed ones) per pose -> (q [n, 6], position
-    error [n] m, rotation error [n] rad)."""
-    from roboseek_ms.agents import Piper
-    from roboseek_ms.agents.kinematics import homogeneous, solve_ik
-    from roboseek_ms.agents.model import robot_model
-
-    model = robot_model("piper")
-    p = torch.stack([x[0] for x in poses]).double()
-    R = quat_to_matrix(torch.stack([x[1] for x in poses]).double())
-    goal = homogeneous(R, p)
-    rest = torch.tensor(Piper.keyframes["rest"].qpos[: model.chain.dof]).double()
-    g = torch.Generator().manual_seed(0)
-    n = len(poses)
-    best, bq = torch.full((n,), math.inf, dtype=torch.float64), torch.zeros(n, model.chain.dof, dtype=torch.float64)
-    bpe, bre = best.clone(), best.clone()
-    for k in range(6):
-        q0 = (rest + (0.5 if k else 0.0) * torch.randn(model.chain.dof, generator=g, dtype=torch.float64))
-        q0 = torch.minimum(torch.maximum(q0, model.lower), model.upper).expand(n, -1)
-        q, pe, re = solve_ik(model.chain, goal, q0, model.lower, model.upper, iters=150)
-        better = pe + 0.1 * re < best
-        best = torch.where(better, pe + 0.1 * re, best)
-        bq[better], bpe[better], bre[better] = q[better], pe[better], re[better]
-    return model, bq, bpe, bre
 
 
 def reach_rows(env, seeds=range(6)) -> list:
@@ -108,7 +83,7 @@ def reach_rows(env, seeds=range(6)) -> list:
         pts += [(n, p[0], q[0], 1.0) for n, p, q in release_points(pc, pq, memory)]
         poses += [(p, q) for _, p, q, _ in pts]
         where += [(seed, name, carcass, drawer_at(f * u.drawer_target)) for name, _, _, f in pts]
-    model, q, pe, re = _ik(poses)
+    model, q, pe, re = best_ik("piper", poses)
     links = model.chain.forward(q, all_links=True)
     rows = []
     for i, (seed, point, C, Dr) in enumerate(where):

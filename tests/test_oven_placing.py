@@ -3,7 +3,6 @@ states (door shut / open, bread out / in), and a scripted solution through the e
 (privileged: ground-truth keypoints, a test of the task, never a method). The ManiSkill checks of
 every registered id are in tests/test_task_registry.py."""
 
-import math
 
 import gymnasium as gym
 import pytest
@@ -15,6 +14,8 @@ from roboseek_ms.tasks.kinova_gen3.oven_placing import DOOR_OPEN, ENV_ID, OPEN_E
 from roboseek_ms.tasks.motion import APPROACH_BACKOFF, arc
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
+
+from reach_search import best_ik  # noqa: E402
 
 STEPS = ["grasp_handle", "open_door", "grasp_bread", "place_bread"]
 
@@ -34,32 +35,6 @@ def hold(env):
     a = torch.zeros(env.action_space.shape)
     a[..., -1] = 1.0
     return a
-
-
-def _ik(poses):
-    """Best of six IK starts (the rest pose and perturbed ones) per pose -> (model, q, position
-    error [n] m, rotation error [n] rad)."""
-    from roboseek_ms.agents import KinovaGen3
-    from roboseek_ms.agents.kinematics import homogeneous, solve_ik
-    from roboseek_ms.agents.model import robot_model
-
-    model = robot_model("kinova_gen3")
-    p = torch.stack([x[0] for x in poses]).double()
-    R = quat_to_matrix(torch.stack([x[1] for x in poses]).double())
-    goal = homogeneous(R, p)
-    rest = torch.tensor(KinovaGen3.keyframes["rest"].qpos[: model.chain.dof]).double()
-    g = torch.Generator().manual_seed(0)
-    n = len(poses)
-    best, bq = torch.full((n,), math.inf, dtype=torch.float64), torch.zeros(n, model.chain.dof, dtype=torch.float64)
-    bpe, bre = best.clone(), best.clone()
-    for k in range(6):
-        q0 = rest + (0.5 if k else 0.0) * torch.randn(model.chain.dof, generator=g, dtype=torch.float64)
-        q0 = torch.minimum(torch.maximum(q0, model.lower), model.upper).expand(n, -1)
-        q, pe, re = solve_ik(model.chain, goal, q0, model.lower, model.upper, iters=150)
-        better = pe + 0.1 * re < best
-        best = torch.where(better, pe + 0.1 * re, best)
-        bq[better], bpe[better], bre[better] = q[better], pe[better], re[better]
-    return model, bq, bpe, bre
 
 
 def reach_rows(env, seeds=range(6)) -> list:
@@ -88,7 +63,7 @@ def reach_rows(env, seeds=range(6)) -> list:
         poses += [(p, q) for _, p, q in pts]
         carcass = u.oven.pose.to_transformation_matrix()[0].double()
         where += [(seed, name, carcass) for name, _, _ in pts]
-    model, q, pe, re = _ik(poses)
+    model, q, pe, re = best_ik("kinova_gen3", poses)
     links = model.chain.forward(q, all_links=True)
     rows = []
     for i, (seed, point, C) in enumerate(where):

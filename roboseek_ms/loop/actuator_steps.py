@@ -148,8 +148,9 @@ def jitter_from_prior(prior_std, scale: float = 2.0, lo: float = 0.01, hi: float
 class StepTrainConfig:
     """Budget and randomisation of one step's actuator training (twin steps)."""
 
-    dagger_steps: int = 16_384
-    ppo_steps: int = 8_192
+    dagger_steps: int = 131_072
+    """(The budget of docs/actuator-in-the-loop.md's figures: 2-3 min a step on 2 idle cores.)"""
+    ppo_steps: int = 16_384
     num_envs: int = 64
     rollout_steps: int = 16
     dagger_lr: float = 2e-4
