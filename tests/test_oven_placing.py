@@ -198,10 +198,22 @@ def test_predicates_on_scripted_states(env):
 
 
 @pytest.mark.slow
-def test_scripted_solution_succeeds_on_19_of_20_seeds(env):
+def fresh_scripted_solution(seed: int) -> dict:
+    """:func:`scripted_solution` in an env of its own: an episode's outcome then depends on its
+    seed alone (PhysX's solver caches lie outside the state, so an env that ran other episodes
+    before can end an episode otherwise: seeds 1, 19 and one more failed in the full suite's
+    shared env, seed 1 succeeds alone)."""
+    e = make()
+    try:
+        return scripted_solution(e, seed)
+    finally:
+        e.close()
+
+
+def test_scripted_solution_succeeds_on_19_of_20_seeds():
     """The privileged scripted solution. Measured (library world, seeds 0-19, the IK reacher): 19
     of 20 succeed, 5 to 35 s an episode (239 s in all) on a shared 2-core CPU. The failure (seed
     13): the bread grasp missed."""
-    results = {seed: scripted_solution(env, seed) for seed in range(20)}
+    results = {seed: fresh_scripted_solution(seed) for seed in range(20)}
     failed = {s: r for s, r in results.items() if not r["success"]}
     assert len(failed) <= 1, failed
