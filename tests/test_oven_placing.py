@@ -197,7 +197,6 @@ def test_predicates_on_scripted_states(env):
     assert float(u.door_angle[0]) < 0.05 and not bool(u.get_info()["door_open"][0])
 
 
-@pytest.mark.slow
 def fresh_scripted_solution(seed: int) -> dict:
     """:func:`scripted_solution` in an env of its own: an episode's outcome then depends on its
     seed alone (PhysX's solver caches lie outside the state, so an env that ran other episodes
@@ -210,6 +209,7 @@ def fresh_scripted_solution(seed: int) -> dict:
         e.close()
 
 
+@pytest.mark.slow
 def test_scripted_solution_succeeds_on_19_of_20_seeds():
     """The privileged scripted solution. Measured (library world, seeds 0-19, the IK reacher): 19
     of 20 succeed, 5 to 35 s an episode (239 s in all) on a shared 2-core CPU. The failure (seed
