@@ -3,7 +3,6 @@ states (door shut / open, bread out / in), and a scripted solution through the e
 (privileged: ground-truth keypoints, a test of the task, never a method). The ManiSkill checks of
 every registered id are in tests/test_task_registry.py."""
 
-import math
 
 import gymnasium as gym
 import pytest
@@ -15,6 +14,8 @@ from roboseek_ms.tasks.kinova_gen3.oven_placing import DOOR_OPEN, ENV_ID, OPEN_E
 from roboseek_ms.tasks.motion import APPROACH_BACKOFF, arc
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
+
+from reach_search import best_ik  # noqa: E402
 
 STEPS = ["grasp_handle", "open_door", "grasp_bread", "place_bread"]
 
@@ -34,32 +35,6 @@ def hold(env):
     a = torch.zeros(env.action_space.shape)
     a[..., -1] = 1.0
     return a
-
-
-def _ik(poses):
-    """Best of six IK starts (the rest pose and perturbed ones) per pose -> (model, q, position
-    error [n] m, rotation error [n] rad)."""
-    from roboseek_ms.agents import KinovaGen3
-    from roboseek_ms.agents.kinematics import homogeneous, solve_ik
-    from roboseek_ms.agents.model import robot_model
-
-    model = robot_model("kinova_gen3")
-    p = torch.stack([x[0] for x in poses]).double()
-    R = quat_to_matrix(torch.stack([x[1] for x in poses]).double())
-    goal = homogeneous(R, p)
-    rest = torch.tensor(KinovaGen3.keyframes["rest"].qpos[: model.chain.dof]).double()
-    g = torch.Generator().manual_seed(0)
-    n = len(poses)
-    best, bq = torch.full((n,), math.inf, dtype=torch.float64), torch.zeros(n, model.chain.dof, dtype=torch.float64)
-    bpe, bre = best.clone(), best.clone()
-    for k in range(6):
-        q0 = rest + (0.5 if k else 0.0) * torch.randn(model.chain.dof, generator=g, dtype=torch.float64)
-        q0 = torch.minimum(torch.maximum(q0, model.lower), model.upper).expand(n, -1)
-        q, pe, re = solve_ik(model.chain, goal, q0, model.lower, model.upper, iters=150)
-        better = pe + 0.1 * re < best
-        best = torch.where(better, pe + 0.1 * re, best)
-        bq[better], bpe[better], bre[better] = q[better], pe[better], re[better]
-    return model, bq, bpe, bre
 
 
 def reach_rows(env, seeds=range(6)) -> list:
@@ -88,7 +63,7 @@ def reach_rows(env, seeds=range(6)) -> list:
         poses += [(p, q) for _, p, q in pts]
         carcass = u.oven.pose.to_transformation_matrix()[0].double()
         where += [(seed, name, carcass) for name, _, _ in pts]
-    model, q, pe, re = _ik(poses)
+    model, q, pe, re = best_ik("kinova_gen3", poses)
     links = model.chain.forward(q, all_links=True)
     rows = []
     for i, (seed, point, C) in enumerate(where):
@@ -222,11 +197,23 @@ def test_predicates_on_scripted_states(env):
     assert float(u.door_angle[0]) < 0.05 and not bool(u.get_info()["door_open"][0])
 
 
+def fresh_scripted_solution(seed: int) -> dict:
+    """:func:`scripted_solution` in an env of its own: an episode's outcome then depends on its
+    seed alone (PhysX's solver caches lie outside the state, so an env that ran other episodes
+    before can end an episode otherwise: seeds 1, 19 and one more failed in the full suite's
+    shared env, seed 1 succeeds alone)."""
+    e = make()
+    try:
+        return scripted_solution(e, seed)
+    finally:
+        e.close()
+
+
 @pytest.mark.slow
-def test_scripted_solution_succeeds_on_19_of_20_seeds(env):
+def test_scripted_solution_succeeds_on_19_of_20_seeds():
     """The privileged scripted solution. Measured (library world, seeds 0-19, the IK reacher): 19
     of 20 succeed, 5 to 35 s an episode (239 s in all) on a shared 2-core CPU. The failure (seed
     13): the bread grasp missed."""
-    results = {seed: scripted_solution(env, seed) for seed in range(20)}
+    results = {seed: fresh_scripted_solution(seed) for seed in range(20)}
     failed = {s: r for s, r in results.items() if not r["success"]}
     assert len(failed) <= 1, failed
