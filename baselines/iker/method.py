@@ -270,16 +270,19 @@ class IKERMethod:
         if stage.end in ("close", "open"):
             cmd = CLOSED if stage.end == "close" else OPEN
             prev = robot.gripper_opening().cpu()
-            moving = False
+            moving, still = False, 0
             for _ in range(GRIP_STEPS * 2):
                 robot.command(torch.zeros(robot.num_envs, dof), torch.full((robot.num_envs,), cmd))
                 used += 1
                 now = robot.gripper_opening().cpu()
                 step_moved = bool(((now - prev).abs() >= STOPPED).any())
                 prev = now
+                still = 0 if step_moved else still + 1
                 if step_moved:
                     moving = True
-                elif moving or (cmd == OPEN and used - t >= GRIP_STEPS):
+                # stopped for two readings running: one still reading mid-close (latency, a noisy
+                # reading) had ended the close early and called a grasp on nothing held
+                elif (moving and still >= 2) or (cmd == OPEN and used - t >= GRIP_STEPS):
                     break
             held = self._held(robot) if stage.end == "close" else False
         p, qt = robot.tcp_pose()
