@@ -22,8 +22,8 @@ def test_bad_configs_fail_before_any_work():
         CemCmd(pixel_noise=-1.0)
     with pytest.raises(ValueError, match=r"--world proxy-real: CEM refines in the sim world.*never trained on"):
         CemCmd(world="proxy-real")
-    with pytest.raises(ValueError, match=r"unknown method 'rekep'.*planner.*roboseek"):
-        EvalCmd(method="rekep")
+    with pytest.raises(ValueError, match=r"unknown method 'voxposer'.*iker.*planner.*rekep.*roboseek"):
+        EvalCmd(method="voxposer")
     with pytest.raises(ValueError, match=r"unknown world 'real'"):
         EvalCmd(world="real")
     with pytest.raises(ValueError, match=r"--trials must be >= 1"):
