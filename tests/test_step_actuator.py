@@ -70,10 +70,11 @@ def test_step_spaces_hold_the_recorded_waypoints():
 def test_step_training_improves_heldout_success(tmp_path):
     """The packaged Gen3 actuator (trained on top-down keypoints) reaches none of the handle
     grasp's recorded waypoints; 16k twin steps of DAgger in that space lift it (measured: 0 -> 20 %
-    at 1 cm, median error 88 -> 17 mm, 18 s)."""
+    at 1 cm, median error 88 -> 17 mm, 18 s; with the expert's goal solved once per episode: at
+    this budget re-solving it every step, the default, gave 3 %)."""
     torch.manual_seed(0)
     cfg = StepTrainConfig(dagger_steps=16_384, ppo_steps=2_048, ppo_num_steps=16, ppo_value_warmup=1,
-                          eval_episodes=64, seed=0, threads=1)
+                          eval_episodes=64, seed=0, threads=1, dagger_replan_every=0)
     out = tmp_path / "grasp_handle.pt"
     rep = train_step_actuator("kinova_gen3", "grasp_handle", _pool_rows("train"), _pool_rows("heldout"),
                               packaged_checkpoint("kinova_gen3"), out, cfg)

@@ -154,6 +154,12 @@ class StepTrainConfig:
     num_envs: int = 64
     rollout_steps: int = 16
     dagger_lr: float = 2e-4
+    dagger_replan_every: int = 1
+    """The IK expert's goal re-solved from the current joints every this many steps (0: once per
+    episode; :class:`~roboseek_ms.rl.imitation.ImitationConfig`). Measured on the handle grasp's
+    reach from the rest pose (65,536 steps): once per episode, 0 % at 1 cm (the learner pushed into
+    a joint limit 28.6 mm short, averaging labels towards two IK branches); every step, 50 %,
+    median 9.5 mm."""
     dagger_updates: int = 8
     """Gradient steps (512 samples each) per DAgger rollout of ``num_envs x rollout_steps``."""
     dagger_expert_mix: float = 0.3
@@ -294,7 +300,7 @@ def _train(uid, step, train_rows, heldout_rows, checkpoint, out, cfg, progress) 
     if cfg.dagger_steps:
         icfg = ImitationConfig(steps=cfg.dagger_steps, rollout_steps=cfg.rollout_steps, lr=cfg.dagger_lr,
                                batch_size=512, updates_per_rollout=cfg.dagger_updates, expert_mix_until=cfg.dagger_expert_mix,
-                               buffer_size=max(8192, cfg.dagger_steps))
+                               buffer_size=max(8192, cfg.dagger_steps), replan_every=cfg.dagger_replan_every)
         hist = pretrain_from_ik(runner.policy, twin, icfg, progress=progress, uid=uid, seed=cfg.seed,
                                 generator=torch.Generator().manual_seed(cfg.seed), evaluate=False)
         report["dagger_loss"] = hist[-1]["loss/imitation"] if hist else None

@@ -37,6 +37,11 @@ class ImitationConfig:
     exploration_std: float = 0.05
     ik_tol_m: float = 2e-3
     ik_tol_rad: float = 2e-2
+    replan_every: int = 0
+    """Re-solve the expert's IK goal from the current joints every this many steps (0: once per
+    episode). With goals solved once, from where each episode started, two episodes passing
+    through the same state can be labelled towards different IK branches: the learner averages
+    them and, near a joint limit, stalls (measured: 28.6 mm short, pushing into a limit)."""
     eval_every: int = 5
     """Iterations between held-out evaluations (deterministic, 128 twin keypoints, 100 steps).
     Success counted over episodes as they end is biased towards quick episodes: not used."""
@@ -131,6 +136,7 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
     import time
 
     t0 = time.perf_counter()
+    steps_done = 0
     for it in bar:
         mix = max(0.0, 1.0 - it / max(1.0, cfg.expert_mix_until * iters))
         new_inputs, new_actions = [], []
@@ -146,7 +152,10 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
             new_inputs.append({k: v[keep] for k, v in inputs.items()})
             new_actions.append(a_exp[keep])
             obs, _, term, trunc, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(env.num_envs, 1, device=device)], -1))
-            if "final_info" in info:
+            steps_done += 1
+            if cfg.replan_every and steps_done % cfg.replan_every == 0:
+                expert.replan(obs, torch.arange(env.num_envs))
+            elif "final_info" in info:
                 expert.replan(obs, torch.nonzero(info["_final_info"].bool())[:, 0])
         step_inputs = {k: torch.cat([d[k] for d in new_inputs]) for k in new_inputs[0]}
         buf_inputs = {k: torch.cat([buf_inputs.get(k, v[:0]), v])[-cfg.buffer_size:] for k, v in step_inputs.items()}
