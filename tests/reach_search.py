@@ -33,3 +33,15 @@ def best_ik(uid: str, poses, starts: int = 6, iters: int = 150):
         best = torch.where(better, pe + 0.1 * re, best)
         bq[better], bpe[better], bre[better] = q[better], pe[better], re[better]
     return model, bq, bpe, bre
+
+
+def in_fresh_env(make, run, seed: int):
+    """``run(env, seed)`` in an env of its own (``make()``), closed after: an episode's outcome
+    then depends on its seed alone. PhysX's solver caches lie outside the state, so an env that
+    ran other episodes first can end one otherwise: in the full suite's shared env, Drawer
+    Pick-Out's seeds 1, 19 and one more failed, and seed 1 succeeds alone."""
+    e = make()
+    try:
+        return run(e, seed)
+    finally:
+        e.close()

@@ -14,7 +14,7 @@ from roboseek_ms.tasks.piper.drawer_pick_out import ENV_ID
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
 
-from reach_search import best_ik  # noqa: E402
+from reach_search import best_ik, in_fresh_env  # noqa: E402
 
 STEPS = ["grasp_handle", "open_drawer", "grasp_item", "place_item"]
 
@@ -204,15 +204,7 @@ def scripted_solution(env, seed: int) -> dict:
 
 
 def fresh_scripted_solution(seed: int) -> dict:
-    """:func:`scripted_solution` in an env of its own: an episode's outcome then depends on its
-    seed alone (PhysX's solver caches lie outside the state, so an env that ran other episodes
-    before can end an episode otherwise: seeds 1, 19 and one more failed in the full suite's
-    shared env, seed 1 succeeds alone)."""
-    e = make()
-    try:
-        return scripted_solution(e, seed)
-    finally:
-        e.close()
+    return in_fresh_env(make, scripted_solution, seed)
 
 
 @pytest.fixture(scope="module")
