@@ -147,13 +147,50 @@ def test_tables_only_without_a_store_says_so(tmp_path):
 
 
 # ---------------------------------------------------------------- the command's refusals and plan
-def test_ablation_variants_are_refused_until_an_actuator_is_in_the_loop(tmp_path):
-    with pytest.raises(ValueError, match="actuator"):
+def _attention(path, variant=None, actuators=True):
+    import json
+
+    d = {"format": "roboseek-attention/2", "steps": {}}
+    if actuators:
+        ck = path.parent / f"{path.stem}_grasp_handle.pt"
+        ck.write_bytes(b"weights")
+        d["actuators"] = {"grasp_handle": ck.name}
+        if variant is not None:
+            d["actuator_variant"] = variant
+    path.write_text(json.dumps(d))
+    return path
+
+
+def test_ablation_variants_need_an_attention_file_of_that_variant(tmp_path):
+    with pytest.raises(ValueError, match="--attention-no-dr"):
         BenchmarkCmd(out=tmp_path, variants=("full", "no-dr"))
     with pytest.raises(ValueError, match="unknown variant"):
         BenchmarkCmd(out=tmp_path, variants=("wo-dr",))
     with pytest.raises(ValueError, match="packages-dir"):
         BenchmarkCmd(out=tmp_path, worlds=("sim",))
+    full = _attention(tmp_path / "full.json", "full")
+    with pytest.raises(ValueError, match="the 'full' variant, not 'no-dr'"):
+        BenchmarkCmd(out=tmp_path, variants=("no-dr",), attention_no_dr=full)
+    ik_only = _attention(tmp_path / "ik.json", actuators=False)
+    with pytest.raises(ValueError, match="absent"):
+        BenchmarkCmd(out=tmp_path, variants=("no-te",), attention_no_te=ik_only)
+    with pytest.raises(FileNotFoundError, match="--attention-no-te"):
+        BenchmarkCmd(out=tmp_path, variants=("no-te",), attention_no_te=tmp_path / "missing.json")
+
+
+def test_ablation_cells_run_roboseek_alone_with_the_variants_actuators(tmp_path):
+    full = _attention(tmp_path / "full.json", actuators=False)
+    no_dr = _attention(tmp_path / "no_dr.json", "no-dr")
+    no_te = _attention(tmp_path / "no_te.json", "no-te")
+    cfg = BenchmarkCmd(out=tmp_path, tasks=(TASK,), methods=("planner", "roboseek"), variants=("full", "no-dr", "no-te"),
+                       attention=full, attention_no_dr=no_dr, attention_no_te=no_te, trials=2)
+    cells = {(c.key.method, c.key.variant): c for c in plan(cfg, log=lambda *_: None)}
+    assert sorted(cells) == [("planner", "full"), ("roboseek", "full"), ("roboseek", "no-dr"), ("roboseek", "no-te")]
+    assert cells["roboseek", "no-dr"].cmd.attention == no_dr and cells["roboseek", "no-dr"].cmd.reacher == "actuator"
+    assert cells["roboseek", "no-te"].cmd.attention == no_te
+    assert cells["roboseek", "full"].cmd.reacher == "ik" and cells["roboseek", "full"].cmd.attention == full
+    hashes = {c.key.config_hash for c in cells.values()}
+    assert len(hashes) == 4  # each variant's files and reacher are in its hash
 
 
 def test_quick_without_attention_skips_roboseek_with_a_line(tmp_path):
@@ -245,7 +282,7 @@ def test_workers_give_the_rows_of_one_process(tmp_path):
 def test_the_command_names_the_flag_at_fault(tmp_path, capsys):
     from roboseek_ms.cli import main
 
-    for args, says in ((["--variants", "no-te"], "--variants no-te"), (["--trials", "0"], "--trials")):
+    for args, says in ((["--variants", "no-te"], "--attention-no-te"), (["--trials", "0"], "--trials")):
         with pytest.raises(SystemExit) as e:  # refused while the flags are parsed
             main(["benchmark", "--out", str(tmp_path), *args])
         assert e.value.code == 2

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from roboseek_ms.loop.actuator_steps import StepTrainConfig, pool_success, step_spaces, train_step_actuator
+from roboseek_ms.loop.actuator_steps import (StepTrainConfig, pool_success, step_spaces, train_step_actuator,
+                                            variant_config)
 from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 from roboseek_ms.rl.ppo import PPO, PPOConfig
 from roboseek_ms.tasks.reach_twin import KinematicReachEnv, StartPool, TwinRandomization
@@ -127,13 +128,13 @@ def test_ablation_variants_really_differ(tmp_path):
     rows, held = _pool_rows("train"), _pool_rows("heldout")
     tiny = dict(dagger_steps=256, ppo_steps=0, num_envs=16, eval_episodes=8, eval_steps=5, threads=1)
     reps = {}
-    for name, extra in (("full", {}), ("no_dr", {"domain_randomization": False}), ("no_te", {"joint_encoding": "raw"})):
-        cfg = StepTrainConfig(**tiny, **extra)
+    for name in ("full", "no-dr", "no-te"):
+        cfg = variant_config(name, **tiny)
         reps[name] = train_step_actuator("kinova_gen3", "grasp_handle", rows, held, packaged_checkpoint("kinova_gen3"),
                                          tmp_path / f"{name}.pt", cfg)
     full, _ = load_actuator(tmp_path / "full.pt", robot="kinova_gen3")
-    no_dr, _ = load_actuator(tmp_path / "no_dr.pt", robot="kinova_gen3")
-    no_te, _ = load_actuator(tmp_path / "no_te.pt", robot="kinova_gen3")
+    no_dr, _ = load_actuator(tmp_path / "no-dr.pt", robot="kinova_gen3")
+    no_te, _ = load_actuator(tmp_path / "no-te.pt", robot="kinova_gen3")
     assert full.cfg.obs_noise_std > 0 and no_dr.cfg.obs_noise_std == 0
     assert full.cfg.joint_encoding == "trig" and no_te.cfg.joint_encoding == "raw"
     assert no_te.joint_encoder[0].in_features == 2 and full.joint_encoder[0].in_features == 3
@@ -208,6 +209,32 @@ def test_attention_file_actuators_are_checked(tmp_path):
     with pytest.raises(ValueError, match="field 'actuators' must map step names"):
         read_attention_actuators(f)
     assert read_attention_actuators(None) == {}
+
+
+def test_actuator_variants_reach_the_pipeline_and_the_attention_file(tmp_path):
+    from roboseek_ms.eval.pipeline import PipelineCmd
+    from roboseek_ms.keypoints.attention_file import read_attention_variant
+
+    assert variant_config("no-dr", dagger_steps=8).domain_randomization is False
+    assert variant_config("no-te").joint_encoding == "raw" and variant_config("full") == StepTrainConfig()
+    with pytest.raises(ValueError, match="actuator variant 'wo-dr'"):
+        variant_config("wo-dr")
+    with pytest.raises(ValueError, match="--actuator-variant: unknown variant 'raw'"):
+        PipelineCmd(reacher="actuator", actuator_variant="raw")
+    with pytest.raises(ValueError, match="--actuator-variant no-dr: .* needs --reacher actuator"):
+        PipelineCmd(reacher="ik", actuator_variant="no-dr")
+    with pytest.raises(ValueError, match="--no-finetune"):
+        PipelineCmd(reacher="actuator", actuator_variant="no-te", no_finetune=True)
+    f = tmp_path / "attention.json"
+    f.write_text(json.dumps({"steps": {}, "actuators": {"grasp_handle": "a.pt"}, "actuator_variant": "no-te"}))
+    assert read_attention_variant(f) == "no-te"
+    f.write_text(json.dumps({"steps": {}, "actuators": {"grasp_handle": "a.pt"}}))
+    assert read_attention_variant(f) == "full"  # written before the field: the full recipe
+    f.write_text(json.dumps({"steps": {}}))
+    assert read_attention_variant(f) is None
+    f.write_text(json.dumps({"steps": {}, "actuators": {}, "actuator_variant": "wo-te"}))
+    with pytest.raises(ValueError, match="attention.json: field 'actuator_variant'"):
+        read_attention_variant(f)
 
 
 @pytest.mark.slow

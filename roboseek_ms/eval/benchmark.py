@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from roboseek_ms.eval.methods import load_method, method_names
+from roboseek_ms.keypoints.attention_file import read_attention_variant
 from roboseek_ms.eval.store import STORE_NAME, VARIANTS, CellKey, StepInfo, Store, config_hash, file_sha256
 from roboseek_ms.eval.tables import write_tables
 from roboseek_ms.eval.task import EvalCmd, TaskTrials
@@ -58,8 +59,10 @@ class BenchmarkCmd:
     worlds: tuple[str, ...] = ("proxy-real",)
     """proxy-real, sim (with --packages-dir) and/or library."""
     variants: tuple[str, ...] = ("full",)
-    """full; no-dr and no-te (Table 2's ablations) need the learned actuator in the loop and are
-    refused until it is."""
+    """full; no-dr and no-te (Table 2's ablations: the per-step actuators trained without domain
+    randomisation, or without the trigonometric joint encoding) run roboseek alone, driven by the
+    actuators that --attention-no-dr / --attention-no-te name (``roboseek pipeline --reacher actuator
+    --actuator-variant V``)."""
     trials: PositiveInt = 20
     seed: int = 10_000
     workers: PositiveInt = 1
@@ -71,6 +74,10 @@ class BenchmarkCmd:
     replaces --workers."""
     attention: Path | None = None
     """roboseek's attention file (``roboseek pipeline``'s); without one roboseek is skipped."""
+    attention_no_dr: Path | None = None
+    """The attention file of a ``--actuator-variant no-dr`` pipeline run (the no-dr variant's cells)."""
+    attention_no_te: Path | None = None
+    """The attention file of a ``--actuator-variant no-te`` pipeline run (the no-te variant's cells)."""
     packages_dir: Path | None = None
     """Reconstructed packages for the sim world."""
     reacher: str = "ik"
@@ -88,8 +95,18 @@ class BenchmarkCmd:
             if v not in VARIANTS:
                 raise ValueError(f"--variants: unknown variant {v!r}; valid: {list(VARIANTS)}")
             if v in ABLATIONS:
-                raise ValueError(f"--variants {v}: Table 2's ablation ({ABLATIONS[v]}) needs the learned actuator "
-                                 f"in the loop, which the harness does not run yet (the actuator issue); use --variants full")
+                flag = f"--attention-{v}"
+                f = self.variant_attention(v)
+                if f is None:
+                    raise ValueError(f"--variants {v}: Table 2's ablation ({ABLATIONS[v]}) needs {flag} FILE, the "
+                                     f"attention file of `roboseek pipeline --reacher actuator --actuator-variant {v}`")
+                if not Path(f).is_file():
+                    raise FileNotFoundError(f"{flag} {f}: no such file")
+                got = read_attention_variant(Path(f))
+                if got != v:
+                    raise ValueError(f"{flag} {f}: its per-step actuators are "
+                                     f"{'absent' if got is None else 'the ' + repr(got) + ' variant'}, not {v!r} "
+                                     f"(field 'actuator_variant'; `roboseek pipeline --actuator-variant {v}` writes one)")
         for w in self.resolved("worlds"):
             check_world(w)
         if "sim" in self.resolved("worlds") and self.packages_dir is None:
@@ -107,6 +124,10 @@ class BenchmarkCmd:
             import_ray()
         if self.attention is not None and not Path(self.attention).is_file():
             raise FileNotFoundError(f"--attention {self.attention}: no such file")
+
+    def variant_attention(self, variant: str) -> Path | None:
+        """roboseek's attention file for a variant's cells."""
+        return {"full": self.attention, "no-dr": self.attention_no_dr, "no-te": self.attention_no_te}[variant]
 
     def resolved(self, field: str):
         """A field after --quick and the defaults."""
@@ -135,10 +156,10 @@ def _packages_hash(env_id: str, root: Path | None) -> str | None:
     return config_hash({c: file_sha256(Path(root) / c / "asset.json") for c in task_class(env_id).SPEC.objects})
 
 
-def method_config(cfg: BenchmarkCmd, task: str, method: str, world: str) -> dict:
+def method_config(cfg: BenchmarkCmd, task: str, method: str, world: str, variant: str = "full") -> dict:
     """The canonical config a cell's hash is taken over (files by their sha256, never by path)."""
-    attention = cfg.attention if method == "roboseek" else None
-    conf = {"method": method, "attention_sha256": file_sha256(attention), "reacher": cfg.reacher,
+    attention = cfg.variant_attention(variant) if method == "roboseek" else None
+    conf = {"method": method, "attention_sha256": file_sha256(attention), "reacher": cell_reacher(cfg, variant),
             "checkpoint_sha256": file_sha256(cfg.checkpoint), "registration": cfg.registration,
             "pixel_noise": cfg.pixel_noise, "wrong_part_prob": cfg.wrong_part_prob,
             "robot_gap": cfg.robot_gap if world == "proxy-real" else None,
@@ -150,11 +171,16 @@ def method_config(cfg: BenchmarkCmd, task: str, method: str, world: str) -> dict
     return conf
 
 
+def cell_reacher(cfg: BenchmarkCmd, variant: str) -> str:
+    """An ablation's cells are driven by its actuators; the full variant's by --reacher."""
+    return "actuator" if variant in ABLATIONS else cfg.reacher
+
+
 def plan(cfg: BenchmarkCmd, log=print) -> list[CellPlan]:
     """The cells to run, in order (task, robot, method, world, variant)."""
     cells = []
     methods = list(cfg.resolved("methods"))
-    if "roboseek" in methods and cfg.attention is None:
+    if "roboseek" in methods and all(cfg.variant_attention(v) is None for v in cfg.resolved("variants")):
         log("roboseek skipped: it needs --attention FILE (roboseek pipeline's); without one it would be the "
             "prior alone, which is the planner")
         methods.remove("roboseek")
@@ -167,10 +193,15 @@ def plan(cfg: BenchmarkCmd, log=print) -> list[CellPlan]:
             for method in methods:
                 for world in cfg.resolved("worlds"):
                     for variant in cfg.resolved("variants"):
-                        conf = method_config(cfg, task, method, world)
+                        if variant in ABLATIONS and method != "roboseek":
+                            continue  # the ablations are of roboseek's actuator
+                        if variant == "full" and method == "roboseek" and cfg.attention is None:
+                            continue
+                        conf = method_config(cfg, task, method, world, variant)
+                        attention = cfg.variant_attention(variant) if method == "roboseek" else None
                         cmd = EvalCmd(env=task, robot=robot, method=method, world=world, trials=cfg.resolved("trials"),
-                                      seed=cfg.seed, attention=cfg.attention if method == "roboseek" else None,
-                                      packages_dir=cfg.packages_dir, reacher=cfg.reacher, checkpoint=cfg.checkpoint,
+                                      seed=cfg.seed, attention=attention, packages_dir=cfg.packages_dir,
+                                      reacher=cell_reacher(cfg, variant), checkpoint=cfg.checkpoint,
                                       pixel_noise=cfg.pixel_noise, wrong_part_prob=cfg.wrong_part_prob,
                                       robot_gap=cfg.robot_gap, registration=cfg.registration, progress=False)
                         cells.append(CellPlan(CellKey(task, robot, method, world, variant, config_hash(conf)), conf, cmd))

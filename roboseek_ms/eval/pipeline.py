@@ -34,7 +34,8 @@ from roboseek_ms.execute.reachers import REACHERS, load_reacher
 from roboseek_ms.execute.robot import robot_view
 from roboseek_ms.keypoints.attention_file import write_attention
 from roboseek_ms.loop.commands import DEFAULT_BUDGET, CemCmd
-from roboseek_ms.loop.actuator_steps import StepTrainConfig, merge_pools, record_targets, train_step_actuator
+from roboseek_ms.loop.actuator_steps import (ACTUATOR_VARIANTS, StepTrainConfig, merge_pools, record_targets,
+                                            train_step_actuator, variant_config)
 from roboseek_ms.loop.refine_task import MIN_GAIN, nominal_source, refine_task, sim_pointer
 from roboseek_ms.policy.checkpoint import packaged_checkpoint
 from roboseek_ms.reconstruct.articulation import ArticulationConfig, build_articulated_package, ground_truth_joint
@@ -113,6 +114,9 @@ class PipelineCmd:
     step's training ground; the last is held out for the before/after figures."""
     finetune_eval_episodes: PositiveInt = 128
     """Per step: held-out twin episodes of the before/after figures."""
+    actuator_variant: str = "full"
+    """The per-step actuators' recipe: full, no-dr (trained without domain randomisation and input
+    noise: Table 2's "w/o DR") or no-te (raw joint angles: "w/o TE"); the attention file names it."""
     reacher: str = "ik"
     """ik (the default), auto or actuator: what drives the TCP in CEM's rollouts and the trials.
     With auto or actuator each step's actuator is first trained in the step's attention space
@@ -142,6 +146,12 @@ class PipelineCmd:
         env_id, robots = known[self.task]
         if self.robot not in robots:
             raise ValueError(f"--robot: {self.task} runs on {list(robots)}, got {self.robot!r}")
+        if self.actuator_variant not in ACTUATOR_VARIANTS:
+            raise ValueError(f"--actuator-variant: unknown variant {self.actuator_variant!r}; valid: "
+                             f"{list(ACTUATOR_VARIANTS)}")
+        if self.actuator_variant != "full" and (self.reacher == "ik" or self.no_finetune):
+            raise ValueError(f"--actuator-variant {self.actuator_variant}: a variant of the per-step actuators needs "
+                             f"--reacher actuator (or auto) and the fine-tuning stage (no --no-finetune)")
         if self.trials < 1 or self.views < 3:
             raise ValueError(f"--trials must be >= 1 and --views >= 3, got {self.trials}, {self.views}")
 
@@ -236,8 +246,8 @@ def finetune_actuators(cfg: PipelineCmd, env, report: dict) -> dict[str, str]:
     episodes = record_targets(env, source, load_reacher(robot_view(env).facts, "ik"), seeds, progress=cfg.progress)
     held = episodes[-1:] if len(episodes) > 1 else episodes
     train_eps = episodes[:-1] if len(episodes) > 1 else episodes
-    tcfg = StepTrainConfig(dagger_steps=cfg.finetune_steps, ppo_steps=cfg.finetune_ppo_steps, seed=cfg.seed,
-                           domain_randomization=True, eval_episodes=cfg.finetune_eval_episodes)
+    tcfg = variant_config(cfg.actuator_variant, dagger_steps=cfg.finetune_steps, ppo_steps=cfg.finetune_ppo_steps,
+                          seed=cfg.seed, eval_episodes=cfg.finetune_eval_episodes)
     out, per_step = {}, {}
     for step in u.task_steps:
         rows, held_rows = merge_pools(train_eps, step.name), merge_pools(held, step.name)
@@ -253,7 +263,7 @@ def finetune_actuators(cfg: PipelineCmd, env, report: dict) -> dict[str, str]:
         per_step[step.name] = {k: rep[k] for k in ("before", "after_dagger", "final", "ppo_kept", "seconds")}
         print(f"[pipeline] actuator {step.name}: held-out success {rep['before']['success_rate']:.2f} -> "
               f"{rep['final']['success_rate']:.2f} ({rep['seconds']:.0f} s)", flush=True)
-    _stage(report, "finetune", t0, steps=len(out), episodes=len(seeds))
+    _stage(report, "finetune", t0, steps=len(out), episodes=len(seeds), variant=cfg.actuator_variant)
     report["stages"]["finetune"]["per_step"] = per_step
     return out
 
@@ -310,7 +320,8 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
                                              "prior": {"kind": "oracle", "pixel_noise_px": cfg.pixel_noise},
                                              "sigma0_m": cfg.sigma0, "rewards": report["rewards"],
                                              **({"actuators": {k: str(Path(v).relative_to(out))
-                                                               for k, v in step_checkpoints.items()}}
+                                                               for k, v in step_checkpoints.items()},
+                                                 "actuator_variant": cfg.actuator_variant}
                                                 if step_checkpoints else {})}, entries)
     report["cem"] = entries
 

@@ -10,7 +10,8 @@ Format ``roboseek-attention/2``::
                       "frame": name | null,
                       "prior": {"mean": [3], "cov": [[3x3]]}, "refined": {"mean": [3], "cov": [[3x3]]},
                       "accepted": bool, ...CEM figures}},
-     "actuators": {name: checkpoint path}}    # optional: the actuator trained for each step
+     "actuators": {name: checkpoint path},    # optional: the actuator trained for each step
+     "actuator_variant": "full" | "no-dr" | "no-te"}  # with "actuators": the recipe they were trained by
 
 Format ``/1`` (the first stage: residuals only) still reads; its steps are taken as perceived.
 """
@@ -116,3 +117,18 @@ def read_attention_actuators(path: Path | None) -> dict[str, str]:
             raise FileNotFoundError(f"{path}: field 'actuators.{step}' names {str(f)!r}, which is not a file")
         out[step] = str(f)
     return out
+
+
+def read_attention_variant(path: Path | None) -> str | None:
+    """The recipe the attention file's per-step actuators were trained by (``full``, ``no-dr``,
+    ``no-te``: Table 2's variants); None without a file or without per-step actuators. A file with
+    actuators and no variant field is from before the field, trained by the full recipe."""
+    if path is None:
+        return None
+    d = read_json(Path(path))
+    if d.get("actuators") is None:
+        return None
+    v = d.get("actuator_variant", "full")
+    if v not in ("full", "no-dr", "no-te"):
+        raise ValueError(f"{path}: field 'actuator_variant' must be 'full', 'no-dr' or 'no-te', got {v!r}")
+    return v

@@ -209,6 +209,19 @@ class StepTrainConfig:
                              f"{self.eval_episodes}")
 
 
+ACTUATOR_VARIANTS = {"full": {}, "no-dr": {"domain_randomization": False}, "no-te": {"joint_encoding": "raw"}}
+"""Table 2's actuator variants as :class:`StepTrainConfig` fields: ``full`` (the recipe), ``no-dr``
+(no latency or dynamics draws, no input noise: the paper's "w/o DR") and ``no-te`` (raw joint
+angles instead of their (sin, cos): "w/o TE")."""
+
+
+def variant_config(variant: str, **fields) -> StepTrainConfig:
+    """The per-step training config of an actuator variant (:data:`ACTUATOR_VARIANTS`)."""
+    if variant not in ACTUATOR_VARIANTS:
+        raise ValueError(f"actuator variant {variant!r}; valid: {list(ACTUATOR_VARIANTS)}")
+    return StepTrainConfig(**{**fields, **ACTUATOR_VARIANTS[variant]})
+
+
 def _randomization(cfg: StepTrainConfig) -> TwinRandomization | None:
     return TwinRandomization(latency=tuple(cfg.latency)) if cfg.domain_randomization else None
 
