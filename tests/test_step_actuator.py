@@ -263,3 +263,42 @@ def test_pipeline_trains_an_actuator_per_step(tmp_path):
     skipped = {"stages": {}}
     assert finetune_actuators(PipelineCmd(reacher="ik", out=tmp_path), None, skipped) == {}
     assert skipped["stages"]["finetune"]["skipped"] is True
+
+
+def _through_table(uid, qpos, chain):
+    links = chain.forward(qpos.double(), all_links=True)
+    z = torch.stack([t[:, 2, 3] for name, t in links.items() if name != chain.root], -1)
+    return (z < -0.005).any(-1)
+
+
+def test_the_clear_expert_keeps_the_arm_out_of_the_table():
+    """The twin has no table. The plain IK expert's joint-space path from the rest pose to the
+    handle's side grasp runs links under the table top (an actuator copying it dragged the hand
+    along the table in physics, 34 % of these episodes); the clear expert's goals, the scripted
+    reacher's, almost never do (3 %: its check samples the straight joint-space line, which the
+    clamped joint steps leave), not counting goal poses that themselves have a link under the table
+    top (a target jittered 2 cm lower)."""
+    from roboseek_ms.agents.model import robot_model
+    from roboseek_ms.rl.imitation import ObsIKExpert
+
+    rows = _pool_rows("train")
+    first = torch.ones(len(rows["qpos"]), dtype=torch.bool)
+    first[1:] = (rows["key_pos"][1:] - rows["key_pos"][:-1]).abs().amax(-1) > 1e-6
+    pool = StartPool(rows["qpos"][first], rows["key_pos"][first], rows["key_quat"][first], cone=0.1, twist=0.1)
+    chain = robot_model("kinova_gen3").chain
+    n, out = 32, {}
+    for clear in (False, True):
+        env = KinematicReachEnv("kinova_gen3", n, randomization=None, seed=3, start_pool=pool, max_episode_steps=61,
+                                terminate_on_success=False)
+        obs, _ = env.reset(seed=3)
+        expert = ObsIKExpert("kinova_gen3", n, gain=0.5, clear=clear)
+        ok, through = torch.zeros(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
+        for _ in range(60):
+            expert.replan(obs, torch.arange(n))
+            obs, _, _, _, info = env.step(torch.cat([expert.action(obs), torch.ones(n, 1)], -1))
+            ok |= info["success"]
+            through |= _through_table("kinova_gen3", env.q[:, :7], chain)
+        goal_under = _through_table("kinova_gen3", expert.q_goal, chain)
+        out[clear] = (float(ok.float().mean()), float((through & ~goal_under).float().mean()))
+    assert out[False][1] > 0.15, out  # the plain expert does go through the table on the way
+    assert out[True][1] <= min(0.05, out[False][1] / 4) and out[True][0] >= 0.95, out

@@ -26,6 +26,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import torch
+
 from roboseek_ms.cem.history import plot_history, save_history
 from roboseek_ms.cem.optimizer import CEMConfig
 from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
@@ -243,7 +245,18 @@ def finetune_actuators(cfg: PipelineCmd, env, report: dict) -> dict[str, str]:
     folder.mkdir(exist_ok=True)
     source = nominal_source(env, sim_pointer(env, cfg.pixel_noise, seed=cfg.seed), registration=True)
     seeds = [cfg.seed + 100 + i for i in range(cfg.finetune_episodes)]
-    episodes = record_targets(env, source, load_reacher(robot_view(env).facts, "ik"), seeds, progress=cfg.progress)
+    saved = folder / "episodes.pt"  # the recording depends on the packages and the seeds only
+    episodes = None
+    if cfg.reuse and saved.is_file():
+        got = torch.load(saved, weights_only=False)
+        if got.get("seeds") == seeds and got.get("pixel_noise") == cfg.pixel_noise:
+            episodes = got["episodes"]
+            print(f"[pipeline] finetune: reusing the recorded episodes in {saved}", flush=True)
+    if episodes is None:
+        episodes = record_targets(env, source, load_reacher(robot_view(env).facts, "ik"), seeds, progress=cfg.progress)
+        tmp = saved.with_suffix(".tmp")
+        torch.save({"seeds": seeds, "pixel_noise": cfg.pixel_noise, "episodes": episodes}, tmp)
+        tmp.replace(saved)
     held = episodes[-1:] if len(episodes) > 1 else episodes
     train_eps = episodes[:-1] if len(episodes) > 1 else episodes
     tcfg = variant_config(cfg.actuator_variant, dagger_steps=cfg.finetune_steps, ppo_steps=cfg.finetune_ppo_steps,

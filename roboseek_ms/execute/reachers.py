@@ -14,13 +14,12 @@ from typing import Literal, Sequence
 
 import torch
 
-from roboseek_ms.agents.kinematics import homogeneous, solve_ik
+from roboseek_ms.agents.clear_ik import ClearIK
 from roboseek_ms.execute.robot import RobotFacts, RobotView, to_base
 from roboseek_ms.execute.scripted import IKReachPolicy
 from roboseek_ms.keypoints.attention import AttentionSpace
 from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 from roboseek_ms.tasks.reach import DEFAULT_ATTENTION_SPACES
-from roboseek_ms.utils.geometry import matrix_to_quat, quat_slerp, quat_to_matrix
 
 ReacherKind = Literal["ik", "auto", "actuator"]
 REACHERS = ("ik", "auto", "actuator")
@@ -43,9 +42,6 @@ class IKReacher:
     """The scripted reference: IK to the waypoint, then joint steps towards the solution."""
 
     name = "ik"
-    JUMP = 0.5
-    """rad: a plain IK solution that moves any joint further than this is checked against the
-    solutions continued along the line and from other starts, and the nearest valid one wins."""
     VIA_JUMP = 1.5
     """rad: a via point whose solution moves a joint further than this is dropped (a turn of the
     hand by 15 degrees near the Gen3's elbow limit takes up to about 1.4 rad)."""
@@ -53,67 +49,13 @@ class IKReacher:
     def __init__(self, facts: RobotFacts, gain: float | None = None):
         gain = stable_gain() if gain is None else float(gain)
         self.policy = IKReachPolicy(facts.uid, facts.arm_delta_limit, gain=gain)
-        rest = facts.rest_qpos.double()[: self.policy.model.chain.dof]
-        model = self.policy.model
-        lower, upper = model.lower, model.upper
-        full_turn = (upper - lower) >= 2 * torch.pi - 1e-6
-
-        def path_dip(qpos, q):
-            """[B, K]: how far (m) any link dips, on the joint-space line qpos -> q, below the lower
-            of its heights at the two ends, or below the table top (z = 0)."""
-            b, k, dof = q.shape
-            ts = torch.linspace(0.0, 1.0, 9, dtype=torch.float64)
-            path = qpos[:, None, None] + (q[:, :, None] - qpos[:, None, None]) * ts[None, None, :, None]
-            links = model.chain.forward(path.reshape(-1, dof), all_links=True)
-            z = torch.stack([t[:, 2, 3] for name, t in links.items() if name != model.chain.root], -1)
-            z = z.reshape(b, k, len(ts), -1)
-            floor = torch.minimum(torch.minimum(z[:, :, :1], z[:, :, -1:]), torch.zeros(()) + 1.0).clamp(min=0.0)
-            return (floor - z).clamp(min=0).amax((-1, -2))
+        self.clear = ClearIK(facts.uid, facts.rest_qpos)
 
         def solve_clear(qpos, key_pos, key_quat):
-            # several IK solutions (continued along the line from where the TCP is, so that it
-            # stays on the arm's branch; from the rest pose; from perturbed starts), then the
-            # valid one whose joint-space path keeps every link out of the table and out of a
-            # dip below its two ends (a flipped wrist sweeps the hand down through the table),
-            # nearest to where the arm is
+            # IK whose joint-space path keeps every link out of the table (agents.clear_ik)
             qpos = qpos.double()
-            b, dof = qpos.shape
-            goal = homogeneous(quat_to_matrix(key_quat.double()), key_pos.double())
-            # first the plain solve from where the arm is; kept where it is valid and its path clear
-            q1, pe1, re1 = solve_ik(model.chain, goal, qpos, lower, upper, iters=100)
-            d = q1 - qpos
-            q1 = torch.where(full_turn, (qpos + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), q1)
-            # ... and where it stays near: a solve that jumps far in joint space for a short move
-            # has flipped to another branch, and the flip sweeps the hand through the scene
-            keep = ((pe1 < 0.003) & (re1 < 0.03) & (path_dip(qpos, q1[:, None])[:, 0] < 0.01)
-                    & ((q1 - qpos).abs().amax(-1) <= self.JUMP))
-            if keep.all():
-                self.policy.ik_position_error, self.policy.ik_rotation_error = pe1, re1
-                return q1
-            tcp = model.chain.forward(qpos)
-            p0, q0w = tcp[:, :3, 3], matrix_to_quat(tcp[:, :3, :3])
-            q = qpos
-            for t in (0.2, 0.4, 0.6, 0.8):
-                g = homogeneous(quat_to_matrix(quat_slerp(q0w, key_quat.double(), t)), p0 + (key_pos.double() - p0) * t)
-                q, _, _ = solve_ik(model.chain, g, q, lower, upper, iters=40)
-            gen = torch.Generator().manual_seed(0)  # the same perturbations every solve: a trial
-            # does not depend on what the reacher solved before it
-            starts = [q, rest.expand(b, dof)] + [
-                (base + torch.randn(b, dof, generator=gen, dtype=torch.float64) * 0.5).clamp(lower, upper)
-                for base in (qpos, rest) for _ in range(3)]
-            k = len(starts)
-            qs, pes, res = solve_ik(model.chain, goal.repeat_interleave(k, 0), torch.stack(starts, 1).reshape(b * k, dof),
-                                    lower, upper, iters=100)
-            qs, pes, res = qs.reshape(b, k, dof), pes.reshape(b, k), res.reshape(b, k)
-            d = qs - qpos[:, None]
-            qs = torch.where(full_turn, (qpos[:, None] + torch.atan2(torch.sin(d), torch.cos(d))).clamp(lower, upper), qs)
-            qs, pes, res = torch.cat([q1[:, None], qs], 1), torch.cat([pe1[:, None], pes], 1), torch.cat([re1[:, None], res], 1)
-            ok = (pes < 0.003) & (res < 0.03)
-            dip = path_dip(qpos, qs)
-            score = torch.where(ok, (qs - qpos[:, None]).abs().sum(-1) + 100.0 * dip, 1e3 + pes * 1e3 + res * 1e2)
-            best = torch.where(keep, torch.zeros_like(score[:, 0], dtype=torch.long), score.argmin(1))
-            sel = torch.arange(b)
-            pe, re, q = pes[sel, best], res[sel, best], qs[sel, best]
+            b = qpos.shape[0]
+            q, pe, re = self.clear.solve(qpos, key_pos, key_quat)
             # a via point is local: one the arm reaches only far away in joint space (another
             # branch: the flip sweeps the hand through the scene) or not at all is dropped, and
             # the arm stays where it is

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from roboseek_ms.agents.model import robot_model
 from roboseek_ms.execute.episode import execute_task
 from roboseek_ms.execute.reachers import stable_gain
 from roboseek_ms.execute.robot import robot_view, to_base
@@ -154,6 +155,11 @@ class StepTrainConfig:
     num_envs: int = 64
     rollout_steps: int = 16
     dagger_lr: float = 2e-4
+    dagger_clear_expert: bool = True
+    """The IK expert's goals keep the arm's joint-space path out of the table, as the scripted
+    reacher's do in physics (``ImitationConfig.clear_expert``). Without it the handle grasp's
+    actuator reached 96 % of its twin targets and in physics dragged the hand along the table top:
+    its path from the rest pose ran the TCP 5 cm under it."""
     dagger_replan_every: int = 1
     """The IK expert's goal re-solved from the current joints every this many steps (0: once per
     episode; :class:`~roboseek_ms.rl.imitation.ImitationConfig`). Measured on the handle grasp's
@@ -235,12 +241,19 @@ def _pool(rows: dict, cfg: StepTrainConfig) -> StartPool:
                      weights)
 
 
+TABLE_MARGIN = 0.005
+"""m: a link origin this far under the table top (z = 0 in the base frame) went through the table."""
+
+
 @torch.no_grad()
 def pool_success(policy, uid: str, pool: StartPool, cfg: StepTrainConfig, seed: int = 10_007) -> dict:
     """Deterministic reaching on ``cfg.eval_episodes`` episodes drawn from ``pool`` (latency and
-    dynamics randomised as in training): success (1 cm, 0.1 rad, at some step) and the median
-    closest position error."""
+    dynamics randomised as in training): success (1 cm, 0.1 rad, at some step, without any link
+    having passed through the table top on the way: the twin has no table, physics has), the share
+    that passed through the table, and the median closest position error."""
     n = cfg.eval_episodes
+    chain = robot_model(uid).chain
+    through = torch.zeros(n, dtype=torch.bool)
     env = KinematicReachEnv(uid, n, randomization=_randomization(cfg), seed=seed, start_pool=pool,
                             max_episode_steps=cfg.eval_steps + 1, terminate_on_success=False)
     obs, info = env.reset(seed=seed)
@@ -251,11 +264,14 @@ def pool_success(policy, uid: str, pool: StartPool, cfg: StepTrainConfig, seed: 
     for _ in range(cfg.eval_steps):
         a = policy(actuator_inputs(obs, env.n))[0]
         obs, _, _, _, info = env.step(torch.cat([a.clamp(-1, 1), torch.ones(n, 1)], -1))
-        ok |= info["success"]
+        links = chain.forward(env.q[:, : chain.dof].double(), all_links=True)
+        z = torch.stack([t[:, 2, 3] for name, t in links.items() if name != chain.root], -1)
+        through |= (z < -TABLE_MARGIN).any(-1)
+        ok |= info["success"] & ~through
         best = torch.minimum(best, info["position_error"])
     policy.train(was)
     return {"success_rate": float(ok.float().mean()), "median_error_m": float(best.median()),
-            "episodes": n}
+            "through_table_rate": float(through.float().mean()), "episodes": n}
 
 
 def train_step_actuator(uid: str, step: str, train_rows: dict, heldout_rows: dict, checkpoint: Path, out: Path,
@@ -313,7 +329,8 @@ def _train(uid, step, train_rows, heldout_rows, checkpoint, out, cfg, progress) 
     if cfg.dagger_steps:
         icfg = ImitationConfig(steps=cfg.dagger_steps, rollout_steps=cfg.rollout_steps, lr=cfg.dagger_lr,
                                batch_size=512, updates_per_rollout=cfg.dagger_updates, expert_mix_until=cfg.dagger_expert_mix,
-                               buffer_size=max(8192, cfg.dagger_steps), replan_every=cfg.dagger_replan_every)
+                               buffer_size=max(8192, cfg.dagger_steps), replan_every=cfg.dagger_replan_every,
+                               clear_expert=cfg.dagger_clear_expert)
         hist = pretrain_from_ik(runner.policy, twin, icfg, progress=progress, uid=uid, seed=cfg.seed,
                                 generator=torch.Generator().manual_seed(cfg.seed), evaluate=False)
         report["dagger_loss"] = hist[-1]["loss/imitation"] if hist else None

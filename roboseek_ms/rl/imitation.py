@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from roboseek_ms.agents import agent_class
+from roboseek_ms.agents.clear_ik import ClearIK
 from roboseek_ms.agents.kinematics import homogeneous, solve_ik
 from roboseek_ms.agents.model import robot_model
 from roboseek_ms.policy.actor_critic import ActorCritic, actuator_inputs
@@ -42,6 +43,9 @@ class ImitationConfig:
     episode). With goals solved once, from where each episode started, two episodes passing
     through the same state can be labelled towards different IK branches: the learner averages
     them and, near a joint limit, stalls (measured: 28.6 mm short, pushing into a limit)."""
+    clear_expert: bool = False
+    """The expert's IK goals keep the arm's joint-space path out of the table (:class:`ObsIKExpert`
+    ``clear``), as the scripted reacher's in physics do."""
     eval_every: int = 5
     """Iterations between held-out evaluations (deterministic, 128 twin keypoints, 100 steps).
     Success counted over episodes as they end is biased towards quick episodes: not used."""
@@ -55,7 +59,7 @@ class ObsIKExpert:
     Works on any env with the Reach observations (the twin, CPU or GPU vector envs). The IK runs
     on the CPU in double precision; goals and actions follow the observation's device."""
 
-    def __init__(self, uid: str, num_envs: int, gain: float = 1.0):
+    def __init__(self, uid: str, num_envs: int, gain: float = 1.0, clear: bool = False):
 
         self.gain = float(gain)
         """Share of the joint error commanded per step (1: all of it; under actuation latency a
@@ -65,6 +69,10 @@ class ObsIKExpert:
         self.delta = torch.as_tensor(agent_class(uid).arm_delta_limit, dtype=torch.float32)
         self.q_goal = torch.zeros(num_envs, self.n)
         self.valid = torch.zeros(num_envs, dtype=torch.bool)
+        self.clear = ClearIK(uid, torch.as_tensor(agent_class(uid).keyframes["rest"].qpos)) if clear else None
+        """With ``clear``: goals whose joint-space path keeps the arm out of the table, as the
+        scripted reacher's in physics (:mod:`roboseek_ms.agents.clear_ik`); the twin has no table, and
+        a plain solve's path from the rest pose to a low side grasp runs the hand 5 cm under it."""
 
     def _follow(self, device: torch.device) -> None:
         if self.q_goal.device != device:
@@ -78,7 +86,10 @@ class ObsIKExpert:
         kp = obs["extra"]["keypoint_pose"].cpu()[idx].double()
         q0 = obs["agent"]["qpos"].cpu()[idx, : self.n].double()
         goal = homogeneous(quat_to_matrix(kp[:, 3:7]), kp[:, :3])
-        q, pe, re = solve_ik(self.model.chain, goal, q0, self.model.lower, self.model.upper, iters=80)
+        if self.clear is not None:
+            q, pe, re = self.clear.solve(q0, kp[:, :3], kp[:, 3:7])
+        else:
+            q, pe, re = solve_ik(self.model.chain, goal, q0, self.model.lower, self.model.upper, iters=80)
         at = idx.to(self.q_goal.device)
         self.q_goal[at] = q.float().to(self.q_goal.device)
         self.valid[at] = ((pe < 2e-3) & (re < 2e-2)).to(self.q_goal.device)
@@ -121,7 +132,7 @@ def pretrain_from_ik(policy: ActorCritic, env, cfg: ImitationConfig, progress: b
     device = next(policy.parameters()).device
     gain = getattr(env, "expert_gain", 1.0)
     env = DeviceEnv(env, device)
-    expert = ObsIKExpert(uid, env.num_envs, gain=gain)
+    expert = ObsIKExpert(uid, env.num_envs, gain=gain, clear=cfg.clear_expert)
     obs, _ = env.reset(seed=seed) if seed is not None else env.reset()
     expert.replan(obs, torch.arange(env.num_envs))
     space = getattr(env, "attention_space", None)
