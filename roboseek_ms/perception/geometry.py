@@ -6,6 +6,9 @@ object there follows from the local geometry, which the robot's own camera sees:
 - :func:`front_quat`: approach against the normal of the surface around the point (a plane fit),
   level, the TCP's y up: a handle on a cabinet's front; pitched down by the step's ``tilt``
   where the robot reaches no level approach (:func:`pitched`);
+- ``front_across``: the same approach with the TCP's y level, the fingers closing horizontally
+  (a vertical bar, an upright object seen from its face); pitched down by ``tilt`` about that
+  closing axis (:func:`front_across_quat`);
 - :func:`top_down_across_quat`: the TCP pointing down, the fingers closing across the long axis
   of what lies on the table around the point (the principal axis of those points);
 - ``down``: pointing down, no yaw.
@@ -65,6 +68,16 @@ def front_quat(points: np.ndarray, at: np.ndarray, base: np.ndarray | None = Non
     return _quat(np.cross(y, z), y, z)
 
 
+def front_across_quat(points: np.ndarray, at: np.ndarray, base: np.ndarray | None = None, radius: float = 0.08,
+                      tilt: float = 0.0) -> np.ndarray:
+    """:func:`front_quat`'s approach with the fingers closing level (the TCP's y = up x approach),
+    the approach pitched ``tilt`` rad down about that closing axis."""
+    q = front_quat(points, at, base, radius)
+    qx, qy, qz, qw = (Rotation.from_quat([q[1], q[2], q[3], q[0]]) * Rotation.from_rotvec([0.0, 0.0, -np.pi / 2])
+                      * Rotation.from_rotvec([0.0, tilt, 0.0])).as_quat()
+    return np.array([qw, qx, qy, qz])
+
+
 def top_down_across_quat(points: np.ndarray, at: np.ndarray, table_z: float = 0.0, radius: float = 0.1,
                          min_height: float = 0.005) -> np.ndarray:
     """Pointing down, the TCP's x along the long axis of the points on the table within
@@ -115,6 +128,8 @@ def orientation(rule: str, view: CameraView, at: np.ndarray, base: np.ndarray | 
     if rule == "front":
         q = front_quat(pts, at, base)
         return pitched(q, tilt) if tilt else q
+    if rule == "front_across":
+        return front_across_quat(pts, at, base, tilt=tilt)
     if rule == "top_down_across":
         return top_down_across_quat(pts, at)
-    raise PerceptionError(f"unknown orientation rule {rule!r}; valid: ['front', 'top_down_across', 'down']")
+    raise PerceptionError(f"unknown orientation rule {rule!r}; valid: ['front', 'front_across', 'top_down_across', 'down']")

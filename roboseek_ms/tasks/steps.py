@@ -26,10 +26,11 @@ from typing import Callable
 import torch
 
 GRIPPER_MODES = ("open_then_close", "closed", "release")
-ORIENT_RULES = ("front", "top_down_across", "down")
+ORIENT_RULES = ("front", "front_across", "top_down_across", "down")
 """How a perceived keypoint's orientation follows from the point cloud around it
 (:mod:`roboseek_ms.perception.geometry`): ``front`` (approach against the surface normal, the TCP's
-y up: a handle on a front), ``top_down_across`` (the TCP pointing down, the fingers closing across
+y up: a handle on a front), ``front_across`` (the same approach, the fingers closing level: a
+vertical bar, an upright object from its face), ``top_down_across`` (the TCP pointing down, the fingers closing across
 the object's long axis), ``down`` (pointing down, no yaw)."""
 
 
@@ -63,7 +64,7 @@ class TaskStep:
     move from the step before, when :func:`roboseek_ms.tasks.motion.transition`'s default (let
     go, back off along the approach, rise, turn) does not fit the scene."""
     tilt: float = 0.0
-    """For a perceived ``front`` keypoint: rad its approach is pitched down from the horizontal,
+    """For a perceived ``front`` / ``front_across`` keypoint: rad its approach is pitched down from the horizontal,
     the robot's reach (a layout's reach search), not the object's."""
     offset: tuple | None = None
     """For a derived keypoint: the task's nominal ((x, y, z) m, (w, x, y, z)) in ``frame``'s end TCP

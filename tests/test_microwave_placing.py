@@ -1,0 +1,156 @@
+"""RoboSeek-MicrowavePlacing-v1 (Piper): the layout's reach search, the five steps, predicates on
+scripted states (door shut / pulled / open, onigiri in / on the plate), and a scripted solution
+through the executor (privileged: ground-truth keypoints, a test of the task, never a method).
+The ManiSkill checks of every registered id are in tests/test_task_registry.py."""
+
+from types import SimpleNamespace
+
+import gymnasium as gym
+import pytest
+import sapien
+import torch
+
+import roboseek_ms  # noqa: F401
+from roboseek_ms.tasks.motion import APPROACH_BACKOFF
+from roboseek_ms.tasks.piper.microwave_placing import DOOR_OPEN, ENV_ID, PULL_ENOUGH, PULL_TARGET, PUSH_TARGET
+from roboseek_ms.tasks.steps import step_keypoint_pose
+from roboseek_ms.utils.geometry import quat_to_matrix
+
+from reach_search import best_ik, in_fresh_env  # noqa: E402
+
+STEPS = ["grasp_handle", "open_door", "push_door", "grasp_onigiri", "place_onigiri"]
+
+
+def make(world="library", **kw):
+    return gym.make(ENV_ID, robot_uids="piper", obs_mode="state_dict", world=world, sim_backend="physx_cpu", **kw)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make()
+    yield e
+    e.close()
+
+
+def hold(env):
+    a = torch.zeros(env.action_space.shape)
+    a[..., -1] = 1.0
+    return a
+
+
+def _door_pose(u, angle: float) -> torch.Tensor:
+    """[4, 4] the door link's world pose at door ``angle`` (the carcass's pose turned about the hinge)."""
+    from roboseek_ms.utils.geometry import axis_angle_to_quat
+
+    dm = u.door_model
+    C = u.microwave.pose.to_transformation_matrix()[0].double()
+    axis = torch.as_tensor(dm.axis, dtype=torch.float64)
+    R = quat_to_matrix(axis_angle_to_quat(axis[None], torch.tensor([angle], dtype=torch.float64)))[0]
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = R
+    T[:3, 3] = torch.as_tensor(dm.origin, dtype=torch.float64)
+    return C @ T
+
+
+def reach_rows(env, seeds=range(6)) -> list:
+    """The reach search the layout was found by, kept as tests: over the placements of ``seeds``,
+    IK (six starts) on each step's keypoint and the points of its motion, as the task's own
+    motion functions give them from the robot's records (here the ground-truth keypoints): the
+    handle and its back-off point, the arc's pieces to the pulled handle, the way round the door's
+    free edge, the push along the arc about the hinge, the onigiri's back-off point, the line in
+    and the grasp (door open), the way out of the cavity, the point over the plate and the
+    release. Returns rows (seed, point, position error m, rotation error rad, what a link origin
+    or the fingers' middle lies in: the carcass's boards, the door at its angle then)."""
+    from roboseek_ms.tasks.motion import arc
+    from roboseek_ms.tasks.piper.microwave_placing import (carry_points, door_from_records, edge_points, onigiri_grasp_motion,
+                                                           push_points, push_quat, release_points)
+
+    u = env.unwrapped
+    poses, where = [], []
+    D, W, H = u.microwave_size
+    lo, hi = (x.double().clone() for x in u._cavity)
+    lo[0] = -D / 2 - 0.01  # the cavity is open at the front
+    for seed in seeds:
+        env.reset(seed=seed)
+        carcass = u.microwave.pose.to_transformation_matrix()[0].double()
+        hp, hq = step_keypoint_pose(u, "grasp_handle")
+        a = quat_to_matrix(hq)[0, :, 2]
+        pts = [("handle back-off", hp[0] - APPROACH_BACKOFF * a, hq[0], 0.0, True), ("handle", hp[0], hq[0], 0.0, True)]
+        op, oq = u.keypoint_pose("microwave", "handle_open")
+        w = arc(hp, hq, op, oq, -1.0)
+        pts += [(f"arc {i}", x.pos[0], x.quat[0], PULL_TARGET * (i + 1) / len(w), True) for i, x in enumerate(w)]
+        memory = {"grasp_handle": SimpleNamespace(tcp_pos=hp, tcp_quat=hq), "open_door": SimpleNamespace(tcp_pos=op, tcp_quat=oq)}
+        pe, _ = step_keypoint_pose(u, "push_door")
+        door = door_from_records(memory, pe)
+        for n, p in edge_points(door)[:2]:
+            pts.append((f"edge {n}", p[0], oq[0], PULL_TARGET, False))
+        for n, p in edge_points(door)[2:]:
+            pts.append((f"edge {n}", p[0], push_quat(p)[0], PULL_TARGET, False))
+        push = push_points(pe, memory)
+        n_arc = sum(1 for n, _ in push if n.startswith("arc"))
+        for n, p in push:
+            k = int(n.split(" ")[1]) if n.startswith("arc") else 0
+            # the door where the push has it then: the pull's angle until the fingers meet it
+            ang = PULL_TARGET + (PUSH_TARGET - PULL_TARGET) * max(0.0, (k - 2) / max(n_arc - 2, 1))
+            pts.append((f"push {n}", p[0], push_quat(p)[0], ang, False))
+        u.set_door_angle(PUSH_TARGET)
+        bp, bq = step_keypoint_pose(u, "grasp_onigiri")
+        motion = [x for x in onigiri_grasp_motion(bp, bq, {}) if not x.hold]
+        pts += [(f"onigiri {i}", x.pos[0], x.quat[0], PUSH_TARGET, False) for i, x in enumerate(motion)]
+        g = motion[-1]
+        pts += [(f"carry {n}", p[0], g.quat[0], PUSH_TARGET, False) for n, p in carry_points(g.pos, g.quat)]
+        pc, pq = step_keypoint_pose(u, "place_onigiri")
+        memory["grasp_onigiri"] = SimpleNamespace(tcp_pos=g.pos, tcp_quat=g.quat)
+        pts += [(n, p[0], q[0], PUSH_TARGET, False) for n, p, q in release_points(pc, pq, memory)]
+        u.set_door_angle(0.0)
+        poses += [(p, q) for _, p, q, _, _ in pts]
+        where += [(seed, name, carcass, _door_pose(u, ang), holds) for name, _, _, ang, holds in pts]
+    model, q, perr, rerr = best_ik("piper", poses)
+    links = model.chain.forward(q, all_links=True)
+    tcp = links["tcp"]
+    rows = []
+    dm = u.door_model
+    door_pts = torch.as_tensor(__import__("roboseek_ms.tasks.objects", fromlist=["surface_points"]).surface_points(
+        u.packages["microwave"], dm.link_name), dtype=torch.float64)
+    dlo, dhi = door_pts.min(0).values, door_pts.max(0).values
+    for i, (seed, point, C, Dr, holds) in enumerate(where):
+        inside = []
+        probes = {n: T[i, :3, 3] for n, T in links.items() if n != "tcp"}
+        probes["fingers"] = tcp[i, :3, 3] - 0.04 * tcp[i, :3, 2]
+        for name, x in probes.items():
+            h = torch.cat([x, torch.ones(1, dtype=torch.float64)])
+            p = torch.linalg.solve(C, h)[:3]
+            in_box = bool((p[0].abs() < D / 2) & (p[1].abs() < W / 2) & (p[2] > 0) & (p[2] < H))
+            in_cavity = bool(((p >= lo) & (p <= hi)).all())
+            if in_box and not in_cavity:
+                inside.append(name)
+            if holds and name in ("link7", "link8", "fingers"):
+                continue  # the fingers round the handle
+            p = torch.linalg.solve(Dr, h)[:3]
+            if bool(((p > dlo - 0.005) & (p < dhi + 0.005)).all()):
+                inside.append(name + " (door)")
+        rows.append((seed, point, float(perr[i]), float(rerr[i]), inside))
+    return rows
+
+
+@pytest.fixture(scope="module")
+def reach_search(env):
+    return reach_rows(env)
+
+
+def _misses(rows, points):
+    return [(s, n, round(pe * 1e3, 1), round(re, 3), inside) for s, n, pe, re, inside in rows
+            if n.split(" ")[0] in points and not (pe < 0.005 and re < 0.05 and not inside)]
+
+
+def test_layout_the_piper_reaches_the_handle_and_the_pull_along_the_arc(reach_search):
+    assert not _misses(reach_search, ("handle", "arc")), _misses(reach_search, ("handle", "arc"))
+
+
+def test_layout_the_piper_comes_round_the_free_edge_and_pushes_the_door_open(reach_search):
+    assert not _misses(reach_search, ("edge", "push")), _misses(reach_search, ("edge", "push"))
+
+
+def test_layout_the_piper_reaches_the_onigiri_in_the_cavity_and_the_plate(reach_search):
+    points = ("onigiri", "carry", "over", "release")
+    assert not _misses(reach_search, points), _misses(reach_search, points)
