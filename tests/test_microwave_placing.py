@@ -154,3 +154,45 @@ def test_layout_the_piper_comes_round_the_free_edge_and_pushes_the_door_open(rea
 def test_layout_the_piper_reaches_the_onigiri_in_the_cavity_and_the_plate(reach_search):
     points = ("onigiri", "carry", "over", "release")
     assert not _misses(reach_search, points), _misses(reach_search, points)
+
+
+def _chord(mesh, at, direction) -> float:
+    """Length of the line through ``at`` along ``direction`` inside the convex ``mesh``."""
+    import numpy as np
+
+    lo, hi = -np.inf, np.inf
+    for n, v in zip(mesh.face_normals, mesh.vertices[mesh.faces[:, 0]]):
+        a, b = float(n @ direction), float(n @ (v - at))  # n . (at + s dir - v) <= 0
+        if abs(a) < 1e-12:
+            assert b >= -1e-9, "the keypoint lies outside the onigiri"
+        elif a > 0:
+            hi = min(hi, b / a)
+        else:
+            lo = max(lo, b / a)
+    return hi - lo
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_onigiri_grasp_closes_level_across_its_width_within_the_pipers_stroke(seed):
+    """The library fix: the onigiri's grasp keypoint closes the fingers level across the
+    triangle's width (3.6-4.1 cm) at 45 % of its height, not vertically across its 6.5-7.4 cm
+    height (the lower finger then met the floor it stands on); with a centimetre to spare on
+    each side of the Piper's 70 mm opening."""
+    import numpy as np
+
+    from roboseek_ms.agents.piper import Piper
+    from roboseek_ms.reconstruct.objects import make_object
+
+    spec = make_object("onigiri", seed)
+    kp = spec.keypoints["grasp"]
+    R = quat_to_matrix(torch.tensor([kp["orientation"]], dtype=torch.float64))[0].numpy()
+    closing, approach = R[:, 1], R[:, 2]
+    assert abs(closing[2]) < 1e-9 and abs(approach[2]) < 1e-9, "level closing, level approach against its face"
+    mesh = spec.links[0].parts[0]
+    at = np.asarray(kp["position"], float)
+    width = _chord(mesh, at, closing)
+    stroke = 2 * Piper.gripper_open
+    assert 0.035 < width < stroke - 0.02, (width, stroke)
+    assert _chord(mesh, at, approach) < stroke - 0.02  # its thickness, along the fingers
+    height = float(mesh.vertices[:, 2].max() - mesh.vertices[:, 2].min())
+    assert height > stroke - 0.01, "closing vertically would not have fitted: the fix is needed"

@@ -134,7 +134,10 @@ def onigiri(seed: int = 0) -> AssetSpec:
     pts = [[y * 0.0 + x, y, z] for x in (-t / 2, t / 2)
            for y, z in ((-s / 2, 0.0), (s / 2, 0.0), (0.0, s * 0.87))]
     tri = trimesh.convex.convex_hull(np.array(pts))
-    kp = {"grasp": {"link": "onigiri", "position": [0.0, 0.0, float(s * 0.45)], "orientation": [0.5, 0.5, 0.5, 0.5]}}
+    # approach against its face (+x, across the thickness), the fingers closing level across its
+    # width at 45 % of its height (3.6-4.1 cm against the Piper's 70 mm); closing vertically
+    # across its 6.5-7.4 cm height the lower finger met the floor it stands on (tasks.md, 4.6)
+    kp = {"grasp": {"link": "onigiri", "position": [0.0, 0.0, float(s * 0.45)], "orientation": FRONT_QUAT_Y}}
     return AssetSpec(f"onigiri_{seed}", "onigiri", [link("onigiri", [tri], 0.11, (0.97, 0.97, 0.95, 1))],
                      keypoints=kp, provenance={"kind": "procedural", "seed": seed})
 
