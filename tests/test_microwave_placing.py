@@ -156,6 +156,98 @@ def test_layout_the_piper_reaches_the_onigiri_in_the_cavity_and_the_plate(reach_
     assert not _misses(reach_search, points), _misses(reach_search, points)
 
 
+def test_both_worlds_build_reset_and_expose_the_five_steps(env):
+    real = make("proxy-real")
+    try:
+        for e in (env, real):
+            u = e.unwrapped
+            assert u.step_names == STEPS
+            obs, info = e.reset(seed=0)
+            assert set(obs["extra"]) >= {"tcp_pose", "door_angle", "onigiri_pose", "handle_pose", "plate_pose"}
+            assert not bool(info["success"][0]) and bool(info["onigiri_in_microwave"][0])
+            assert float(u.door_angle[0]) == pytest.approx(0.0, abs=1e-4)
+            handle, hq = u.keypoint_pose("microwave", "handle")
+            R = quat_to_matrix(hq)[0]
+            assert 0.8 < -float(R[2, 2]) < 0.87, "pitched down 1.0 rad"
+            assert abs(float(R[2, 1])) < 1e-4, "the fingers close level across the vertical bar"
+            opened, _ = u.keypoint_pose("microwave", "handle_open")
+            assert float(opened[0, 0]) < float(handle[0, 0]) - 0.1, "the pulled handle comes toward the robot"
+            gp, gq = u.keypoint_pose("onigiri", "grasp")
+            assert abs(float(quat_to_matrix(gq)[0, 2, 1])) < 1e-4 and float(gp[0, 2]) < 0.08
+        assert real.unwrapped.world_params["world"] == "proxy-real"
+        assert set(real.unwrapped.world_params["physics"]) >= {"friction_scale", "mass_scale"}
+    finally:
+        real.close()
+    with pytest.raises(ValueError, match=r"runs on \['piper'\].*'kinova_gen3'"):
+        gym.make(ENV_ID, robot_uids="kinova_gen3", obs_mode="state_dict", sim_backend="physx_cpu")
+
+
+def test_the_derived_keypoints_are_the_handle_and_the_push_carried_about_the_hinge(env):
+    """handle_open at the door's own angle is the handle itself: teleported to PULL_TARGET the
+    handle is where the keypoint was; the nominal offsets of the plan land within a few cm of
+    the ground truth on the library microwave."""
+    from roboseek_ms.execute.runner import StepRecord  # noqa: F401  (the records' type)
+    from roboseek_ms.tasks.piper.microwave_placing import nominal_pull_offset, nominal_push_offset
+    from roboseek_ms.utils.geometry import quat_mul
+
+    u = env.unwrapped
+    env.reset(seed=2)
+    target, tq = u.keypoint_pose("microwave", "handle_open")
+    hp, hq = u.keypoint_pose("microwave", "handle")
+    push, _ = u.keypoint_pose("microwave", "push_end")
+    # the plan's offsets, composed with the ground-truth grasp
+    (op, oq), (pp, _) = nominal_pull_offset(), nominal_push_offset()
+    R = quat_to_matrix(hq)[0]
+    p1 = hp[0] + R @ torch.tensor(op)
+    q1 = quat_mul(hq, torch.tensor([oq]))
+    assert float(torch.linalg.norm(p1 - target[0])) < 0.02
+    p2 = p1 + quat_to_matrix(q1)[0] @ torch.tensor(pp)
+    assert float(torch.linalg.norm(p2 - push[0])) < 0.03
+    u.set_door_angle(PULL_TARGET)
+    env.step(hold(env))
+    now, nq = u.keypoint_pose("microwave", "handle")
+    torch.testing.assert_close(now, target, atol=0.01, rtol=0)
+    assert float((nq * tq).sum().abs()) > 0.995
+
+
+def test_predicates_on_scripted_states(env):
+    """Door shut / pulled / open, the onigiri in the cavity / on the plate / on the table: success
+    only on the plate, out of the cavity and let go."""
+    u = env.unwrapped
+    env.reset(seed=3)
+    info = u.get_info()
+    assert bool(info["onigiri_in_microwave"][0]) and not bool(info["step_success/open_door"][0])
+    assert not bool(info["door_open"][0]) and not bool(info["success"][0])
+    u.set_door_angle(PULL_ENOUGH + 0.1)
+    for _ in range(10):  # a side-hinged door stays where it is left
+        env.step(hold(env))
+    info = u.get_info()
+    assert bool(info["step_success/open_door"][0]) and not bool(info["step_success/push_door"][0])
+    assert PULL_ENOUGH < float(u.door_angle[0]) < DOOR_OPEN
+    u.set_door_angle(PUSH_TARGET)
+    env.step(hold(env))
+    info = u.get_info()
+    assert bool(info["step_success/push_door"][0]) and bool(info["door_open"][0])
+    assert bool(info["onigiri_in_microwave"][0]) and not bool(info["success"][0])
+    # onto the plate's centre: success
+    pc, _ = u.keypoint_pose("plate", "center")
+    p = u.onigiri.pose
+    u.onigiri.set_pose(sapien.Pose([float(pc[0, 0]), float(pc[0, 1]), float(pc[0, 2]) + 0.005], p.q[0].tolist()))
+    for _ in range(10):
+        env.step(hold(env))
+    info = u.get_info()
+    assert not bool(info["onigiri_in_microwave"][0]) and bool(info["onigiri_on_plate"][0])
+    assert bool(info["step_success/place_onigiri"][0]) and bool(info["success"][0])
+    # on the table beside the plate: not a success
+    u.onigiri.set_pose(sapien.Pose([0.25, 0.2, 0.001]))
+    info = u.get_info()
+    assert not bool(info["onigiri_on_plate"][0]) and not bool(info["success"][0])
+    # the door shut again: not open, not grasped
+    u.set_door_angle(0.0)
+    info = u.get_info()
+    assert not bool(info["door_open"][0]) and not bool(info["step_success/grasp_handle"][0])
+
+
 def _chord(mesh, at, direction) -> float:
     """Length of the line through ``at`` along ``direction`` inside the convex ``mesh``."""
     import numpy as np
@@ -196,3 +288,56 @@ def test_the_onigiri_grasp_closes_level_across_its_width_within_the_pipers_strok
     assert _chord(mesh, at, approach) < stroke - 0.02  # its thickness, along the fingers
     height = float(mesh.vertices[:, 2].max() - mesh.vertices[:, 2].min())
     assert height > stroke - 0.01, "closing vertically would not have fitted: the fix is needed"
+
+
+def scripted_solution(env, seed: int) -> dict:
+    """PRIVILEGED (tests only, never a method): the executor under the boundary with the env's
+    ground-truth keypoints for the perceived steps and the task's nominal offsets for the derived
+    ones, the IK reacher. Returns the judge's verdicts."""
+    from roboseek_ms.eval.methods import nominal_offsets
+    from roboseek_ms.execute.episode import KeypointSource, execute_task
+    from roboseek_ms.execute.reachers import load_reacher
+    from roboseek_ms.execute.robot import robot_view
+
+    u = env.unwrapped
+    env.reset(seed=seed)
+    robot = robot_view(env, seed)
+    derived = KeypointSource(offsets=nominal_offsets(u.task_steps))
+
+    def keypoints(robot, step, memory):
+        return step_keypoint_pose(u, step) if step.perceived else derived(robot, step, memory)
+
+    judged, doors = {}, {}
+
+    def after(st, o):
+        judged[st.name] = bool(st.success(u)[0])
+        doors[st.name] = round(float(u.door_angle[0]), 3)
+
+    execute_task(robot, u.task_steps, keypoints, load_reacher(robot.facts, "ik"), after_step=after)
+    return {"success": bool(u.evaluate()["success"][0]), "steps": judged, "door": doors}
+
+
+def fresh_scripted_solution(seed: int) -> dict:
+    return in_fresh_env(make, scripted_solution, seed)
+
+
+def test_the_front_across_rule_closes_level_and_pitches_about_the_closing_axis():
+    """The perception rule of the vertical handle and the upright onigiri: the approach against
+    the normal of the surface that faces the base, the fingers closing level, the approach
+    pitched ``tilt`` down about them; the same orientation as the library's FRONT_QUAT_Y pitched."""
+    import numpy as np
+
+    from roboseek_ms.perception.geometry import front_across_quat
+    from roboseek_ms.tasks.piper.microwave_placing import _turn_about_y
+
+    rng = np.random.default_rng(0)
+    # a door face at x = 0.4 facing the base (-x), points in y-z
+    pts = np.stack([np.full(400, 0.4) + rng.normal(0, 1e-4, 400), rng.uniform(-0.1, 0.1, 400), rng.uniform(0.05, 0.25, 400)], -1)
+    at = np.array([0.4, 0.0, 0.15])
+    for tilt in (0.0, 0.5, 1.0):
+        q = front_across_quat(pts, at, np.zeros(3), tilt=tilt)
+        R = quat_to_matrix(torch.tensor([q], dtype=torch.float64))[0].numpy()
+        assert abs(R[2, 1]) < 1e-6, "closing level"
+        np.testing.assert_allclose(R[:, 2], [np.cos(tilt), 0.0, -np.sin(tilt)], atol=1e-3)
+        lib = _turn_about_y(np.array([np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0]), tilt)
+        assert abs(float(np.dot(lib, q))) > 0.999
