@@ -57,7 +57,7 @@ def reach_rows(env, seeds=range(6)) -> list:
     IK (six starts) on each step's keypoint and the points of its motion, as the task's own
     motion functions give them from the robot's records (here the ground-truth keypoints): the
     handle and its back-off point, the arc's pieces to the pulled handle, the way round the door's
-    free edge, the push along the arc about the hinge, the onigiri's back-off point, the line in
+    free edge to its inner side, the push along the arc about the hinge, the onigiri's back-off point, the line in
     and the grasp (door open), the way out of the cavity, the point over the plate and the
     release. Returns rows (seed, point, position error m, rotation error rad, what a link origin
     or the fingers' middle lies in: the carcass's boards, the door at its angle then)."""

@@ -64,8 +64,9 @@ PUSH_LEAN = 0.35  # rad the pushing hand leans from straight down, away from the
 FINGER_HALF = 0.0265  # m: a closed Piper finger's thickness along the closing axis (facts' finger box)
 PUSH_IN = 0.006  # m the push's end pose lies into the door's face (the fingers press it)
 PUSH_LEAD = 0.3  # rad: the push starts this far behind (more shut than) the angle the pull reached
-EDGE_CLEAR = (0.05, 0.05, 0.07)
-"""m: round the free edge: out from the door's outer face, past its free edge, in on its inner side."""
+EDGE_CLEAR = (0.04, 0.07, 0.07)
+"""m: round the free edge: out from the door's outer face, past its free edge, in on its inner
+side. Over the door's top instead (TCP 0.29 m up) lies 7-11 cm out of the Piper's reach there."""
 RELEASE_CLEARANCE = 0.05  # m above the plate's centre keypoint where the onigiri is let go
 BACK_OUT = 0.13  # m the held onigiri backs out of the cavity along the grasp's approach
 CARRY_Z = 0.20  # m: the TCP's height the onigiri is carried at to the plate
@@ -191,8 +192,8 @@ def _rotate_about(p: torch.Tensor, c: torch.Tensor, angle: torch.Tensor) -> torc
 
 
 def edge_points(door: dict) -> list[tuple[str, torch.Tensor]]:
-    """From the let-go handle round the door's free edge to its inner side: back off out of the
-    door's face, past the free edge, in on the inner side (``EDGE_CLEAR``), all ``PUSH_Z`` up."""
+    """From the let-go handle round the door's free edge to its inner side, ``PUSH_Z`` up: back
+    off out of the door's face, past the free edge, in on its inner side (``EDGE_CLEAR``)."""
     c, n, t, e = door["hinge"], door["n_in"], door["along"], door["pull_pos"]
     out, past, inner = EDGE_CLEAR
     r = DOOR_WIDTH + past
@@ -204,15 +205,18 @@ def edge_points(door: dict) -> list[tuple[str, torch.Tensor]]:
 
 
 def edge_transition(previous, tcp_p, tcp_q, pos, quat, memory) -> list[Waypoint]:
-    """push_door's transition from the pulled handle: let go, then :func:`edge_points` (the hand
-    turning on the way to the push's lean), then the fingers close."""
+    """push_door's transition from the pulled handle: let go, back off, close the fingers (open,
+    they span 13 cm along the door's line round its edge: they knocked the door 0.1 rad back shut
+    in 3 of 20 seeds, measured), up, then round the free edge (:func:`edge_points`), turning to
+    the push's lean on the way past it."""
     door = door_from_records(memory, pos.to(tcp_p))
-    pts = edge_points(door)
-    w = [Waypoint(tcp_p, tcp_q, OPEN, hold=GRIP_STEPS // 2 + 2)]
-    (_, pb), (_, po), *rest = pts
-    w += [Waypoint(pb, tcp_q, OPEN, 0.01, 25), Waypoint(po, tcp_q, OPEN, 0.015, 25)]
-    w += [Waypoint(p, push_quat(p), OPEN, 0.015, 50) for _, p in rest]
-    return w + [Waypoint(rest[-1][1], push_quat(rest[-1][1]), CLOSED, hold=GRIP_STEPS)]
+    (_, pb), (_, po), (_, pp), (_, pi) = edge_points(door)
+    w = [Waypoint(tcp_p, tcp_q, OPEN, hold=GRIP_STEPS // 2 + 2), Waypoint(pb, tcp_q, OPEN, 0.01, 25),
+         Waypoint(pb, tcp_q, CLOSED, hold=GRIP_STEPS)]
+    w += [Waypoint(po, tcp_q, CLOSED, 0.015, 30)]
+    w += [Waypoint(po + (pp - po) * (i / 3), quat_slerp(tcp_q, push_quat(pp), i / 3), CLOSED, 0.015, 30) for i in range(1, 4)]
+    w += [Waypoint(pp + (pi - pp) * (i / 2), push_quat(pp + (pi - pp) * (i / 2)), CLOSED, 0.012, 30) for i in range(1, 3)]
+    return w
 
 
 def push_points(pos: torch.Tensor, memory: dict) -> list[tuple[str, torch.Tensor]]:
@@ -394,8 +398,8 @@ class MicrowavePlacingEnv(RoboSeekTaskEnv):
     pitched ``HANDLE_TILT`` down, fingers closing level across the vertical bar), ``open_door``
     (derived: the grasp carried ``PULL_TARGET`` along the door's arc, in the handle grasp's
     frame), ``push_door`` (derived: the push's end on the door's inner face at ``PUSH_TARGET``, in
-    the pulled handle's frame; the hand lets go, comes round the free edge and pushes along the
-    arc about the hinge it found from its own two records), ``grasp_onigiri`` (perceived: the
+    the pulled handle's frame; the hand lets go, comes round the free edge to its inner side and
+    pushes along the arc about the hinge it found from its own two records), ``grasp_onigiri`` (perceived: the
     onigiri, from its face, pitched ``ONIGIRI_TILT`` down, fingers closing across its width),
     ``place_onigiri`` (perceived: the plate's centre; backed out of the cavity first, let go
     ``RELEASE_CLEARANCE`` above it).
