@@ -341,3 +341,20 @@ def test_the_front_across_rule_closes_level_and_pitches_about_the_closing_axis()
         np.testing.assert_allclose(R[:, 2], [np.cos(tilt), 0.0, -np.sin(tilt)], atol=1e-3)
         lib = _turn_about_y(np.array([np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0]), tilt)
         assert abs(float(np.dot(lib, q))) > 0.999
+
+
+def test_scripted_solution_opens_the_door_and_places_the_onigiri_on_seed_0():
+    """One seed of the privileged scripted solution in the fast suite (about 10-20 s): every
+    step's predicate holds where it ends, the door pulled past PULL_ENOUGH, then pushed open."""
+    r = fresh_scripted_solution(0)
+    assert r["success"] and all(r["steps"].values()), r
+    assert PULL_ENOUGH < r["door"]["open_door"] < DOOR_OPEN < r["door"]["push_door"], r
+
+
+@pytest.mark.slow
+def test_scripted_solution_succeeds_on_19_of_20_seeds():
+    """The privileged scripted solution over seeds 0-19 (library world, the IK reacher, an env per
+    seed; about 10 s an episode on a shared 2-core CPU): 20 of 20 measured (docs/tasks.md)."""
+    results = {seed: fresh_scripted_solution(seed) for seed in range(20)}
+    failed = {s: r for s, r in results.items() if not r["success"]}
+    assert len(failed) <= 1, failed
