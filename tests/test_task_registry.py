@@ -36,6 +36,7 @@ def same(a, b, atol=1e-5):
 def test_every_piper_and_gen3_task_is_in_the_registry():
     assert "RoboSeek-DrawerPickOut-v1" in task_ids() and "RoboSeek-DrawerPlacing-v1" in task_ids()
     assert ("RoboSeek-DrawerPickOut-v1", "piper") in CASES
+    assert ("RoboSeek-MicrowavePlacing-v1", "piper") in CASES
 
 
 @pytest.mark.parametrize("env_id,robot", CASES)
