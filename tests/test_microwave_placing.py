@@ -62,6 +62,7 @@ def reach_rows(env, seeds=range(6)) -> list:
     release. Returns rows (seed, point, position error m, rotation error rad, what a link origin
     or the fingers' middle lies in: the carcass's boards, the door at its angle then)."""
     from roboseek_ms.tasks.motion import arc
+    from roboseek_ms.tasks.objects import surface_points
     from roboseek_ms.tasks.piper.microwave_placing import (carry_points, door_from_records, edge_points, onigiri_grasp_motion,
                                                            push_points, push_quat, release_points)
 
@@ -110,8 +111,7 @@ def reach_rows(env, seeds=range(6)) -> list:
     tcp = links["tcp"]
     rows = []
     dm = u.door_model
-    door_pts = torch.as_tensor(__import__("roboseek_ms.tasks.objects", fromlist=["surface_points"]).surface_points(
-        u.packages["microwave"], dm.link_name), dtype=torch.float64)
+    door_pts = torch.as_tensor(surface_points(u.packages["microwave"], dm.link_name), dtype=torch.float64)
     dlo, dhi = door_pts.min(0).values, door_pts.max(0).values
     for i, (seed, point, C, Dr, holds) in enumerate(where):
         inside = []
@@ -186,7 +186,6 @@ def test_the_derived_keypoints_are_the_handle_and_the_push_carried_about_the_hin
     """handle_open at the door's own angle is the handle itself: teleported to PULL_TARGET the
     handle is where the keypoint was; the nominal offsets of the plan land within a few cm of
     the ground truth on the library microwave."""
-    from roboseek_ms.execute.runner import StepRecord  # noqa: F401  (the records' type)
     from roboseek_ms.tasks.piper.microwave_placing import nominal_pull_offset, nominal_push_offset
     from roboseek_ms.utils.geometry import quat_mul
 

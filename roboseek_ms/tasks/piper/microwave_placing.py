@@ -26,7 +26,7 @@ from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, arc, line
 from roboseek_ms.tasks.objects import DoorModel, surface_points
-from roboseek_ms.tasks.rewards import distance_to_box, distance_to_points
+from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_slerp, quat_to_matrix, yaw_quat
@@ -224,7 +224,7 @@ def push_points(pos: torch.Tensor, memory: dict) -> list[tuple[str, torch.Tensor
     side to ``PUSH_RADIUS`` from the hinge, ``PUSH_LEAD`` more shut than the pull reached, then
     along the arc about the hinge to the keypoint, in pieces of about 10 degrees."""
     door = door_from_records(memory, pos)
-    c, n, t, e = door["hinge"], door["n_in"], door["along"], door["pull_pos"]
+    c, n, t = door["hinge"], door["n_in"], door["along"]
     base = c.clone()
     base[:, 2] = pos[:, 2]
     at_pull = base + PUSH_RADIUS * t + (DOOR_THICKNESS + FINGER_HALF + 0.015) * n
@@ -618,10 +618,6 @@ class MicrowavePlacingEnv(RoboSeekTaskEnv):
         p = (self.microwave.pose.inv() * Pose.create_from_pq(p=self._onigiri_world())).p
         lo, hi = self._cavity
         return ((p >= lo) & (p <= hi)).all(-1)
-
-    def onigiri_to_cavity(self) -> torch.Tensor:
-        p = (self.microwave.pose.inv() * Pose.create_from_pq(p=self._onigiri_world())).p
-        return distance_to_box(p, *self._cavity)
 
     def _onigiri_over_plate(self) -> tuple[torch.Tensor, torch.Tensor]:
         c = self._onigiri_world()
