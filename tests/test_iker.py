@@ -241,3 +241,21 @@ def test_a_grasp_on_nothing_is_detected_from_the_gripper_and_reissued_a_bounded_
     assert [o.held for o in out["steps"]] == [[False]] * (MAX_REISSUE + 1)
     assert asked == ["grasp_banana"] * (MAX_REISSUE + 1)
     assert sum(r.get("reissue") == "grasp not held" for r in out["stages"]) == MAX_REISSUE
+
+
+def test_every_orientation_rule_has_a_training_workspace_and_a_right_handed_frame():
+    """IKER's keypoint world draws each perceived keypoint from its rule's box; a task whose step
+    uses a rule without one (the Piper microwave's front_across) would fail at training."""
+    import torch
+
+    from baselines.iker.world import WORKSPACE, _rule_frame
+    from roboseek_ms.tasks.steps import ORIENT_RULES
+
+    assert set(ORIENT_RULES) <= set(WORKSPACE)
+    for rule in ORIENT_RULES:
+        f = _rule_frame(rule, 16, torch.Generator().manual_seed(0))
+        assert torch.allclose(f.transpose(-1, -2) @ f, torch.eye(3).expand(16, 3, 3), atol=1e-5)
+        assert torch.allclose(torch.det(f), torch.ones(16), atol=1e-5)
+    across = _rule_frame("front_across", 16, torch.Generator().manual_seed(0))
+    assert across[..., 2, 1].abs().max() < 1e-6  # the fingers close level
+    assert (across[..., 2, 2].abs() < 1e-6).all()  # the approach is horizontal

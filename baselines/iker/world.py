@@ -51,6 +51,9 @@ WORKSPACE = {
     "front": ((0.62, -0.20, 0.04), (0.80, 0.20, 0.20)),
     "top_down_across": ((0.35, -0.50, 0.0), (0.65, 0.30, 0.08)),
     "down": ((0.35, -0.50, 0.0), (0.75, 0.30, 0.20)),
+    # a vertical bar or an upright object seen from its face (the Piper's microwave handle and
+    # onigiri stand 0.3-0.4 m out)
+    "front_across": ((0.25, -0.30, 0.02), (0.70, 0.30, 0.25)),
 }
 FRONT_YAW = 0.25  # rad: a front's approach direction, about the base's x axis
 DERIVED_NOISE = 0.01  # m
@@ -100,7 +103,12 @@ def _rule_frame(rule: str, b: int, gen: torch.Generator) -> torch.Tensor:
         yaw = (torch.rand(b, generator=gen) * 2 - 1) * FRONT_YAW
         z = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros(b)], -1)
         y = torch.tensor([0.0, 0.0, 1.0]).expand(b, 3)
-        return torch.stack([torch.linalg.cross(y, z), y, z], -1)
+        frame = torch.stack([torch.linalg.cross(y, z), y, z], -1)
+        return frame
+    if rule == "front_across":  # the front's approach, the fingers closing level (its frame turned
+        # -90 degrees about the approach; perception.geometry.front_across_quat, without the tilt)
+        f = _rule_frame("front", b, gen)
+        return torch.stack([-f[..., :, 1], f[..., :, 0], f[..., :, 2]], -1)
     yaw = (torch.rand(b, generator=gen) * 2 - 1) * (math.pi / 2) if rule == "top_down_across" else torch.zeros(b)
     c, s = torch.cos(yaw), torch.sin(yaw)
     x = torch.stack([c, s, torch.zeros(b)], -1)
