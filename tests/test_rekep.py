@@ -230,3 +230,62 @@ def test_the_benchmark_cell_of_rekep_follows_its_program_content(tmp_path):
     (d / "stage2_subgoal_constraints.txt").write_text((d / "stage2_subgoal_constraints.txt").read_text().replace("0.15", "0.12"))
     assert ReKepMethod(program=d).config_digest(task) != conf["method_files_sha256"]
     assert ReKepMethod().config_digest("RoboSeek-PourMilk-v1") is None  # no program for that task
+
+
+# ---------------------------------------------------------------- Oven Placing's program
+OVEN_STEPS = ["grasp_handle", "open_door", "grasp_bread", "place_bread"]
+
+
+def _oven_keypoints():
+    """Hand-made: the handle 3 cm in front of a door face at x = 0.62, 21 cm up; the bread on the
+    table to the right; keypoint 2 the closed handle (the same first answer as 0)."""
+    handle = np.array([0.59, 0.0, 0.21])
+    return np.array([handle, [0.45, -0.30, 0.03], handle])
+
+
+def test_the_frozen_oven_program_covers_every_step_and_its_first_subgoal_is_solved():
+    from baselines.rekep.method import PROGRAM_FOR_TASK
+
+    assert PROGRAM_FOR_TASK["RoboSeek-OvenPlacing-v1"] == "oven_placing"
+    prog = load_program(program_dir("oven_placing"))
+    assert len(prog.stages) == prog.meta["num_stages"] == 5
+    assert [s.judged_step for s in prog.stages] == ["grasp_handle", "open_door", "grasp_bread", "place_bread",
+                                                    "place_bread"]
+    assert {s.judged_step for s in prog.stages} == set(OVEN_STEPS)
+    assert {k["step"] for k in prog.keypoints} <= set(OVEN_STEPS)
+    assert [s.grasp_keypoint for s in prog.stages] == [0, -1, 1, -1, -1]
+    assert [s.release_keypoint for s in prog.stages] == [-1, 0, -1, -1, 1]
+    assert "before any roboseek or" in (program_dir("oven_placing") / "README.md").read_text()
+    kp = _oven_keypoints()
+    # stage 1 (grasp the handle) from the TCP 25 cm away: the sub-goal solver puts the hand on it
+    pr = _problem(tcp_pos=np.array([0.40, 0.0, 0.35]), keypoints=kp, movable=np.array([False, False, False]),
+                  subgoal_constraints=prog.stages[0].subgoal, is_grasp_stage=True)
+    res = SubgoalSolver(FreeReach(), SolverBudget(subgoal_maxfun=300, local_maxiter=60)).solve(pr)
+    assert res.success, res.debug
+    assert np.linalg.norm(res.pos - kp[0]) <= 1e-3
+
+
+def test_the_oven_programs_door_stage_turns_the_held_handle_along_its_arc():
+    prog = load_program(program_dir("oven_placing"))
+    st = prog.stages[1]
+    kp = _oven_keypoints()
+    hinge = kp[2] + np.array([0.03, 0.0, -0.20])
+    holding, on_arc = st.path
+    assert holding(kp[0], kp) == 1.0  # not held yet
+    prog.grasp_state["door"] = True
+    assert holding(kp[0], kp) == 0.0 and on_arc(kp[0], kp) <= 0.0
+    pulled = kp.copy()
+    pulled[0] += [-0.10, 0.0, 0.0]  # the handle pulled straight back 10 cm: off the arc
+    assert on_arc(pulled[0], pulled) > 0.0
+    # the held handle (at the TCP) moved by the sub-goal solver: 0.4 rad about the hinge, on the arc
+    pr = Problem(kp[0], Rotation.from_euler("y", np.pi / 2), kp, np.array([True, False, False]),
+                 subgoal_constraints=st.subgoal, path_constraints=st.path)
+    res = SubgoalSolver(FreeReach(), SolverBudget(subgoal_maxfun=300, local_maxiter=60)).solve(pr)
+    assert res.success, res.debug
+    T_new = np.eye(4)
+    T_new[:3, :3], T_new[:3, 3] = res.rot.as_matrix(), res.pos
+    moved = transform_keypoints(T_new, kp, pr.movable, pr.T_now)
+    a0, a1 = kp[0] - hinge, moved[0] - hinge
+    angle = np.arctan2(-a1[0], a1[2]) - np.arctan2(-a0[0], a0[2])  # toward the robot (-x), about y
+    assert abs(angle - 0.4) < 0.01 and abs(np.linalg.norm(a1) - np.linalg.norm(a0)) < 1e-3
+    assert np.allclose(moved[2], kp[2])  # the closed handle's point stays
