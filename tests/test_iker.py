@@ -259,3 +259,85 @@ def test_every_orientation_rule_has_a_training_workspace_and_a_right_handed_fram
     across = _rule_frame("front_across", 16, torch.Generator().manual_seed(0))
     assert across[..., 2, 1].abs().max() < 1e-6  # the fingers close level
     assert (across[..., 2, 2].abs() < 1e-6).all()  # the approach is horizontal
+
+
+# ---------------------------------------------------------------- Oven Placing's program
+OVEN = "RoboSeek-OvenPlacing-v1"
+OVEN_STEPS = ["grasp_handle", "open_door", "grasp_bread", "place_bread"]
+
+
+def test_the_shipped_program_covers_every_step_of_oven_placing():
+    prog = load_program(program_for(OVEN), OVEN_STEPS, OVEN)
+    assert {s.step for s in prog.stages} == set(OVEN_STEPS)
+    assert set(prog.keypoints.values()) <= set(OVEN_STEPS)
+    assert [s.name for s in prog.stages if s.end == "close"] == ["handle_grasp", "bread_grasp"]
+    assert [s.name for s in prog.stages if s.end == "open"] == ["insert"]
+    assert [s.gripper for s in prog.stages_of("open_door")] == ["closed"]
+    text = program_for(OVEN).read_text()
+    assert "before any roboseek figure was seen" in text and "mimics the code IKER's VLM writes" in text
+
+
+def test_a_bad_oven_program_is_refused_naming_the_file_and_function(tmp_path):
+    text = program_for(OVEN).read_text()
+    path = _write(tmp_path, text.replace("def done_insert(", "def done_inserted("), "bad_oven.py")
+    with pytest.raises(ProgramError, match="bad_oven.py: function 'done_insert' missing"):
+        load_program(path, OVEN_STEPS, OVEN)
+    path = _write(tmp_path, text.replace('"observe": ["handle", "handle_open"]', '"observe": ["hinge"]'), "bad_oven.py")
+    with pytest.raises(ProgramError, match=r"bad_oven.py: STAGES\[2\] \('pull_along_arc'\): field 'observe'"):
+        load_program(path, OVEN_STEPS, OVEN)
+
+
+def _turn_about_y(v, angle):
+    """``v`` turned by ``angle`` about -y: +z toward -x (the oven door's top toward the robot)."""
+    c, s = torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle))
+    r = torch.tensor([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+    return v @ r.T
+
+
+def test_the_oven_pull_reward_follows_the_handle_along_the_doors_arc():
+    """Hand-made: a handle 21 cm up facing the robot, its frame pitched 0.52 rad down (as
+    perception gives it), the opened handle 0.4 rad along the arc about a hinge 20 cm below and 3 cm
+    behind it. The reward rises along the arc to the opened handle, the stage is done there and not
+    half way, and a hand on the straight chord scores below the arc at the same turn."""
+    from baselines.iker.world import tilted
+
+    prog = load_program(program_for(OVEN), OVEN_STEPS, OVEN)
+    st = prog.stage("pull_along_arc")
+    level = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # columns x (0,1,0), y up, z (1,0,0)
+    f0 = tilted(level[None], "front", 0.52)
+    handle = torch.tensor([[0.59, 0.0, 0.21]])
+    hinge = handle + torch.tensor([[0.03, 0.0, -0.20]])
+
+    def at(angle):
+        return hinge + _turn_about_y(handle - hinge, angle), _turn_about_y(f0[0].T, angle).T[None]
+
+    kp = {"handle": handle, "handle_open": at(0.4)[0], "bread": torch.zeros(1, 3)}
+    frame = {"handle": f0, "handle_open": at(0.4)[1], "bread": torch.eye(3)[None]}
+    closed = torch.zeros(1)
+    rewards = [float(st.reward(*at(a), kp, frame, closed)) for a in (0.0, 0.1, 0.2, 0.3, 0.4)]
+    assert rewards == sorted(rewards) and rewards[-1] - rewards[0] > 0.05, rewards
+    assert bool(st.done(*at(0.4), kp, frame, closed)) and not bool(st.done(*at(0.2), kp, frame, closed))
+    # a drawer's straight pull, 6 cm back level, turns the hand 0.27 rad about the hinge but leaves
+    # the arc by 1.7 cm: below the arc's point at the same turn
+    straight = handle + torch.tensor([[-0.06, 0.0, 0.0]])
+    turn = float(torch.atan2(torch.tensor(0.09), torch.tensor(0.20)) - torch.atan2(torch.tensor(0.03), torch.tensor(0.20)))
+    p_arc, r_arc = at(turn)
+    assert float(st.reward(straight, r_arc, kp, frame, closed)) < float(st.reward(p_arc, r_arc, kp, frame, closed)) - 0.02
+    assert not bool(st.done(straight + torch.tensor([[-0.08, 0.0, -0.03]]), r_arc, kp, frame, closed))
+
+
+def test_a_tilted_training_frame_is_perceptions_pitched_frame():
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from baselines.iker.world import tilted
+    from roboseek_ms.perception.geometry import pitched
+
+    level = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    x, y, z, w = Rotation.from_matrix(level.numpy()).as_quat()
+    qw, qx, qy, qz = pitched(np.array([w, x, y, z]), 0.52)
+    want = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
+    got = tilted(level[None], "front", 0.52)[0].numpy()
+    assert np.allclose(got, want, atol=1e-5)
+    assert got[2, 2] < -0.45  # the approach pitched down
+    assert torch.equal(tilted(level[None], "front", 0.0), level[None])  # untilted steps untouched (the drawer)

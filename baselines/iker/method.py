@@ -21,6 +21,7 @@ and the grasp's stages run again; a hold lost while carrying goes back to the gr
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -32,7 +33,7 @@ import torch
 
 from baselines.iker.program import Program, load_program, program_for
 from baselines.iker.train import StagePolicy, TrainConfig, rollout, train_stage
-from baselines.iker.world import StageWorld, ee_delta_to_joint, obs_dim, observation
+from baselines.iker.world import TASK_WORKSPACE, StageWorld, ee_delta_to_joint, obs_dim, observation
 from roboseek_ms.eval.methods import TrialHooks, nominal_offsets
 from roboseek_ms.execute.episode import KeypointSource
 from roboseek_ms.execute.robot import RobotView, to_base
@@ -115,7 +116,10 @@ class IKERMethod:
     def prepare(self, env_id: str, robot: str, step_names: Sequence[str]) -> dict:
         path = self.program_path or program_for(env_id)
         self.program = load_program(path, list(step_names), env_id)
-        train = {k: v for k, v in self.train_cfg.as_dict().items() if not (k == "workspace" and v is None)}
+        cfg = self.train_cfg
+        if cfg.workspace is None and env_id in TASK_WORKSPACE:
+            cfg = dataclasses.replace(cfg, workspace=TASK_WORKSPACE[env_id])
+        train = {k: v for k, v in cfg.as_dict().items() if not (k == "workspace" and v is None)}
         key = hashlib.sha256(json.dumps({"program": self.program.digest, "train": train,
                                          "robot": robot, "env": env_id, "version": VERSION},
                                         sort_keys=True).encode()).hexdigest()[:16]
@@ -126,15 +130,15 @@ class IKERMethod:
             cached = True
         else:
             steps = task_steps_of(env_id, robot)
-            weights, report = train_program(self.program, steps, robot, self.train_cfg, progress=self.progress)
-            state = {"weights": weights, "report": report, "train": self.train_cfg.as_dict()}
+            weights, report = train_program(self.program, steps, robot, cfg, progress=self.progress)
+            state = {"weights": weights, "report": report, "train": cfg.as_dict()}
             save_atomic(state, cache)
             cached = False
         self.report = state["report"]
         self._load(state["weights"], robot)
         total = sum(r["env_steps"] for r in self.report.values())
         return {"program": str(path.name), "program_digest": self.program.digest, "policies": str(cache),
-                "from_cache": cached, "train": self.train_cfg.as_dict(), "stages": self.report,
+                "from_cache": cached, "train": cfg.as_dict(), "stages": self.report,
                 "env_steps_total": total, "train_wall_s": round(sum(r["wall_s"] for r in self.report.values()), 1),
                 "prepare_wall_s": round(time.perf_counter() - t0, 1),
                 "training_world": "kinematic keypoint world (baselines.iker.world), domain randomised",

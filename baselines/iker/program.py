@@ -19,7 +19,8 @@ from pathlib import Path
 import torch
 
 PROGRAMS = Path(__file__).with_name("programs")
-TASK_PROGRAMS = {"RoboSeek-DrawerPlacing-v1": PROGRAMS / "drawer_placing.py"}
+TASK_PROGRAMS = {"RoboSeek-DrawerPlacing-v1": PROGRAMS / "drawer_placing.py",
+                 "RoboSeek-OvenPlacing-v1": PROGRAMS / "oven_placing.py"}
 ARGS = ("ee_pos", "ee_rot", "kp", "frame", "gripper")
 GRIPPER = ("open", "closed")
 ENDS = (None, "close", "open")

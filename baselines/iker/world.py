@@ -55,6 +55,14 @@ WORKSPACE = {
     # onigiri stand 0.3-0.4 m out)
     "front_across": ((0.25, -0.30, 0.02), (0.70, 0.30, 0.25)),
 }
+TASK_WORKSPACE = {
+    # the Gen3 oven's handle stands nearer and higher than a drawer's (a front face 0.62 m out, the
+    # bar 3 cm before it near the door's top, about 0.2 m up: the task's description); IKER trains
+    # in the trial's own reconstructed scene, so a box around a task's layout is nearer to it than
+    # the task-agnostic box, which missed this handle
+    "RoboSeek-OvenPlacing-v1": {"front": ((0.50, -0.20, 0.10), (0.72, 0.20, 0.32))},
+}
+"""Per task, boxes replacing ``WORKSPACE``'s (by orientation rule) where its layout lies outside."""
 FRONT_YAW = 0.25  # rad: a front's approach direction, about the base's x axis
 DERIVED_NOISE = 0.01  # m
 MAX_LATENCY = 2
@@ -116,6 +124,21 @@ def _rule_frame(rule: str, b: int, gen: torch.Generator) -> torch.Tensor:
     return torch.stack([x, torch.linalg.cross(z, x), z], -1)
 
 
+def tilted(frame: torch.Tensor, rule: str, tilt: float) -> torch.Tensor:
+    """``frame`` [b, 3, 3] pitched down by the step's ``tilt`` as perception pitches it
+    (``perception.geometry.pitched``: about the frame's own x for ``front``; ``front_across_quat``:
+    about its own y): trial-time frames of a tilted step (the oven's handle, 0.52 rad) were level
+    in training before, a frame the policies had never seen."""
+    if not tilt or rule not in ("front", "front_across"):
+        return frame
+    c, s = math.cos(tilt), math.sin(tilt)
+    if rule == "front":
+        r = torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    else:
+        r = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return frame @ r
+
+
 def sample_scene(program, steps, b: int, gen: torch.Generator, workspace: dict | None = None) -> tuple[dict, dict]:
     """Keypoints of ``b`` scenes (module docstring): positions [b, 3] and frames [b, 3, 3] by name.
     ``workspace``: boxes by orientation rule replacing ``WORKSPACE``'s."""
@@ -125,7 +148,8 @@ def sample_scene(program, steps, b: int, gen: torch.Generator, workspace: dict |
     for s in steps:  # in the task's order: a derived step's frame step comes first
         if s.frame is None:
             lo, hi = (torch.tensor(v, dtype=torch.float32) for v in boxes[s.orient])
-            pose[s.name] = (lo + (hi - lo) * torch.rand(b, 3, generator=gen), _rule_frame(s.orient, b, gen))
+            pose[s.name] = (lo + (hi - lo) * torch.rand(b, 3, generator=gen),
+                            tilted(_rule_frame(s.orient, b, gen), s.orient, float(getattr(s, "tilt", 0.0))))
         else:
             fp, fr = pose[s.frame]
             off_p = torch.as_tensor(s.offset[0], dtype=torch.float32)
