@@ -341,3 +341,17 @@ def test_a_tilted_training_frame_is_perceptions_pitched_frame():
     assert np.allclose(got, want, atol=1e-5)
     assert got[2, 2] < -0.45  # the approach pitched down
     assert torch.equal(tilted(level[None], "front", 0.0), level[None])  # untilted steps untouched (the drawer)
+
+
+def test_the_benchmark_cell_of_iker_follows_its_program_content(tmp_path):
+    from baselines.iker.method import IKERMethod
+    from roboseek_ms.eval.benchmark import BenchmarkCmd, method_config
+
+    conf = method_config(BenchmarkCmd(out=tmp_path, methods=("iker",), tasks=(OVEN,)), OVEN, "iker", "proxy-real")
+    assert conf["method_files_sha256"] == IKERMethod().config_digest(OVEN)
+    copy = _write(tmp_path, program_for(OVEN).read_text(), "oven.py")
+    assert IKERMethod(program=copy).config_digest(OVEN) == conf["method_files_sha256"]  # by content
+    _write(tmp_path, copy.read_text().replace("LEAN = 0.8", "LEAN = 0.9"), "oven.py")
+    assert IKERMethod(program=copy).config_digest(OVEN) != conf["method_files_sha256"]
+    assert IKERMethod().config_digest(ENV_ID) not in (None, conf["method_files_sha256"])
+    assert IKERMethod().config_digest("RoboSeek-Nothing-v1") is None

@@ -112,6 +112,23 @@ class IKERMethod:
         self.policies: dict[str, StagePolicy] = {}
         self.report: dict = {}
 
+    def config_digest(self, env_id: str) -> str | None:
+        """sha256 over what the task's policies follow from: the reward program's text, the training
+        budget and boxes (a task's layout box included) and ``VERSION``. The benchmark's config hash
+        covers it, so that a changed program is a new cell. None where the task has no program."""
+        from baselines.iker.program import ProgramError
+
+        try:
+            path = self.program_path or program_for(env_id)
+        except ProgramError:
+            return None
+        cfg = self.train_cfg.as_dict()
+        if cfg["workspace"] is None:
+            cfg["workspace"] = TASK_WORKSPACE.get(env_id)
+        h = hashlib.sha256(Path(path).read_bytes() + b"\0")
+        h.update(json.dumps({"train": cfg, "version": VERSION}, sort_keys=True).encode())
+        return h.hexdigest()
+
     # ------------------------------------------------------------------ offline
     def prepare(self, env_id: str, robot: str, step_names: Sequence[str]) -> dict:
         path = self.program_path or program_for(env_id)
