@@ -289,3 +289,33 @@ def test_the_oven_programs_door_stage_turns_the_held_handle_along_its_arc():
     angle = np.arctan2(-a1[0], a1[2]) - np.arctan2(-a0[0], a0[2])  # toward the robot (-x), about y
     assert abs(angle - 0.4) < 0.01 and abs(np.linalg.norm(a1) - np.linalg.norm(a0)) < 1e-3
     assert np.allclose(moved[2], kp[2])  # the closed handle's point stays
+
+
+def test_the_frozen_microwave_program_covers_every_step_and_its_first_subgoal_is_solved():
+    from baselines.rekep.method import PROGRAM_FOR_TASK
+
+    steps = ["grasp_handle", "open_door", "push_door", "grasp_onigiri", "place_onigiri"]
+    assert PROGRAM_FOR_TASK["RoboSeek-MicrowavePlacing-v1"] == "microwave_placing"
+    prog = load_program(program_dir("microwave_placing"))
+    assert [s.judged_step for s in prog.stages] == steps
+    assert {k["step"] for k in prog.keypoints} <= set(steps)
+    assert [s.grasp_keypoint for s in prog.stages] == [0, -1, -1, 1, -1]
+    assert "before any roboseek or" in (program_dir("microwave_placing") / "README.md").read_text()
+    handle = np.array([0.37, -0.22, 0.15])  # hand-made: a bar 3 cm before a front at x = 0.40
+    kp = np.array([handle, [0.52, -0.15, 0.05], [0.2, -0.35, 0.01], handle])
+    pr = _problem(tcp_pos=np.array([0.20, -0.10, 0.25]), keypoints=kp, movable=np.zeros(4, bool),
+                  subgoal_constraints=prog.stages[0].subgoal, is_grasp_stage=True)
+    res = SubgoalSolver(FreeReach(), SolverBudget(subgoal_maxfun=300, local_maxiter=60)).solve(pr)
+    assert res.success, res.debug
+    assert np.linalg.norm(res.pos - kp[0]) <= 1e-3
+    # the door stage: the held handle turned about the side hinge, its free edge toward the robot
+    prog.grasp_state["door"] = True
+    st = prog.stages[1]
+    pr = Problem(handle, Rotation.from_euler("y", np.pi / 2), kp, np.array([True, False, False, False]),
+                 subgoal_constraints=st.subgoal, path_constraints=st.path)
+    res = SubgoalSolver(FreeReach(), SolverBudget(subgoal_maxfun=300, local_maxiter=60)).solve(pr)
+    assert res.success, res.debug
+    T_new = np.eye(4)
+    T_new[:3, :3], T_new[:3, 3] = res.rot.as_matrix(), res.pos
+    moved = transform_keypoints(T_new, kp, pr.movable, pr.T_now)[0]
+    assert moved[0] < handle[0] - 0.15 and abs(moved[2] - handle[2]) < 1e-3  # toward the robot, level
