@@ -236,6 +236,26 @@ def test_pan_lid_rests_on_the_pan(library):
         env.close()
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_the_cup_grasp_closes_level_across_a_diameter_within_the_2f85_stroke(seed):
+    """The library fix for Pour Milk (tasks.md, 4.3): the cup's ``grasp`` closes the fingers across
+    its diameter (the TCP's y level, its approach level), and the cup's outer diameter leaves the
+    2F-85's 85 mm stroke at least 10 mm to spare (the seed-0 cup was 82 mm across)."""
+    from roboseek_ms.agents.facts import ROBOTIQ_2F85_STROKE
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    spec = make_object("cup", seed)
+    kp = spec.keypoints["grasp"]
+    R = quat_to_matrix(torch.tensor([kp["orientation"]], dtype=torch.float64))[0]
+    closing, approach = R[:, 1], R[:, 2]
+    assert abs(float(closing[2])) < 1e-9, f"seed {seed}: the fingers close along {closing.tolist()}, not level"
+    assert abs(float(approach[2])) < 1e-9, f"seed {seed}: the approach {approach.tolist()} is not level"
+    verts = np.concatenate([m.vertices for lk in spec.links for m in lk.parts])
+    width = float(2 * np.linalg.norm(verts[:, :2], axis=1).max())
+    assert width <= ROBOTIQ_2F85_STROKE - 0.010, f"seed {seed}: the cup is {width * 1e3:.1f} mm across"
+    assert kp["position"][2] < spec.keypoints["rim"]["position"][2]
+
+
 def test_granular_positions_do_not_overlap_and_stay_in_the_region():
     center, radius_xy, z0, r = (0.5, -0.1), 0.04, 0.01, 0.005
     pos = granular_positions(60, center, radius_xy, z0, r, seed=3)

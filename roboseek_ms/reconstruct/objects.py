@@ -66,13 +66,16 @@ def bread(seed: int = 0) -> AssetSpec:
 
 
 def cup(seed: int = 0) -> AssetSpec:
+    """A cup, 64-72 mm across (the 2F-85's 85 mm stroke closes across it with room to spare), its
+    ``grasp`` from the side at 60 % of its height, the fingers closing across the diameter
+    (level), and a ``rim`` point."""
     rng = np.random.default_rng(seed)
-    r, h = rng.uniform(0.037, 0.043), rng.uniform(0.085, 0.1)
+    r, h = rng.uniform(0.032, 0.036), rng.uniform(0.085, 0.1)
     wall = 0.004
     bottom = trimesh.creation.cylinder(radius=r, height=0.006, sections=24)
     bottom.apply_translation([0, 0, 0.003])
     parts = [bottom] + ring(r, wall, h - 0.006, 0.006, 12)
-    kp = {"grasp": {"link": "cup", "position": [0.0, 0.0, float(h * 0.6)], "orientation": [0.5, 0.5, 0.5, 0.5]},
+    kp = {"grasp": {"link": "cup", "position": [0.0, 0.0, float(h * 0.6)], "orientation": FRONT_QUAT_Y},
           "rim": {"link": "cup", "position": [float(r), 0.0, float(h)]}}
     return AssetSpec(f"cup_{seed}", "cup", [link("cup", parts, 0.2, (0.9, 0.92, 0.95, 1))], keypoints=kp,
                      provenance={"kind": "procedural", "seed": seed})
