@@ -1,0 +1,66 @@
+"""Pure batched predicates over simulator quantities (the judge's and the sim world's rewards'):
+points inside a container, the fraction of a fill inside, the spilled part, an upright pose.
+
+Every function takes torch tensors with a leading env dimension ``N`` and returns tensors; none
+reads an env, so each can be tested on scripted states (tasks.md, 5.2, item 3).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from roboseek_ms.utils.geometry import quat_to_matrix
+
+
+def to_frame(points: torch.Tensor, frame_pos: torch.Tensor, frame_quat: torch.Tensor) -> torch.Tensor:
+    """``points`` [N, K, 3] (world) in the frames (pos [N, 3], quat [N, 4] wxyz) -> [N, K, 3]."""
+    R = quat_to_matrix(frame_quat.to(points.dtype))  # [N, 3, 3], columns the frame's axes
+    return (points - frame_pos.to(points.dtype)[:, None]) @ R
+
+
+def points_in_cylinder(points: torch.Tensor, frame_pos: torch.Tensor, frame_quat: torch.Tensor, radius,
+                       z_lo, z_hi) -> torch.Tensor:
+    """[N, K] bool: the points [N, K, 3] lie in the upright cylinder of the frame (pos [N, 3], quat
+    [N, 4]): within ``radius`` of its z axis and between ``z_lo`` and ``z_hi`` along it (scalars or
+    [N])."""
+    local = to_frame(points, frame_pos, frame_quat)
+    radius, z_lo, z_hi = (torch.as_tensor(v, dtype=points.dtype, device=points.device).reshape(-1, 1)
+                          for v in (radius, z_lo, z_hi))
+    rad = torch.linalg.norm(local[..., :2], dim=-1)
+    return (rad < radius) & (local[..., 2] > z_lo) & (local[..., 2] < z_hi)
+
+
+def points_in_box(points: torch.Tensor, frame_pos: torch.Tensor, frame_quat: torch.Tensor, lo, hi) -> torch.Tensor:
+    """[N, K] bool: the points [N, K, 3] lie in the box ``lo`` .. ``hi`` ([3] or [N, 3]) of the frame."""
+    local = to_frame(points, frame_pos, frame_quat)
+    lo = torch.as_tensor(lo, dtype=points.dtype, device=points.device).reshape(-1, 1, 3)
+    hi = torch.as_tensor(hi, dtype=points.dtype, device=points.device).reshape(-1, 1, 3)
+    return ((local > lo) & (local < hi)).all(-1)
+
+
+def fraction(mask: torch.Tensor) -> torch.Tensor:
+    """[N] float: the share of True in each row of ``mask`` [N, K] (0 for K = 0)."""
+    if mask.shape[-1] == 0:
+        return torch.zeros(mask.shape[0], device=mask.device)
+    return mask.float().mean(-1)
+
+
+def spilled(*inside: torch.Tensor) -> torch.Tensor:
+    """[N, K] bool: in none of the containers (each an [N, K] bool mask of the points inside it)."""
+    if not inside:
+        raise ValueError("spilled: give at least one container's mask")
+    out = torch.zeros_like(inside[0], dtype=torch.bool)
+    for m in inside:
+        out |= m.bool()
+    return ~out
+
+
+def tilt(quat: torch.Tensor) -> torch.Tensor:
+    """[N] rad between the frame's z axis (quat [N, 4] wxyz) and the world's up."""
+    z = quat_to_matrix(quat)[..., :, 2]
+    return torch.arccos(z[..., 2].clamp(-1.0, 1.0))
+
+
+def upright(quat: torch.Tensor, max_tilt: float) -> torch.Tensor:
+    """[N] bool: the frame's z axis within ``max_tilt`` rad of the world's up."""
+    return tilt(quat) <= max_tilt
