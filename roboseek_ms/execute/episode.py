@@ -8,12 +8,14 @@ derived step's keypoint is an offset in the frame where an earlier step's TCP en
 (:mod:`roboseek_ms.tasks.steps`).
 
 :func:`execute_task` runs the steps; ``after_step(step, outcome)`` lets the harness judge each
-step as it ends (it reads the env; the executor never does).
+step as it ends (it reads the env; the executor never does). Where a later step acts with a held
+tool (``TaskStep.tool``), the tool's point is perceived once the grasp of the tool has closed
+(:meth:`KeypointSource.tool_point`) and kept in the TCP frame (``StepRecord.tool_offset``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -92,6 +94,14 @@ class KeypointSource:
         before = {k: v for k, v in memory.items() if k != step.name}
         return self._held_offset(step, before)
 
+    def tool_point(self, robot: RobotView, step: TaskStep, memory: dict) -> torch.Tensor:
+        """[N, 3] world: ``step``'s tool point (``step.tool``: object, keypoint) perceived now, in
+        the hand, like a perceived keypoint (the prior's pixel on this view, lifted, read off a
+        registered package where one is given; the residual of ``"<step>:tool"`` if CEM learned one)."""
+        obj, kp = step.tool
+        return self._perceive(robot, replace(step, name=f"{step.name}:tool", object=obj, keypoint=kp, orient="down",
+                                             tool=None, motion=None, transition=None))[0]
+
     def _perceive(self, robot: RobotView, step: TaskStep) -> tuple[torch.Tensor, torch.Tensor]:
         if self.pointer is None:
             raise ValueError(f"step {step.name!r} is perceived and the keypoint source has no pointing prior")
@@ -138,7 +148,8 @@ def execute_task(robot: RobotView, steps: Sequence[TaskStep], keypoints: Callabl
     before the first (for the transition). Returns per-step outcomes and the episode memory."""
     memory = {} if memory is None else memory
     outcomes: list[StepOutcome] = []
-    for step in steps:
+    steps = list(steps)
+    for i, step in enumerate(steps):
         if before_step is not None:
             before_step(step)
         if hasattr(reacher, "set_step"):  # a reacher with one actuator per step
@@ -148,8 +159,18 @@ def execute_task(robot: RobotView, steps: Sequence[TaskStep], keypoints: Callabl
         if hasattr(keypoints, "hold_offset"):
             off = keypoints.hold_offset(step, memory)
             record.hold_offset = None if off is None else off.expand(robot.num_envs, 3).clone()
+        user = next((s for s in steps[i + 1:] if s.tool is not None and s.tool[0] == step.object), None)
+        if step.gripper == "open_then_close" and user is not None and hasattr(keypoints, "tool_point"):
+            record.tool_offset = measure_tool(robot, keypoints.tool_point(robot, user, memory))
         outcomes.append(outcome)
         if after_step is not None:
             after_step(step, outcome)
         previous = step
     return {"steps": outcomes, "memory": memory}
+
+
+def measure_tool(robot: RobotView, point: torch.Tensor) -> torch.Tensor:
+    """[N, 3]: a tool point ``point`` [N, 3] (world) in the frame of the TCP now (its own FK)."""
+    tcp_p, tcp_q = robot.tcp_pose()
+    d = point.to(tcp_p) - tcp_p
+    return (quat_to_matrix(tcp_q).transpose(-1, -2) @ d[..., None])[..., 0]

@@ -44,6 +44,9 @@ class StepRecord:
     reference point (a perceived keypoint's refinement residual; carried on while the object stays
     held). Later steps derive their keypoints from :meth:`frame` so that a residual learned for one
     grasp (along a handle's bar, say) does not shift them."""
+    tool_offset: torch.Tensor | None = None
+    """[N, 3] in the TCP frame where the step ended: the point of the held tool that a later step
+    acts with (its ``tool``), measured once the grasp closed; None where no later step asks."""
 
     def frame(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The object's reference frame where the step ended: the TCP pose less the hold offset."""

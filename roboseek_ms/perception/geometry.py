@@ -8,7 +8,9 @@ object there follows from the local geometry, which the robot's own camera sees:
   where the robot reaches no level approach (:func:`pitched`);
 - :func:`top_down_across_quat`: the TCP pointing down, the fingers closing across the long axis
   of what lies on the table around the point (the principal axis of those points);
-- ``down``: pointing down, no yaw.
+- ``down``: pointing down, no yaw;
+- :func:`side_quat`: approach level from the robot's base toward the point, the TCP's x down, the
+  fingers closing level across what is there (a cup grasped from its side).
 Quaternions are wxyz, world frame; the TCP's z is its approach axis, its y the closing axis.
 """
 
@@ -83,6 +85,19 @@ def top_down_across_quat(points: np.ndarray, at: np.ndarray, table_z: float = 0.
     return np.array([0.0, np.cos(yaw / 2), np.sin(yaw / 2), 0.0])  # yaw about z, then DOWN
 
 
+def side_quat(at: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
+    """Approach level along the line from the base to ``at``, the TCP's x pointing down, its y (the
+    closing axis) level: the fingers close across an upright object's width."""
+    base = np.zeros(3) if base is None else np.asarray(base, dtype=float)
+    z = np.asarray(at, dtype=float) - base
+    z[2] = 0.0
+    if np.linalg.norm(z) < 1e-6:
+        raise PerceptionFailure(f"side_quat: the point {np.round(at, 3).tolist()} lies over the base; no side to approach")
+    z /= np.linalg.norm(z)
+    x = np.array([0.0, 0.0, -1.0])
+    return _quat(x, np.cross(z, x), z)
+
+
 def snap_to_object(view: CameraView, at: np.ndarray, table_z: float = 0.0, radius: float = 0.03,
                    min_height: float = 0.005) -> np.ndarray:
     """A lifted point that landed on the table (a pixel just off a small object's edge) moved to
@@ -111,10 +126,12 @@ def orientation(rule: str, view: CameraView, at: np.ndarray, base: np.ndarray | 
     no level approach at a drawer handle's height)."""
     if rule == "down":
         return DOWN.copy()
+    if rule == "side":
+        return side_quat(at, base)
     pts = view_points(view)
     if rule == "front":
         q = front_quat(pts, at, base)
         return pitched(q, tilt) if tilt else q
     if rule == "top_down_across":
         return top_down_across_quat(pts, at)
-    raise PerceptionError(f"unknown orientation rule {rule!r}; valid: ['front', 'top_down_across', 'down']")
+    raise PerceptionError(f"unknown orientation rule {rule!r}; valid: ['front', 'top_down_across', 'down', 'side']")

@@ -65,6 +65,9 @@ class TaskSpec:
     robots: tuple[str, ...]
     capture: dict = field(default_factory=dict)
     """{object: {"qpos": {joint: value}, "template": name}} for articulated objects."""
+    fills: tuple[str, ...] = ()
+    """Granular fills (:mod:`roboseek_ms.tasks.granular`) the task builds from its own spec in
+    every world: the pipeline captures and reconstructs the containers, never the fill."""
 
 
 class RoboSeekTaskEnv(StepsMixin, BaseEnv):

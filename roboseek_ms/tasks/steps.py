@@ -26,11 +26,12 @@ from typing import Callable
 import torch
 
 GRIPPER_MODES = ("open_then_close", "closed", "release")
-ORIENT_RULES = ("front", "top_down_across", "down")
+ORIENT_RULES = ("front", "top_down_across", "down", "side")
 """How a perceived keypoint's orientation follows from the point cloud around it
 (:mod:`roboseek_ms.perception.geometry`): ``front`` (approach against the surface normal, the TCP's
 y up: a handle on a front), ``top_down_across`` (the TCP pointing down, the fingers closing across
-the object's long axis), ``down`` (pointing down, no yaw)."""
+the object's long axis), ``down`` (pointing down, no yaw), ``side`` (approach level from the robot's
+base toward the point, the fingers closing level across it: a cup from its side)."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,11 @@ class TaskStep:
     frame, what a method starts from (the task designer's plan: "pull 15 cm back")."""
     doc: str = ""
     """What completing the step means, in words (the prompt of :mod:`roboseek_ms.rewardgen`)."""
+    tool: tuple[str, str] | None = None
+    """``(object, keypoint)`` of a held tool whose point acts at the step's keypoint (a cup's lip
+    over a bowl): the executor measures that point in the TCP frame once the grasp of ``object``
+    has closed (:attr:`roboseek_ms.execute.runner.StepRecord.tool_offset`), and the step's
+    ``motion`` moves the TCP so that the tool point goes where the step wants it."""
 
     def __post_init__(self):
         if self.gripper not in GRIPPER_MODES:
@@ -78,6 +84,8 @@ class TaskStep:
             raise ValueError(f"step {self.name!r}: budget must be > 0, got {self.budget}")
         if self.frame is not None and self.offset is None:
             raise ValueError(f"step {self.name!r}: a derived step (frame {self.frame!r}) needs a nominal offset")
+        if self.tool is not None and (len(self.tool) != 2 or not all(isinstance(x, str) for x in self.tool)):
+            raise ValueError(f"step {self.name!r}: tool must be (object, keypoint), got {self.tool!r}")
         if self.orient not in ORIENT_RULES:
             raise ValueError(f"step {self.name!r}: orient {self.orient!r}; valid: {list(ORIENT_RULES)}")
 
