@@ -92,20 +92,14 @@ def reach_search(env):
     return reach_rows(env)
 
 
-def _misses(rows, points, tol=0.005):
+def _misses(rows, points):
     return [(s, n, round(pe * 1e3, 1), round(re, 3), hit) for s, n, pe, re, hit in rows
-            if n.split(" ")[0] in points and not (pe < tol and re < 0.05 and not hit)]
+            if n.split(" ")[0] in points and not (pe < 0.005 and re < 0.05 and not hit)]
 
 
-def test_layout_the_gen3_reaches_the_cup_and_the_whole_pour(reach_search):
-    assert not _misses(reach_search, ("grasp", "pour")), _misses(reach_search, ("grasp", "pour"))
-
-
-def test_layout_the_lift_is_reached_within_its_waypoint_tolerance(reach_search):
-    """The lift holds the level grasp 7 cm straight up: the Gen3 holds a level hand only low and far
-    out, so its top is reached within the waypoint's 15 mm (seed 5: 9 mm; at 10 cm up five of six
-    seeds missed by 12-27 mm)."""
-    assert not _misses(reach_search, ("lift",), tol=0.015), _misses(reach_search, ("lift",), tol=0.015)
+def test_layout_the_gen3_reaches_the_cup_the_lift_and_the_whole_pour(reach_search):
+    points = ("grasp", "lift", "pour")
+    assert not _misses(reach_search, points), _misses(reach_search, points)
 
 
 def test_both_worlds_build_reset_and_expose_the_two_steps(env):

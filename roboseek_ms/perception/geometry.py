@@ -85,9 +85,10 @@ def top_down_across_quat(points: np.ndarray, at: np.ndarray, table_z: float = 0.
     return np.array([0.0, np.cos(yaw / 2), np.sin(yaw / 2), 0.0])  # yaw about z, then DOWN
 
 
-def side_quat(at: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
-    """Approach level along the line from the base to ``at``, the TCP's x pointing down, its y (the
-    closing axis) level: the fingers close across an upright object's width."""
+def side_quat(at: np.ndarray, base: np.ndarray | None = None, tilt: float = 0.0) -> np.ndarray:
+    """Approach along the line from the base to ``at``, pitched ``tilt`` rad down about the closing
+    axis, the TCP's x pointing down (at ``tilt`` 0), its y (the closing axis) level: the fingers
+    close across an upright object's width."""
     base = np.zeros(3) if base is None else np.asarray(base, dtype=float)
     z = np.asarray(at, dtype=float) - base
     z[2] = 0.0
@@ -95,7 +96,9 @@ def side_quat(at: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
         raise PerceptionFailure(f"side_quat: the point {np.round(at, 3).tolist()} lies over the base; no side to approach")
     z /= np.linalg.norm(z)
     x = np.array([0.0, 0.0, -1.0])
-    return _quat(x, np.cross(z, x), z)
+    y = np.cross(z, x)
+    c, s = np.cos(tilt), np.sin(tilt)
+    return _quat(c * x - s * z, y, s * x + c * z)
 
 
 def snap_to_object(view: CameraView, at: np.ndarray, table_z: float = 0.0, radius: float = 0.03,
@@ -127,7 +130,7 @@ def orientation(rule: str, view: CameraView, at: np.ndarray, base: np.ndarray | 
     if rule == "down":
         return DOWN.copy()
     if rule == "side":
-        return side_quat(at, base)
+        return side_quat(at, base, tilt)
     pts = view_points(view)
     if rule == "front":
         q = front_quat(pts, at, base)

@@ -35,13 +35,20 @@ MILK = GranularSpec("milk", count=100, radius=0.004, mass=2.68e-4, friction=(0.2
 deep). The angular damping stands in for a liquid's losses: at 0.5, a fifth of the droplets that
 landed in the bowl rolled up its far wall and out (measured, seed 0)."""
 SPEC = TaskSpec(ENV_ID, objects=("cup", "bowl"), robots=("kinova_gen3",), fills=("milk",))
-CUP_AT, BOWL_AT = (0.45, -0.10), (0.50, 0.15)  # m, the placements' centres (tasks.md, 4.3)
-PLACE_JITTER = 0.03  # m, uniform in x and y about each centre
+CUP_AT, BOWL_AT = (0.475, -0.10), (0.55, 0.15)
+"""m, the placements' centres (tasks.md, 4.3 puts them at x 0.45 and 0.50: a cup nearer than about
+0.44 m left the level grasp's wrist at its limit, and the tilt's first piece swung the arm to
+another branch, through the bowl; one further than 0.5 m slipped in the hand (seeds 5, 6 and 4);
+with the bowl at x 0.5 the tilt folded the elbow to its limit (joint_4) and the arm swung
+mid-pour (seeds 13-15). Measured with the scripted solution.)"""
+PLACE_JITTER = (0.02, 0.03)  # m, uniform in x and in y about each centre
 CUP_WALL, CUP_FLOOR = 0.004, 0.006  # m: the library cup's wall and bottom
 GRASP_RADIUS = 0.015  # m: grasp_cup done when the cup is held with the TCP this close to its axis
 IN_BOWL, MAX_SPILLED = 0.8, 0.1  # pour's and the task's thresholds (LTAMP's 10 % spilled)
 UPRIGHT = math.radians(30)  # a cup let go counts as not dropped while this close to upright
 
+GRASP_PITCH = 0.0
+"""rad the cup grasp's approach is pitched down about the (level) closing axis."""
 TABLE_Z = 0.0
 """The table's height, the robot's knowledge of its workspace (the cup stood on it when grasped)."""
 POUR_ANGLE = math.radians(120)  # the tilt about the lip
@@ -55,7 +62,14 @@ BOTTOM_ABOVE = 0.035
 """m: the upright cup's bottom this far above the perceived ``inside`` point before it tilts (the
 library bowl's ``inside`` lies at 60 % of its 5-6 cm depth: the bottom clears the rim by 1 to 1.5
 cm; 1.5 cm higher, 13 % of seed 0's droplets landed hard enough to leave the bowl)."""
-LIFT = 0.07  # m straight up with the cup before it is carried
+LIFT = 0.07
+"""m straight up with the cup before it is carried (the Gen3 holds a level hand only low: 10 cm up
+seed 5's top was 8 mm out of reach, the reach search)."""
+DESCEND = 0.04
+"""m: the cup comes over the bowl this much higher than where it tilts, then down onto that, and
+tilts back rising to it (a carry at the tilt's height, 1-1.5 cm over the rim, met the rim and
+pushed the bowl 8 cm: seed 0; a cup that had slid 1.3 cm down in the hand while tilted came
+back upright onto the rim and knocked the bowl over: seed 10)."""
 NOMINAL_LIP = (0.036, 0.034)
 """m: where the lip is from the TCP when no tool point was measured: this far up and toward the
 bowl (the library cup held at 60 % of its height)."""
@@ -108,18 +122,23 @@ def tilted(pivot, start, q0, axis, angle: float):
 
 def pour_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Waypoint]:
     """pour's waypoints for the perceived ``inside`` point of the bowl (:func:`pour_geometry`): the
-    cup carried upright over the bowl's near half, tilted ``POUR_ANGLE`` about its lip in
-    ``POUR_PIECES`` pieces, held ``POUR_HOLD`` steps, tilted back the same way."""
+    cup carried upright over the bowl's near half (``DESCEND`` higher, then down), tilted
+    ``POUR_ANGLE`` about its lip in ``POUR_PIECES`` pieces, held ``POUR_HOLD`` steps, tilted back
+    the same way while it rises ``DESCEND``."""
     pivot, start, q0, axis = pour_geometry(pos, memory)
-    w = [Waypoint(start, q0, CLOSED, 0.01, 60)]
+    above = start.clone()
+    above[:, 2] += DESCEND
+    w = [Waypoint(above, q0, CLOSED, 0.015, 60), Waypoint(start, q0, CLOSED, 0.01, 30)]
     for i in range(1, POUR_PIECES + 1):
         p, q = tilted(pivot, start, q0, axis, POUR_ANGLE * i / POUR_PIECES)
         w.append(Waypoint(p, q, CLOSED, 0.015, 12, rot_tol=0.1))
     w.append(Waypoint(p, q, CLOSED, hold=POUR_HOLD))
-    for i in range(POUR_PIECES - 1, -1, -1):
-        p, q = tilted(pivot, start, q0, axis, POUR_ANGLE * i / POUR_PIECES)
+    lift = torch.zeros_like(pivot)
+    for i in range(POUR_PIECES - 1, -1, -1):  # back, rising to where it came from (over the rim)
+        lift[:, 2] = DESCEND * (1 - i / POUR_PIECES)
+        p, q = tilted(pivot + lift, start + lift, q0, axis, POUR_ANGLE * i / POUR_PIECES)
         w.append(Waypoint(p, q, CLOSED, 0.015, 12, rot_tol=0.1))
-    return w + [Waypoint(start, q0, CLOSED, hold=6)]
+    return w + [Waypoint(above, q0, CLOSED, hold=6)]
 
 
 # ------------------------------------------------------------------ reward state
@@ -184,17 +203,19 @@ class PourMilkEnv(RoboSeekTaskEnv):
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, 0.03, 0.08])
     DERIVED_KEYPOINTS = {"cup": ("side_grasp", "lip"), "bowl": ()}
 
-    def __init__(self, *args, robot_uids: str = "kinova_gen3", placement_jitter: float = PLACE_JITTER,
+    def __init__(self, *args, robot_uids: str = "kinova_gen3", placement_jitter: tuple = PLACE_JITTER,
                  milk: GranularSpec = MILK, **kwargs):
-        self.placement_jitter = float(placement_jitter)
-        if not 0.0 <= self.placement_jitter <= 0.05:
-            raise ValueError(f"{ENV_ID}: placement_jitter must be in [0, 0.05] m, got {placement_jitter!r}")
+        jit = tuple(float(x) for x in np.broadcast_to(np.asarray(placement_jitter, dtype=float), (2,)))
+        if not all(0.0 <= x <= 0.05 for x in jit):
+            raise ValueError(f"{ENV_ID}: placement_jitter must be (x, y) in [0, 0.05] m, got {placement_jitter!r}")
+        self.placement_jitter = jit
         self.milk_spec = milk
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     def _make_steps(self) -> tuple[TaskStep, ...]:
         return (
-            TaskStep("grasp_cup", "cup", "side_grasp", "open_then_close", orient="side", reward=reward_grasp_cup,
+            TaskStep("grasp_cup", "cup", "side_grasp", "open_then_close", orient="side", tilt=GRASP_PITCH,
+                     reward=reward_grasp_cup,
                      success=lambda e: e.cup_grasped(), budget=170,
                      doc="the fingers closed across the cup, holding it"),
             TaskStep("pour", "bowl", "inside", "closed", tool=("cup", "lip"), motion=pour_motion,
@@ -229,11 +250,11 @@ class PourMilkEnv(RoboSeekTaskEnv):
 
     def _place(self, env_idx: torch.Tensor, rng) -> None:
         b = len(env_idx)
-        j = self.placement_jitter
+        jx, jy = self.placement_jitter
         f32 = dict(dtype=torch.float32)
         poses = {}
         for name, entity, at in (("cup", self.cup, CUP_AT), ("bowl", self.bowl, BOWL_AT)):
-            p = np.stack([at[0] + rng.uniform(-j, j), at[1] + rng.uniform(-j, j), np.full(b, 0.001)], -1)
+            p = np.stack([at[0] + rng.uniform(-jx, jx), at[1] + rng.uniform(-jy, jy), np.full(b, 0.001)], -1)
             yaw = np.asarray(rng.uniform(-math.pi, math.pi)).reshape(b)
             entity.set_pose(Pose.create_from_pq(p=torch.as_tensor(p, **f32), q=yaw_quat(torch.as_tensor(yaw, **f32))))
             entity.set_linear_velocity(torch.zeros(b, 3))
@@ -269,7 +290,9 @@ class PourMilkEnv(RoboSeekTaskEnv):
             z = _unit_xy(p - self.agent.robot.pose.p.to(p))
             x = torch.zeros_like(z)
             x[:, 2] = -1.0
-            return p, matrix_to_quat(torch.stack([x, torch.cross(z, x, dim=-1), z], -1))
+            y = torch.cross(z, x, dim=-1)
+            c, s = math.cos(GRASP_PITCH), math.sin(GRASP_PITCH)
+            return p, matrix_to_quat(torch.stack([c * x - s * z, y, s * x + c * z], -1))
         if obj == "cup" and name == "lip":
             R = quat_to_matrix(cup.q)
             d_world = _unit_xy(self.bowl.pose.p - cup.p)
