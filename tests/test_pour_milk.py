@@ -232,3 +232,41 @@ def test_scripted_solution_succeeds_on_19_of_20_seeds():
     results = {seed: fresh_scripted_solution(seed) for seed in range(20)}
     failed = {s: {k: v for k, v in r.items() if k != "tool"} for s, r in results.items() if not r["success"]}
     assert len(failed) <= 1, failed
+
+
+def test_the_sim_world_builds_from_packages_with_only_top_and_center_keypoints(tmp_path):
+    """A reconstructed package carries ``top`` and ``center`` only (reconstruct/build.py): the
+    containers' radius, height and axis then come from their collision surface, and the grasp
+    and the bowl's point from ``center``. Here the library's packages stripped to those two."""
+    import json
+    import shutil
+
+    from roboseek_ms.tasks.world import library_packages
+
+    lib = library_packages(("cup", "bowl"))
+    packages = {}
+    for name, src in lib.items():
+        dst = tmp_path / name
+        shutil.copytree(src, dst)
+        meta = json.loads((dst / "asset.json").read_text())
+        top = max(v["position"][2] for v in meta["keypoints"].values())
+        meta["keypoints"] = {"top": {"link": name, "position": [0.0, 0.0, top]},
+                             "center": {"link": name, "position": [0.0, 0.0, 0.03]}}
+        (dst / "asset.json").write_text(json.dumps(meta))
+        packages[name] = dst
+    sim = make("sim", packages=packages)
+    ref = make()
+    try:
+        s, r = sim.unwrapped, ref.unwrapped
+        sim.reset(seed=2)
+        ref.reset(seed=2)
+        assert s.cup_radius == pytest.approx(r.cup_radius, abs=0.002)
+        assert s.cup_height == pytest.approx(r.cup_height, abs=0.002)
+        assert s.bowl_radius == pytest.approx(r.bowl_radius, abs=0.002)
+        info = s.get_info()
+        assert float(info["milk_in_cup"][0]) == 1.0 and float(info["milk_spilled"][0]) == 0.0
+        gp, _ = s.keypoint_pose("cup", "side_grasp")
+        assert float(gp[0, 2]) == pytest.approx(0.03, abs=2e-3)
+    finally:
+        sim.close()
+        ref.close()

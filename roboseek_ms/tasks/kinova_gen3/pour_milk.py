@@ -202,6 +202,8 @@ class PourMilkEnv(RoboSeekTaskEnv):
     TASK_CAMERA = ([0.05, -0.45, 0.8], [0.48, 0.03, 0.05])
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, 0.03, 0.08])
     DERIVED_KEYPOINTS = {"cup": ("side_grasp", "lip"), "bowl": ()}
+    KEYPOINT_ALIASES = {"cup": {"grasp": ("grasp", "center")}, "bowl": {"inside": ("inside", "center")}}
+    """A reconstructed package has ``top`` and ``center`` only."""
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", placement_jitter: tuple = PLACE_JITTER,
                  milk: GranularSpec = MILK, **kwargs):
@@ -234,19 +236,32 @@ class PourMilkEnv(RoboSeekTaskEnv):
                                 initial_pose=sapien.Pose([*BOWL_AT, 0.001]))
         self.objects = {"cup": self.cup, "bowl": self.bowl}
         self.milk = GranularFill(self.scene, self.milk_spec)
-        self.cup_radius, self.cup_height = self._rim("cup")
-        self.bowl_radius, self.bowl_height = self._rim("bowl")
+        self._axis = {}
+        self.cup_radius, self.cup_height = self._container("cup")
+        self.bowl_radius, self.bowl_height = self._container("bowl")
         self._cup_surface = torch.as_tensor(surface_points(self.packages["cup"]), device=self.device)
 
-    def _rim(self, obj: str) -> tuple[float, float]:
-        """(radius, height) m of a container from its ``rim`` keypoint (its link frame: the axis z,
-        the bottom at 0)."""
+    def _container(self, obj: str) -> tuple[float, float]:
+        """(radius, height) m of an upright container, and its axis's foot in its link frame
+        (``_axis[obj]``): the library's ``rim`` keypoint (the axis the frame's z, the bottom at 0),
+        else (a reconstructed package: ``top`` and ``center`` only) its collision surface's extent
+        about the middle of its footprint."""
         kps = self.packages[obj]["keypoints"]
-        if "rim" not in kps:
-            raise KeyError(f"{ENV_ID}: the {obj} package at {self.package_dirs[obj]} has no keypoint 'rim' "
-                           f"(field 'keypoints'; has {sorted(kps)})")
-        x, y, z = kps["rim"]["position"]
-        return float(math.hypot(x, y)), float(z)
+        if "rim" in kps:
+            x, y, z = kps["rim"]["position"]
+            self._axis[obj] = (0.0, 0.0, 0.0)
+            return float(math.hypot(x, y)), float(z)
+        pts = surface_points(self.packages[obj]).astype(float)
+        lo, hi = pts.min(0), pts.max(0)
+        c = (lo + hi) / 2
+        self._axis[obj] = (float(c[0]), float(c[1]), float(lo[2]))
+        return float(np.linalg.norm(pts[:, :2] - c[:2], axis=1).max()), float(hi[2] - lo[2])
+
+    def container_pose(self, obj: str) -> Pose:
+        """The world pose of the foot of ``obj``'s axis (z up the container's axis)."""
+        entity = self.objects[obj]
+        off = torch.tensor([self._axis[obj]], dtype=torch.float32, device=self.device).expand(self.num_envs, 3)
+        return entity.pose * Pose.create_from_pq(p=off)
 
     def _place(self, env_idx: torch.Tensor, rng) -> None:
         b = len(env_idx)
@@ -254,9 +269,13 @@ class PourMilkEnv(RoboSeekTaskEnv):
         f32 = dict(dtype=torch.float32)
         poses = {}
         for name, entity, at in (("cup", self.cup, CUP_AT), ("bowl", self.bowl, BOWL_AT)):
+            # the axis's foot at the drawn point on the table (the library's frames have it at 0)
+            ax, ay, az = self._axis[name]
             p = np.stack([at[0] + rng.uniform(-jx, jx), at[1] + rng.uniform(-jy, jy), np.full(b, 0.001)], -1)
             yaw = np.asarray(rng.uniform(-math.pi, math.pi)).reshape(b)
-            entity.set_pose(Pose.create_from_pq(p=torch.as_tensor(p, **f32), q=yaw_quat(torch.as_tensor(yaw, **f32))))
+            c, s = np.cos(yaw), np.sin(yaw)
+            origin = p - np.stack([c * ax - s * ay, s * ax + c * ay, np.full(b, az)], -1)
+            entity.set_pose(Pose.create_from_pq(p=torch.as_tensor(origin, **f32), q=yaw_quat(torch.as_tensor(yaw, **f32))))
             entity.set_linear_velocity(torch.zeros(b, 3))
             entity.set_angular_velocity(torch.zeros(b, 3))
             poses[name] = (p, yaw)
@@ -283,10 +302,10 @@ class PourMilkEnv(RoboSeekTaskEnv):
         """``side_grasp``: the cup's ``grasp`` point, the approach level from the robot's base toward
         it, the fingers closing level across (the perception rule ``side``); ``lip``: the cup's rim
         point on the side facing the bowl (the tool point the pour turns about)."""
-        cup = self.cup.pose
+        cup = self.container_pose("cup")
         if obj == "cup" and name == "side_grasp":
             _, gp, _ = self._package_keypoint("cup", "grasp")
-            p = (cup * Pose.create_from_pq(p=torch.as_tensor(gp, dtype=torch.float32, device=self.device)[None])).p
+            p = (self.cup.pose * Pose.create_from_pq(p=torch.as_tensor(gp, dtype=torch.float32, device=self.device)[None])).p
             z = _unit_xy(p - self.agent.robot.pose.p.to(p))
             x = torch.zeros_like(z)
             x[:, 2] = -1.0
@@ -295,7 +314,7 @@ class PourMilkEnv(RoboSeekTaskEnv):
             return p, matrix_to_quat(torch.stack([c * x - s * z, y, s * x + c * z], -1))
         if obj == "cup" and name == "lip":
             R = quat_to_matrix(cup.q)
-            d_world = _unit_xy(self.bowl.pose.p - cup.p)
+            d_world = _unit_xy(self.container_pose("bowl").p - cup.p)
             d = (R.transpose(-1, -2) @ d_world[..., None])[..., 0]  # in the cup's frame, onto its rim's plane
             d[:, 2] = 0.0
             d = d / torch.linalg.norm(d, dim=-1, keepdim=True).clamp(min=1e-9)
@@ -314,7 +333,7 @@ class PourMilkEnv(RoboSeekTaskEnv):
 
     def cup_grasped(self) -> torch.Tensor:
         """The judge's grasp_cup: the cup held, the TCP within ``GRASP_RADIUS`` of its axis."""
-        cup = self.cup.pose
+        cup = self.container_pose("cup")
         axis = quat_to_matrix(cup.q)[:, :, 2]
         d = self.agent.tcp_pose.p - cup.p
         off = torch.linalg.norm(d - (d * axis).sum(-1, keepdim=True) * axis, dim=-1)
@@ -326,7 +345,7 @@ class PourMilkEnv(RoboSeekTaskEnv):
         radius, from its floor to its rim) and in neither."""
         def f():
             pts = self.milk.positions()
-            bowl, cup = self.bowl.pose, self.cup.pose
+            bowl, cup = self.container_pose("bowl"), self.container_pose("cup")
             in_bowl = points_in_cylinder(pts, bowl.p, bowl.q, self.bowl_radius, 0.0, self.bowl_height + 0.01)
             in_cup = points_in_cylinder(pts, cup.p, cup.q, self.cup_radius - CUP_WALL + 1e-3, 0.0, self.cup_height)
             return {"in_bowl": fraction(in_bowl), "in_cup": fraction(in_cup & ~in_bowl),
