@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from roboseek_ms.loop.actuator_steps import StepTrainConfig, pool_success, step_spaces, train_step_actuator
+from roboseek_ms.loop.actuator_steps import (StepTrainConfig, pool_success, step_spaces, train_step_actuator,
+                                            variant_config)
 from roboseek_ms.policy.checkpoint import load_actuator, packaged_checkpoint
 from roboseek_ms.rl.ppo import PPO, PPOConfig
 from roboseek_ms.tasks.reach_twin import KinematicReachEnv, StartPool, TwinRandomization
@@ -127,13 +128,13 @@ def test_ablation_variants_really_differ(tmp_path):
     rows, held = _pool_rows("train"), _pool_rows("heldout")
     tiny = dict(dagger_steps=256, ppo_steps=0, num_envs=16, eval_episodes=8, eval_steps=5, threads=1)
     reps = {}
-    for name, extra in (("full", {}), ("no_dr", {"domain_randomization": False}), ("no_te", {"joint_encoding": "raw"})):
-        cfg = StepTrainConfig(**tiny, **extra)
+    for name in ("full", "no-dr", "no-te"):
+        cfg = variant_config(name, **tiny)
         reps[name] = train_step_actuator("kinova_gen3", "grasp_handle", rows, held, packaged_checkpoint("kinova_gen3"),
                                          tmp_path / f"{name}.pt", cfg)
     full, _ = load_actuator(tmp_path / "full.pt", robot="kinova_gen3")
-    no_dr, _ = load_actuator(tmp_path / "no_dr.pt", robot="kinova_gen3")
-    no_te, _ = load_actuator(tmp_path / "no_te.pt", robot="kinova_gen3")
+    no_dr, _ = load_actuator(tmp_path / "no-dr.pt", robot="kinova_gen3")
+    no_te, _ = load_actuator(tmp_path / "no-te.pt", robot="kinova_gen3")
     assert full.cfg.obs_noise_std > 0 and no_dr.cfg.obs_noise_std == 0
     assert full.cfg.joint_encoding == "trig" and no_te.cfg.joint_encoding == "raw"
     assert no_te.joint_encoder[0].in_features == 2 and full.joint_encoder[0].in_features == 3
@@ -210,6 +211,32 @@ def test_attention_file_actuators_are_checked(tmp_path):
     assert read_attention_actuators(None) == {}
 
 
+def test_actuator_variants_reach_the_pipeline_and_the_attention_file(tmp_path):
+    from roboseek_ms.eval.pipeline import PipelineCmd
+    from roboseek_ms.keypoints.attention_file import read_attention_variant
+
+    assert variant_config("no-dr", dagger_steps=8).domain_randomization is False
+    assert variant_config("no-te").joint_encoding == "raw" and variant_config("full") == StepTrainConfig()
+    with pytest.raises(ValueError, match="actuator variant 'wo-dr'"):
+        variant_config("wo-dr")
+    with pytest.raises(ValueError, match="--actuator-variant: unknown variant 'raw'"):
+        PipelineCmd(reacher="actuator", actuator_variant="raw")
+    with pytest.raises(ValueError, match="--actuator-variant no-dr: .* needs --reacher actuator"):
+        PipelineCmd(reacher="ik", actuator_variant="no-dr")
+    with pytest.raises(ValueError, match="--no-finetune"):
+        PipelineCmd(reacher="actuator", actuator_variant="no-te", no_finetune=True)
+    f = tmp_path / "attention.json"
+    f.write_text(json.dumps({"steps": {}, "actuators": {"grasp_handle": "a.pt"}, "actuator_variant": "no-te"}))
+    assert read_attention_variant(f) == "no-te"
+    f.write_text(json.dumps({"steps": {}, "actuators": {"grasp_handle": "a.pt"}}))
+    assert read_attention_variant(f) == "full"  # written before the field: the full recipe
+    f.write_text(json.dumps({"steps": {}}))
+    assert read_attention_variant(f) is None
+    f.write_text(json.dumps({"steps": {}, "actuators": {}, "actuator_variant": "wo-te"}))
+    with pytest.raises(ValueError, match="attention.json: field 'actuator_variant'"):
+        read_attention_variant(f)
+
+
 @pytest.mark.slow
 def test_pipeline_trains_an_actuator_per_step(tmp_path):
     """The pipeline's stage 3a on a scene (the library world here, for speed; the pipeline hands it
@@ -236,3 +263,42 @@ def test_pipeline_trains_an_actuator_per_step(tmp_path):
     skipped = {"stages": {}}
     assert finetune_actuators(PipelineCmd(reacher="ik", out=tmp_path), None, skipped) == {}
     assert skipped["stages"]["finetune"]["skipped"] is True
+
+
+def _through_table(uid, qpos, chain):
+    links = chain.forward(qpos.double(), all_links=True)
+    z = torch.stack([t[:, 2, 3] for name, t in links.items() if name != chain.root], -1)
+    return (z < -0.005).any(-1)
+
+
+def test_the_clear_expert_keeps_the_arm_out_of_the_table():
+    """The twin has no table. The plain IK expert's joint-space path from the rest pose to the
+    handle's side grasp runs links under the table top (an actuator copying it dragged the hand
+    along the table in physics, 34 % of these episodes); the clear expert's goals, the scripted
+    reacher's, almost never do (3 %: its check samples the straight joint-space line, which the
+    clamped joint steps leave), not counting goal poses that themselves have a link under the table
+    top (a target jittered 2 cm lower)."""
+    from roboseek_ms.agents.model import robot_model
+    from roboseek_ms.rl.imitation import ObsIKExpert
+
+    rows = _pool_rows("train")
+    first = torch.ones(len(rows["qpos"]), dtype=torch.bool)
+    first[1:] = (rows["key_pos"][1:] - rows["key_pos"][:-1]).abs().amax(-1) > 1e-6
+    pool = StartPool(rows["qpos"][first], rows["key_pos"][first], rows["key_quat"][first], cone=0.1, twist=0.1)
+    chain = robot_model("kinova_gen3").chain
+    n, out = 32, {}
+    for clear in (False, True):
+        env = KinematicReachEnv("kinova_gen3", n, randomization=None, seed=3, start_pool=pool, max_episode_steps=61,
+                                terminate_on_success=False)
+        obs, _ = env.reset(seed=3)
+        expert = ObsIKExpert("kinova_gen3", n, gain=0.5, clear=clear)
+        ok, through = torch.zeros(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
+        for _ in range(60):
+            expert.replan(obs, torch.arange(n))
+            obs, _, _, _, info = env.step(torch.cat([expert.action(obs), torch.ones(n, 1)], -1))
+            ok |= info["success"]
+            through |= _through_table("kinova_gen3", env.q[:, :7], chain)
+        goal_under = _through_table("kinova_gen3", expert.q_goal, chain)
+        out[clear] = (float(ok.float().mean()), float((through & ~goal_under).float().mean()))
+    assert out[False][1] > 0.15, out  # the plain expert does go through the table on the way
+    assert out[True][1] <= min(0.05, out[False][1] / 4) and out[True][0] >= 0.95, out
