@@ -5,7 +5,6 @@ the ground-truth tool point, a test of the task, never a method). The ManiSkill 
 registered id are in tests/test_task_registry.py."""
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import sapien
 import torch
@@ -13,7 +12,8 @@ import torch
 import roboseek_ms  # noqa: F401
 from roboseek_ms.execute.runner import StepRecord
 from roboseek_ms.perception.geometry import side_quat
-from roboseek_ms.tasks.kinova_gen3.pour_milk import ENV_ID, IN_BOWL, MAX_SPILLED, lift_transition, pour_motion
+from roboseek_ms.tasks.kinova_gen3.pour_milk import (ENV_ID, IN_BOWL, MAX_SPILLED, TOOL_REACH, lift_transition,
+                                                     pour_geometry, pour_motion)
 from roboseek_ms.tasks.motion import APPROACH_BACKOFF
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
@@ -270,3 +270,42 @@ def test_the_sim_world_builds_from_packages_with_only_top_and_center_keypoints(t
     finally:
         sim.close()
         ref.close()
+
+
+def test_the_keypoint_source_perceives_the_tool_point_like_a_keypoint(env):
+    """Under the boundary the lip is a pixel on the robot's own view, lifted with its own depth:
+    the pointer is asked for the cup's ``lip`` under the pseudo step ``pour:tool`` (its answers
+    and CEM's residual are keyed so). The lip faces the bowl, away from the task camera: its
+    true pixel lifted lands on the table behind the cup (seed 5: 11 cm off), and the pour falls
+    back on the nominal lip for a point further than TOOL_REACH from the TCP."""
+    from roboseek_ms.execute.episode import KeypointSource
+    from roboseek_ms.execute.robot import robot_view
+    from roboseek_ms.perception.camera import project
+
+    u = env.unwrapped
+    env.reset(seed=5)
+    lip, _ = u.keypoint_pose("cup", "lip")
+    asked = []
+
+    class TruePixel:  # PRIVILEGED test stub: the lip projected with the robot's own camera
+        def pixel(self, step, view, env_index=0):
+            asked.append((step.name, step.object, step.keypoint))
+            return project(lip[env_index].numpy()[None], view)[0][0]
+
+    src = KeypointSource(pointer=TruePixel())
+    robot = robot_view(env, 5)
+    p = src.tool_point(robot, u.step_by_name("pour"), {})
+    assert asked == [("pour:tool", "cup", "lip")]
+    assert p.shape == (1, 3) and "pour:tool" in src.perceived
+    assert float(torch.linalg.norm(p[0] - lip[0])) > 0.05 and float(p[0, 2]) < 0.01, "on the table"
+    # that point as the grasp's tool point: the pour's pivot is the nominal lip's, not it
+    rec = true_grasp_record(u)
+    gp, gq = rec.tcp_pos, rec.tcp_quat
+    far = (quat_to_matrix(gq).transpose(-1, -2) @ (p - gp)[..., None])[..., 0]
+    assert float(torch.linalg.norm(far)) > TOOL_REACH
+    ip, _ = step_keypoint_pose(u, "pour")
+    nominal = pour_geometry(ip, {"grasp_cup": StepRecord("grasp_cup", gp, gq, gp, gq, rec.held)})
+    measured = pour_geometry(ip, {"grasp_cup": StepRecord("grasp_cup", gp, gq, gp, gq, rec.held, tool_offset=far)})
+    torch.testing.assert_close(measured[0], nominal[0])
+    truth = pour_geometry(ip, {"grasp_cup": rec})
+    assert float(torch.linalg.norm(truth[0] - nominal[0])) < 0.02, "the nominal lip is near the true one"

@@ -71,8 +71,13 @@ tilts back rising to it (a carry at the tilt's height, 1-1.5 cm over the rim, me
 pushed the bowl 8 cm: seed 0; a cup that had slid 1.3 cm down in the hand while tilted came
 back upright onto the rim and knocked the bowl over: seed 10)."""
 NOMINAL_LIP = (0.036, 0.034)
-"""m: where the lip is from the TCP when no tool point was measured: this far up and toward the
-bowl (the library cup held at 60 % of its height)."""
+"""m: where the lip is from the TCP when no tool point was measured, or the measured one lies
+further than ``TOOL_REACH`` from the TCP: this far up and toward the bowl (the library cup held at
+60 % of its height)."""
+TOOL_REACH = 0.08
+"""m: a measured tool point further than this from the TCP is not on what the hand holds (the
+lip faces away from the task camera, and its pixel lifted with depth can land on the table behind
+the cup: 11 cm off, seed 5)."""
 
 
 def _unit_xy(v: torch.Tensor) -> torch.Tensor:
@@ -95,16 +100,17 @@ def pour_geometry(pos: torch.Tensor, memory: dict):
     hand keeps that orientation while it carries the cup upright), the tool point it measured
     (else ``NOMINAL_LIP``) and the cup's grasp height over the table."""
     g = memory.get("grasp_cup")
-    if g is None:  # the step run alone: the hand as it is in the pour's own frame of reference
+    if g is None:
         raise KeyError("pour acts with the cup grasped by grasp_cup: no grasp_cup in the episode's memory")
     tcp0, q0 = g.tcp_pos.to(pos), g.tcp_quat.to(pos)
     d = _unit_xy(pos - tcp0)  # from the cup toward the bowl
     up = torch.zeros_like(pos)
     up[:, 2] = 1.0
-    if g.tool_offset is not None:
-        lip_rel = (quat_to_matrix(q0) @ g.tool_offset.to(pos)[..., None])[..., 0]
-    else:
-        lip_rel = NOMINAL_LIP[0] * up + NOMINAL_LIP[1] * d
+    lip_rel = NOMINAL_LIP[0] * up + NOMINAL_LIP[1] * d
+    if g.tool_offset is not None:  # measured, where it lies within a hand's reach of the TCP
+        measured = (quat_to_matrix(q0) @ g.tool_offset.to(pos)[..., None])[..., 0]
+        near = torch.linalg.norm(measured, dim=-1, keepdim=True) <= TOOL_REACH
+        lip_rel = torch.where(near, measured, lip_rel)
     grasp_height = tcp0[:, 2:] - TABLE_Z  # the TCP over the cup's bottom
     start = pos - LIP_IN * d - lip_rel
     start[:, 2:] = pos[:, 2:] + BOTTOM_ABOVE + grasp_height
@@ -202,8 +208,11 @@ class PourMilkEnv(RoboSeekTaskEnv):
     TASK_CAMERA = ([0.05, -0.45, 0.8], [0.48, 0.03, 0.05])
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, 0.03, 0.08])
     DERIVED_KEYPOINTS = {"cup": ("side_grasp", "lip"), "bowl": ()}
-    KEYPOINT_ALIASES = {"cup": {"grasp": ("grasp", "center")}, "bowl": {"inside": ("inside", "center")}}
-    """A reconstructed package has ``top`` and ``center`` only."""
+    KEYPOINT_ALIASES = {"cup": {"grasp": ("grasp", "center"), "side_grasp": ("grasp", "center"), "lip": ("rim", "top")},
+                        "bowl": {"inside": ("inside", "center")}}
+    """A reconstructed package has ``top`` and ``center`` only: a method that registers one reads the
+    grasp at its ``center`` and the tool point at its ``top`` (the opening's middle: the pour then
+    turns about a point a radius short of the lip)."""
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", placement_jitter: tuple = PLACE_JITTER,
                  milk: GranularSpec = MILK, **kwargs):
