@@ -256,6 +256,7 @@ def test_every_orientation_rule_has_a_training_workspace_and_a_right_handed_fram
         f = _rule_frame(rule, 16, torch.Generator().manual_seed(0))
         assert torch.allclose(f.transpose(-1, -2) @ f, torch.eye(3).expand(16, 3, 3), atol=1e-5)
         assert torch.allclose(torch.det(f), torch.ones(16), atol=1e-5)
-    across = _rule_frame("front_across", 16, torch.Generator().manual_seed(0))
-    assert across[..., 2, 1].abs().max() < 1e-6  # the fingers close level
-    assert (across[..., 2, 2].abs() < 1e-6).all()  # the approach is horizontal
+    for rule in ("front_across", "side"):
+        across = _rule_frame(rule, 16, torch.Generator().manual_seed(0))
+        assert across[..., 2, 1].abs().max() < 1e-6  # the fingers close level
+        assert (across[..., 2, 2].abs() < 1e-6).all()  # the approach is horizontal

@@ -54,7 +54,12 @@ WORKSPACE = {
     # a vertical bar or an upright object seen from its face (the Piper's microwave handle and
     # onigiri stand 0.3-0.4 m out)
     "front_across": ((0.25, -0.30, 0.02), (0.70, 0.30, 0.25)),
+    # an upright object grasped from the side the base sees (Pour Milk's cup at about 0.48 m)
+    "side": ((0.35, -0.35, 0.02), (0.65, 0.35, 0.15)),
 }
+SIDE_YAW = 0.6
+"""rad: a side grasp's approach direction about the base's x axis (the base-to-object line over
+the side box)."""
 FRONT_YAW = 0.25  # rad: a front's approach direction, about the base's x axis
 DERIVED_NOISE = 0.01  # m
 MAX_LATENCY = 2
@@ -105,10 +110,13 @@ def _rule_frame(rule: str, b: int, gen: torch.Generator) -> torch.Tensor:
         y = torch.tensor([0.0, 0.0, 1.0]).expand(b, 3)
         frame = torch.stack([torch.linalg.cross(y, z), y, z], -1)
         return frame
-    if rule == "front_across":  # the front's approach, the fingers closing level (its frame turned
-        # -90 degrees about the approach; perception.geometry.front_across_quat, without the tilt)
-        f = _rule_frame("front", b, gen)
-        return torch.stack([-f[..., :, 1], f[..., :, 0], f[..., :, 2]], -1)
+    if rule in ("front_across", "side"):  # a level approach, the fingers closing level, the TCP's
+        # x down (perception.geometry.front_across_quat and side_quat, without the tilt; a side's
+        # approach follows the base-to-object line, drawn within SIDE_YAW)
+        yaw = (torch.rand(b, generator=gen) * 2 - 1) * (FRONT_YAW if rule == "front_across" else SIDE_YAW)
+        z = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros(b)], -1)
+        x = torch.tensor([0.0, 0.0, -1.0]).expand(b, 3)
+        return torch.stack([x, torch.linalg.cross(z, x), z], -1)
     yaw = (torch.rand(b, generator=gen) * 2 - 1) * (math.pi / 2) if rule == "top_down_across" else torch.zeros(b)
     c, s = torch.cos(yaw), torch.sin(yaw)
     x = torch.stack([c, s, torch.zeros(b)], -1)
