@@ -3,7 +3,7 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup system python check demo test test-fast bench clean
+.PHONY: setup system python check demo test test-full test-fast bench clean
 
 setup: system python check
 
@@ -25,6 +25,10 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# the suite plus every task's 20-seed scripted solution (about 15 minutes more)
+test-full: setup
+	ROBOSEEK_FULL=1 $(PY) -m pytest -q
 
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow and not render"

@@ -207,11 +207,18 @@ def fresh_scripted_solution(seed: int) -> dict:
     return in_fresh_env(make, scripted_solution, seed)
 
 
+def test_scripted_solution_opens_the_drawer_and_places_the_item_on_seed_0():
+    """One seed of the privileged scripted solution in the suite (the 20 seeds: ``seeds20``)."""
+    r = fresh_scripted_solution(0)
+    assert r["success"], r
+
+
 @pytest.fixture(scope="module")
 def scripted_results():
     return {seed: fresh_scripted_solution(seed) for seed in range(20)}
 
 
+@pytest.mark.seeds20
 @pytest.mark.slow
 def test_scripted_solution_succeeds_on_18_of_20_seeds(scripted_results):
     """The floor measured so far (library world, seeds 0-19, the IK reacher, an env per seed;
@@ -222,6 +229,7 @@ def test_scripted_solution_succeeds_on_18_of_20_seeds(scripted_results):
     assert len(failed) <= 2, failed
 
 
+@pytest.mark.seeds20
 @pytest.mark.slow
 @pytest.mark.xfail(reason="the issue's goal, 19 of 20 (95 %), is met in some runs only (18 or 19 of 20: "
                           "the transition over the front panel still pushes the drawer shut now and then)",

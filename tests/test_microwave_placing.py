@@ -350,6 +350,7 @@ def test_scripted_solution_opens_the_door_and_places_the_onigiri_on_seed_0():
     assert PULL_ENOUGH < r["door"]["open_door"] < DOOR_OPEN < r["door"]["push_door"], r
 
 
+@pytest.mark.seeds20
 @pytest.mark.slow
 def test_scripted_solution_succeeds_on_19_of_20_seeds():
     """The privileged scripted solution over seeds 0-19 (library world, the IK reacher, an env per

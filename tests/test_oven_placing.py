@@ -201,6 +201,13 @@ def fresh_scripted_solution(seed: int) -> dict:
     return in_fresh_env(make, scripted_solution, seed)
 
 
+def test_scripted_solution_opens_the_oven_and_places_the_bread_on_seed_0():
+    """One seed of the privileged scripted solution in the suite (the 20 seeds: ``seeds20``)."""
+    r = fresh_scripted_solution(0)
+    assert r["success"], r
+
+
+@pytest.mark.seeds20
 @pytest.mark.slow
 def test_scripted_solution_succeeds_on_19_of_20_seeds():
     """The privileged scripted solution. Measured (library world, seeds 0-19, the IK reacher): 19

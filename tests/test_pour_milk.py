@@ -225,6 +225,7 @@ def test_scripted_solution_pours_on_one_seed():
     assert r["success"] and r["in_bowl"] >= IN_BOWL and r["spilled"] <= MAX_SPILLED, r
 
 
+@pytest.mark.seeds20
 @pytest.mark.slow
 def test_scripted_solution_succeeds_on_19_of_20_seeds():
     """The privileged scripted solution over seeds 0-19 (library world): goal 95 %. Measured: 20 of
