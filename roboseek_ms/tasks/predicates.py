@@ -64,3 +64,23 @@ def tilt(quat: torch.Tensor) -> torch.Tensor:
 def upright(quat: torch.Tensor, max_tilt: float) -> torch.Tensor:
     """[N] bool: the frame's z axis within ``max_tilt`` rad of the world's up."""
     return tilt(quat) <= max_tilt
+
+
+def over_disc(point: torch.Tensor, centre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(horizontal distance [N], height [N]) of ``point`` [N, 3] from a disc's ``centre`` [N, 3]."""
+    d = point - centre
+    return torch.linalg.norm(d[:, :2], dim=-1), d[:, 2]
+
+
+def on_disc(point: torch.Tensor, centre: torch.Tensor, radius, margin: float, height: float,
+            below: float = 0.02) -> torch.Tensor:
+    """[N] bool: ``point`` lies over a disc (a plate) of ``radius`` less ``margin`` (m inside its
+    rim), at most ``height`` above its centre and at most ``below`` under it."""
+    r, dz = over_disc(point, centre)
+    return (r <= radius - margin) & (dz <= height) & (dz >= -below)
+
+
+def to_disc(point: torch.Tensor, centre: torch.Tensor, radius, margin: float) -> torch.Tensor:
+    """[N] m from ``point`` to the disc of ``radius`` less ``margin``, horizontally (0 over it)."""
+    r, _ = over_disc(point, centre)
+    return (r - (radius - margin)).clamp(min=0.0)

@@ -14,6 +14,7 @@ from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import APPROACH_BACKOFF, APPROACH_PIECES, CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, line
 from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, DrawerTask, surface_points
+from roboseek_ms.tasks.predicates import on_disc, to_disc
 from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
@@ -440,21 +441,14 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
         hi = torch.as_tensor(dm.tray_hi, dtype=torch.float32, device=self.device)
         return ((p >= lo) & (p <= hi)).all(-1)
 
-    def _banana_over_plate(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(horizontal distance [N], height above the plate's centre keypoint [N]) of the banana's centre."""
-        c = self._banana_centre()
-        pc, _ = self.keypoint_pose("plate", "center")
-        return torch.linalg.norm((c - pc)[:, :2], dim=-1), (c - pc)[:, 2]
-
     @property
     def banana_on_plate(self) -> torch.Tensor:
-        r, dz = self._banana_over_plate()
-        return (r <= self.plate_radius - ON_PLATE_MARGIN) & (dz <= ON_PLATE_HEIGHT) & (dz >= -0.02)
+        return on_disc(self._banana_centre(), self.keypoint_pose("plate", "center")[0], self.plate_radius, ON_PLATE_MARGIN,
+                       ON_PLATE_HEIGHT)
 
     def banana_to_plate(self) -> torch.Tensor:
         """[N] m from the banana's centre to the plate's disc (less the margin), horizontally."""
-        r, _ = self._banana_over_plate()
-        return (r - (self.plate_radius - ON_PLATE_MARGIN)).clamp(min=0.0)
+        return to_disc(self._banana_centre(), self.keypoint_pose("plate", "center")[0], self.plate_radius, ON_PLATE_MARGIN)
 
     # ------------------------------------------------------------------ task
     def _evaluate_task(self) -> dict[str, torch.Tensor]:

@@ -26,6 +26,7 @@ from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, arc, line
 from roboseek_ms.tasks.objects import DoorModel, surface_points
+from roboseek_ms.tasks.predicates import on_disc, to_disc
 from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
@@ -619,20 +620,14 @@ class MicrowavePlacingEnv(RoboSeekTaskEnv):
         lo, hi = self._cavity
         return ((p >= lo) & (p <= hi)).all(-1)
 
-    def _onigiri_over_plate(self) -> tuple[torch.Tensor, torch.Tensor]:
-        c = self._onigiri_world()
-        pc, _ = self.keypoint_pose("plate", "center")
-        return torch.linalg.norm((c - pc)[:, :2], dim=-1), (c - pc)[:, 2]
-
     @property
     def onigiri_on_plate(self) -> torch.Tensor:
-        r, dz = self._onigiri_over_plate()
-        return (r <= self.plate_radius - ON_PLATE_MARGIN) & (dz <= ON_PLATE_HEIGHT) & (dz >= -0.02)
+        return on_disc(self._onigiri_world(), self.keypoint_pose("plate", "center")[0], self.plate_radius, ON_PLATE_MARGIN,
+                       ON_PLATE_HEIGHT)
 
     def onigiri_to_plate(self) -> torch.Tensor:
         """[N] m from the onigiri's centre to the plate's disc (less the margin), horizontally."""
-        r, _ = self._onigiri_over_plate()
-        return (r - (self.plate_radius - ON_PLATE_MARGIN)).clamp(min=0.0)
+        return to_disc(self._onigiri_world(), self.keypoint_pose("plate", "center")[0], self.plate_radius, ON_PLATE_MARGIN)
 
     # ------------------------------------------------------------------ task
     def _evaluate_task(self) -> dict[str, torch.Tensor]:
