@@ -137,6 +137,27 @@ class DoorModel:
         return self.origin + self.rotation(angle) @ np.asarray(point, float)
 
 
+class DoorTask:
+    """What a task with a hinged door shares (Oven Placing, Microwave Placing): the door's angle
+    read and set. Expects ``DOOR_ASSET`` (the name of the articulation's attribute) and
+    ``_door_qidx`` on the task env."""
+
+    DOOR_ASSET: str = ""
+
+    @property
+    def door_angle(self) -> torch.Tensor:
+        return getattr(self, self.DOOR_ASSET).get_qpos()[:, self._door_qidx]
+
+    def set_door_angle(self, angle) -> None:
+        """Teleport the door to ``angle`` rad (scalar or [N]), at rest (scripted states and tests)."""
+        art = getattr(self, self.DOOR_ASSET)
+        q = torch.as_tensor(angle, dtype=torch.float32, device=self.device).reshape(-1).expand(self.num_envs)
+        qpos = art.get_qpos().clone()
+        qpos[:, self._door_qidx] = q
+        art.set_qpos(qpos)
+        art.set_qvel(torch.zeros_like(qpos))
+
+
 class DrawerTask:
     """What a task with a drawer cabinet and a banana shares (Drawer Placing, Drawer Pick-Out): the
     drawer's opening read and set, and its pull axis in the world. Expects ``cabinet``,

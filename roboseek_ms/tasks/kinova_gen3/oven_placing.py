@@ -13,7 +13,7 @@ from roboseek_ms.rewardgen.runtime import Quantity, state_reward
 from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, Waypoint, arc, line
-from roboseek_ms.tasks.objects import DoorModel, surface_points
+from roboseek_ms.tasks.objects import DoorModel, DoorTask, surface_points
 from roboseek_ms.tasks.rewards import distance_to_box, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
@@ -179,7 +179,7 @@ def reward_place_bread(s):
 
 
 @register_env(ENV_ID, max_episode_steps=1000)
-class OvenPlacingEnv(RoboSeekTaskEnv):
+class OvenPlacingEnv(DoorTask, RoboSeekTaskEnv):
     """
     **Task description:** the Kinova Gen3 opens the toaster oven's bottom-hinged door by its
     handle and places the bread from the table inside it.
@@ -203,6 +203,8 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
     ``door_angle``, ``bread_pose``, ``handle_pose`` (for training and tests; a method in proxy-real
     sees none of them).
     """
+
+    DOOR_ASSET = "oven"
 
     SPEC = SPEC
     REWARD_STATE = REWARD_STATE
@@ -307,18 +309,6 @@ class OvenPlacingEnv(RoboSeekTaskEnv):
         raise KeyError(f"{ENV_ID}: no derived keypoint {name!r} of {obj!r}; valid: {self.DERIVED_KEYPOINTS[obj]}")
 
     # ------------------------------------------------------------------ state
-    @property
-    def door_angle(self) -> torch.Tensor:
-        return self.oven.get_qpos()[:, self._door_qidx]
-
-    def set_door_angle(self, angle) -> None:
-        """Teleport the door to ``angle`` rad (scalar or [N]), at rest (scripted states and tests)."""
-        q = torch.as_tensor(angle, dtype=torch.float32, device=self.device).reshape(-1).expand(self.num_envs)
-        qpos = self.oven.get_qpos().clone()
-        qpos[:, self._door_qidx] = q
-        self.oven.set_qpos(qpos)
-        self.oven.set_qvel(torch.zeros_like(qpos))
-
     def tcp_to_surface(self, which: str) -> torch.Tensor:
         entity = _part(self, which)
         return self._memoised(("surface", which), lambda: distance_to_points(

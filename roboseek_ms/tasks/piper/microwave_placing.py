@@ -25,7 +25,7 @@ from roboseek_ms.rewardgen.runtime import Quantity, state_reward
 from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, arc, line
-from roboseek_ms.tasks.objects import DoorModel, surface_points
+from roboseek_ms.tasks.objects import DoorModel, DoorTask, surface_points
 from roboseek_ms.tasks.predicates import on_disc, to_disc
 from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
@@ -389,7 +389,7 @@ def reward_place_onigiri(s):
 
 
 @register_env(ENV_ID, max_episode_steps=1400)
-class MicrowavePlacingEnv(RoboSeekTaskEnv):
+class MicrowavePlacingEnv(DoorTask, RoboSeekTaskEnv):
     """
     **Task description:** the AgileX Piper opens the microwave's side-hinged door (pulled by its
     vertical handle along the door's arc, then pushed on from its inner side), grabs the onigiri
@@ -420,6 +420,8 @@ class MicrowavePlacingEnv(RoboSeekTaskEnv):
     ``door_angle``, ``onigiri_pose``, ``handle_pose``, ``plate_pose`` (for training and tests; a
     method in proxy-real sees none of them).
     """
+
+    DOOR_ASSET = "microwave"
 
     SPEC = SPEC
     REWARD_STATE = REWARD_STATE
@@ -582,18 +584,6 @@ class MicrowavePlacingEnv(RoboSeekTaskEnv):
         raise KeyError(f"{ENV_ID}: no derived keypoint {name!r} of {obj!r}; valid: {self.DERIVED_KEYPOINTS[obj]}")
 
     # ------------------------------------------------------------------ state
-    @property
-    def door_angle(self) -> torch.Tensor:
-        return self.microwave.get_qpos()[:, self._door_qidx]
-
-    def set_door_angle(self, angle) -> None:
-        """Teleport the door to ``angle`` rad (scalar or [N]), at rest (scripted states and tests)."""
-        q = torch.as_tensor(angle, dtype=torch.float32, device=self.device).reshape(-1).expand(self.num_envs)
-        qpos = self.microwave.get_qpos().clone()
-        qpos[:, self._door_qidx] = q
-        self.microwave.set_qpos(qpos)
-        self.microwave.set_qvel(torch.zeros_like(qpos))
-
     def tcp_to_surface(self, which: str) -> torch.Tensor:
         entity = _part(self, which)
         return self._memoised(("surface", which), lambda: distance_to_points(
