@@ -34,6 +34,7 @@ the judge scores a step when its last stage ends.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import Sequence
 
 import numpy as np
@@ -53,7 +54,7 @@ from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, Waypoint
 from roboseek_ms.tasks.steps import TaskStep
 
 PROGRAM_FOR_TASK = {"RoboSeek-DrawerPlacing-v1": "drawer_placing", "RoboSeek-OvenPlacing-v1": "oven_placing",
-                    "RoboSeek-MicrowavePlacing-v1": "microwave_placing"}
+                    "RoboSeek-MicrowavePlacing-v1": "microwave_placing", "RoboSeek-PourMilk-v1": "pour_milk"}
 ACTION_STEPS_PER_ITER = 5
 """Waypoints executed per re-plan (ReKep's ``action_steps_per_iter``)."""
 GRASP_DEPTH = 0.03
@@ -124,6 +125,10 @@ def _quat(rot: Rotation) -> torch.Tensor:
     return torch.tensor([[w, x, y, z]], dtype=torch.float32)
 
 
+def _answer_name(k: dict) -> str:
+    return f"{k['step']}:tool" if k.get("tool") else k["step"]
+
+
 class ReKepMethod:
     """ReKep with its VLM's parts replaced (module docstring). ``program``: a program folder
     (default: the task's frozen one in ``programs/``)."""
@@ -188,6 +193,10 @@ class _Trial:
     def __init__(self, m: ReKepMethod, robot: RobotView, steps: dict, pointer, hooks: TrialHooks):
         self.m, self.robot, self.steps, self.pointer, self.hooks = m, robot, steps, pointer, hooks
         self.prog = m.program
+        for i, k in enumerate(self.prog.keypoints):
+            if k.get("tool") and steps[k["step"]].tool is None:
+                raise ProgramError(f"{self.prog.path / 'metadata.json'}: field 'keypoints', entry {i}: 'tool' is set "
+                                   f"but step {k['step']!r} acts with no tool (TaskStep.tool is None)")
         f = robot.facts
         self.reach = Reachability(f.uid, f.base_pos.numpy(), f.base_quat.numpy(), f.rest_qpos.numpy())
         self.subgoal = SubgoalSolver(self.reach, m.budget, m.seed)
@@ -213,13 +222,24 @@ class _Trial:
         view = self.robot.camera()[0]
         answers, rows = {}, {}
         for k in self.prog.keypoints:
-            name = k["step"]
+            name = _answer_name(k)
             if name not in answers:
-                uv = self.pointer.pixel(self.steps[name], view, 0)
+                uv = self.pointer.pixel(self.query(k), view, 0)
                 answers[name] = snap_to_object(view, lift(uv, view), TABLE_Z)
                 rows[name] = {"uv": np.asarray(uv).tolist(), "point": np.asarray(answers[name]).tolist(),
                               "wrong_part": bool(getattr(self.pointer, "last_wrong", False))}
-        return np.stack([answers[k["step"]] for k in self.prog.keypoints]).astype(float), rows
+        return np.stack([answers[_answer_name(k)] for k in self.prog.keypoints]).astype(float), rows
+
+    def query(self, k: dict) -> TaskStep:
+        """What the prior is asked for keypoint entry ``k``: its step's keypoint, or with
+        ``"tool": true`` the step's tool point (``TaskStep.tool``: the object and keypoint the
+        step acts with, asked as the pseudo step ``<step>:tool``, as the roboseek executor asks)."""
+        step = self.steps[k["step"]]
+        if not k.get("tool"):
+            return step
+        obj, kp = step.tool
+        return replace(step, name=f"{step.name}:tool", object=obj, keypoint=kp, orient="down", tool=None, motion=None,
+                       transition=None)
 
     def track(self, kps: np.ndarray, T_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Move the held object's keypoints with the hand from ``T_prev`` to now."""

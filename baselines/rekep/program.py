@@ -6,7 +6,8 @@ A program is a folder, as ReKep's ``ConstraintGenerator`` writes what the VLM an
 - ``metadata.json``: ``num_stages``, ``grasp_keypoints`` and ``release_keypoints`` (one keypoint
   index or -1 per stage), and here also ``keypoints`` (what each index is: which task step's
   perceived keypoint, and on which object; ReKep numbers the candidates it drew on the image, our
-  candidates are the pointing prior's answers) and ``judged_steps`` (which of the task's steps each
+  candidates are the pointing prior's answers; ``"tool": true`` asks for the step's tool point,
+  ``TaskStep.tool``, instead of its keypoint) and ``judged_steps`` (which of the task's steps each
   stage belongs to, for the harness's judge);
 - ``stage{i}_subgoal_constraints.txt`` and ``stage{i}_path_constraints.txt`` (i from 1): Python
   functions ``stage{i}_subgoal_constraint{j}(end_effector, keypoints)`` /
@@ -121,6 +122,10 @@ def load_program(path: str | Path, check: bool = True) -> Program:
     kps = meta["keypoints"]
     if not isinstance(kps, list) or not all(isinstance(k, dict) and {"step", "object"} <= set(k) for k in kps):
         raise ProgramError(f"{meta_path}: field 'keypoints' must be a list of {{'step', 'object'}}, got {kps!r}")
+    for i, k in enumerate(kps):
+        if not isinstance(k.get("tool", False), bool):
+            raise ProgramError(f"{meta_path}: field 'keypoints', entry {i}: 'tool' must be true or false (the "
+                               f"step's tool point instead of its keypoint), got {k['tool']!r}")
     for key in ("grasp_keypoints", "release_keypoints", "judged_steps"):
         v = meta[key]
         if not isinstance(v, list) or len(v) != n:
