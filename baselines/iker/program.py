@@ -20,7 +20,9 @@ import torch
 
 PROGRAMS = Path(__file__).with_name("programs")
 TASK_PROGRAMS = {"RoboSeek-DrawerPlacing-v1": PROGRAMS / "drawer_placing.py",
-                 "RoboSeek-OvenPlacing-v1": PROGRAMS / "oven_placing.py"}
+                 "RoboSeek-OvenPlacing-v1": PROGRAMS / "oven_placing.py",
+                 "RoboSeek-PourMilk-v1": PROGRAMS / "pour_milk.py",
+                 "RoboSeek-MicrowavePlacing-v1": PROGRAMS / "microwave_placing.py"}
 ARGS = ("ee_pos", "ee_rot", "kp", "frame", "gripper")
 GRIPPER = ("open", "closed")
 ENDS = (None, "close", "open")

@@ -63,6 +63,16 @@ TASK_WORKSPACE = {
     # in the trial's own reconstructed scene, so a box around a task's layout is nearer to it than
     # the task-agnostic box, which missed this handle
     "RoboSeek-OvenPlacing-v1": {"front": ((0.50, -0.20, 0.10), (0.72, 0.20, 0.32))},
+    # Pour Milk: the cup at about (0.48, -0.10), grasped 60 % up its 9 cm, the bowl's inside at
+    # about (0.55, 0.15), a few cm up (the task's description), with a few cm to spare: drawn in the
+    # task-agnostic boxes the bowl could lie beside, behind or under the cup, and the pour's tilt
+    # about the lip (the hand turned 2 rad over the bowl) then led anywhere in the workspace
+    "RoboSeek-PourMilk-v1": {"side": ((0.42, -0.17, 0.03), (0.53, -0.03, 0.08)),
+                             "down": ((0.49, 0.08, 0.0), (0.61, 0.22, 0.06))},
+    # Microwave Placing (Piper): the plate lies on the table at about (0.20, -0.35), nearer the
+    # base than the task-agnostic box for what lies on the table (from 0.35 m out): its keypoint
+    # had never been drawn where the trial perceives it (the task's description)
+    "RoboSeek-MicrowavePlacing-v1": {"down": ((0.14, -0.43, 0.0), (0.27, -0.27, 0.04))},
 }
 """Per task, boxes replacing ``WORKSPACE``'s (by orientation rule) where its layout lies outside."""
 SIDE_YAW = 0.6
