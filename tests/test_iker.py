@@ -4,6 +4,7 @@ bound, labelled), and in proxy-real it touches the robot's view only."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -356,3 +357,123 @@ def test_the_benchmark_cell_of_iker_follows_its_program_content(tmp_path):
     assert IKERMethod(program=copy).config_digest(OVEN) != conf["method_files_sha256"]
     assert IKERMethod().config_digest(ENV_ID) not in (None, conf["method_files_sha256"])
     assert IKERMethod().config_digest("RoboSeek-Nothing-v1") is None
+
+
+# ---------------------------------------------------------------- Pour Milk's program
+POUR = "RoboSeek-PourMilk-v1"
+POUR_STEPS = [TaskStep("grasp_cup", "cup", "side_grasp", "open_then_close", orient="side", reward=lambda e: 0,
+                       success=lambda e: 0),
+              TaskStep("pour", "bowl", "inside", "closed", tool=("cup", "lip"), reward=lambda e: 0, success=lambda e: 0)]
+
+
+def _program_names(path):
+    ns = {"torch": torch}
+    exec(compile(path.read_text(), str(path), "exec"), ns)  # noqa: S102 (the shipped program, for its helpers)
+    return ns
+
+
+def _pour_scene(b=1, seed=0):
+    from baselines.iker.world import TASK_WORKSPACE, sample_scene
+
+    prog = load_program(program_for(POUR), [s.name for s in POUR_STEPS], POUR)
+    return prog, *sample_scene(prog, POUR_STEPS, b, torch.Generator().manual_seed(seed), TASK_WORKSPACE[POUR])
+
+
+def test_the_shipped_program_covers_every_step_of_pour_milk_and_its_tilt_follows_the_lip():
+    """The pour's tilt stage: along the turn of the held cup about its lip toward the bowl (the
+    hand on the lip's circle, turned with it) the reward rises, the stage is done at the program's
+    angle and not half way, and a cup tipped sideways at the same angle scores below it."""
+    prog, kp, frame = _pour_scene()
+    assert {s.step for s in prog.stages} == {"grasp_cup", "pour"}
+    assert [s.name for s in prog.stages if s.end == "close"] == ["cup_grasp"]
+    assert all(s.gripper == "closed" and s.end is None for s in prog.stages_of("pour"))
+    text = program_for(POUR).read_text()
+    assert "before any roboseek figure was seen" in text and "mimics the code IKER's VLM writes" in text
+    ns = _program_names(program_for(POUR))
+    st = prog.stage("tilt")
+    axis, r0 = ns["tilt_axis"](kp), frame["cup"]
+
+    def at(angle, about=axis):
+        a = torch.tensor([float(angle)])
+        rot = torch.stack([ns["turned_about"](r0[..., :, i], about, a) for i in range(3)], -1)
+        p = ns["lip_pivot"](kp)
+        return p + ns["turned_about"](ns["tilt_start"](kp) - p, about, a), rot
+
+    closed = torch.zeros(1)
+    assert bool(prog.stage("over_bowl").done(*at(0.0), kp, frame, closed))  # the tilt starts where over_bowl ends
+    angles = [0.0, 0.5, 1.0, 1.5, ns["POUR_ANGLE"]]
+    rewards = [float(st.reward(*at(a), kp, frame, closed)) for a in angles]
+    assert rewards == sorted(rewards) and rewards[-1] - rewards[0] > 0.5, rewards
+    assert bool(st.done(*at(angles[-1]), kp, frame, closed)) and not bool(st.done(*at(1.0), kp, frame, closed))
+    sideways = torch.linalg.cross(axis, torch.tensor([[0.0, 0.0, 1.0]]), dim=-1)  # tipped along the cup -> bowl line
+    assert float(st.reward(*at(1.5, sideways), kp, frame, closed)) < rewards[3]
+    assert not bool(prog.stage("hold").done(*at(angles[-1]), kp, frame, closed))  # held for its whole budget
+
+
+def test_the_pour_training_scenes_put_the_bowl_beside_the_cup_and_the_tilt_within_the_arms_reach():
+    """IKER's keypoint world for Pour Milk (its layout boxes): the bowl beside the cup, never under
+    it, and the hand's pose at the end of the tilt reached by the Gen3's IK in every drawn scene."""
+    from baselines.iker.world import ik_starts
+    from roboseek_ms.agents import agent_class
+    from roboseek_ms.agents.model import robot_model
+
+    prog, kp, frame = _pour_scene(b=24, seed=3)
+    apart = torch.linalg.norm((kp["bowl"] - kp["cup"])[:, :2], dim=-1)
+    assert apart.min() > 0.12, apart.min()  # a cup 7 cm and a bowl about 15 cm across
+    ns = _program_names(program_for(POUR))
+    a = torch.full((24,), ns["POUR_ANGLE"])
+    axis = ns["tilt_axis"](kp)
+    rot = torch.stack([ns["turned_about"](frame["cup"][..., :, i], axis, a) for i in range(3)], -1)
+    pos = ns["on_circle"](kp, a)
+    model = robot_model("kinova_gen3")
+    rest = torch.as_tensor(agent_class("kinova_gen3").keyframes["rest"].qpos[: model.chain.dof], dtype=torch.float32)
+    q = ik_starts(model.chain, model.lower, model.upper, rest, pos, rot, iters=400)
+    t = model.chain.forward(q.double())
+    assert (torch.linalg.norm(t[:, :3, 3].float() - pos, dim=-1) < 0.01).all()
+    cos = ((t[:, :3, :3].float() * rot).sum((-1, -2)) - 1) / 2
+    assert (cos > math.cos(0.1)).all(), cos
+
+
+# ---------------------------------------------------------------- Microwave Placing's program (Piper)
+MICROWAVE = "RoboSeek-MicrowavePlacing-v1"
+MICROWAVE_STEPS = ["grasp_handle", "open_door", "push_door", "grasp_onigiri", "place_onigiri"]
+
+
+def test_the_shipped_program_covers_every_step_of_microwave_placing_and_pulls_along_the_side_hinges_arc(tmp_path):
+    prog = load_program(program_for(MICROWAVE), MICROWAVE_STEPS, MICROWAVE)
+    assert [s.step for s in prog.stages if s.name in ("pull_along_arc", "push")] == ["open_door", "push_door"]
+    assert {s.step for s in prog.stages} == set(MICROWAVE_STEPS)
+    assert [s.name for s in prog.stages if s.end == "close"] == ["handle_grasp", "onigiri_grasp"]
+    assert [s.name for s in prog.stages if s.end == "open"] == ["lower"]
+    assert "before any roboseek figure was seen" in program_for(MICROWAVE).read_text()
+    ns = _program_names(program_for(MICROWAVE))
+    # hand-made: the closed door faces the robot (-x), the vertical bar at (0.37, -0.22, 0.15), the
+    # hinge 29 cm to its left (+y) and 3 cm behind; the opened handle 0.75 rad along the arc
+    f0 = torch.stack([torch.tensor([0.0, 0.0, -1.0]), torch.tensor([0.0, 1.0, 0.0]), torch.tensor([1.0, 0.0, 0.0])], -1)[None]
+    handle = torch.tensor([[0.37, -0.22, 0.15]])
+    hinge = handle + torch.tensor([[0.03, 0.29, 0.0]])
+
+    def at(angle):  # about -z: the free edge toward the robot
+        c, s = math.cos(angle), math.sin(angle)
+        r = torch.tensor([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        return hinge + (handle - hinge) @ r.T, (r @ f0[0])[None]
+
+    kp = {"handle": handle, "handle_open": at(0.75)[0], "push_end": torch.zeros(1, 3), "onigiri": torch.zeros(1, 3),
+          "plate": torch.zeros(1, 3)}
+    frame = {k: f0 for k in kp}
+    assert torch.allclose(ns["hinge"](kp, frame), hinge)
+    st, closed = prog.stage("pull_along_arc"), torch.zeros(1)
+    rewards = [float(st.reward(*at(a), kp, frame, closed)) for a in (0.0, 0.2, 0.4, 0.6, 0.75)]
+    assert rewards == sorted(rewards) and rewards[-1] - rewards[0] > 0.1, rewards
+    assert bool(st.done(*at(0.75), kp, frame, closed)) and not bool(st.done(*at(0.4), kp, frame, closed))
+    straight = (handle + torch.tensor([[-0.12, 0.0, 0.0]]), f0)  # pulled straight back: off the arc
+    assert float(st.reward(*straight, kp, frame, closed)) < float(st.reward(*at(0.4), kp, frame, closed))
+    # round the free edge: out on the robot's side of the opened door, then behind it
+    out, inner = ns["edge_point"](kp, frame, ns["EDGE_OUT"]), ns["edge_point"](kp, frame, -ns["EDGE_IN"])
+    door = ns["door_dir"](kp, frame)
+    normal = torch.linalg.cross(door, torch.tensor([[0.0, 0.0, 1.0]]), dim=-1)
+    assert float(((out - hinge) * normal).sum()) > 0 > float(((inner - hinge) * normal).sum())
+    assert float(((out - hinge) * door).sum()) > ns["DOOR_WIDTH"]  # past the free edge
+    bad = _write(tmp_path, program_for(MICROWAVE).read_text().replace("def done_push(", "def done_pushed("), "bad_mw.py")
+    with pytest.raises(ProgramError, match="bad_mw.py: function 'done_push' missing"):
+        load_program(bad, MICROWAVE_STEPS, MICROWAVE)

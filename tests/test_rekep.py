@@ -117,6 +117,8 @@ def test_the_frozen_drawer_program_loads_and_reads_the_grasp_state():
     (lambda d: (d / "stage4_subgoal_constraints.txt").unlink(), ["stage4_subgoal_constraints.txt", "no such file"]),
     (lambda d: _meta(d, grasp_keypoints=[0, -1]), ["metadata.json", "'grasp_keypoints'"]),
     (lambda d: _meta(d, release_keypoints=[-1, 7, -1, 1, -1, -1]), ["metadata.json", "'release_keypoints'", "7"]),
+    (lambda d: _meta(d, keypoints=[{"step": "grasp_handle", "object": "drawer", "tool": "lip"}] * 3),
+     ["metadata.json", "'keypoints', entry 0", "'tool'", "'lip'"]),
 ])
 def test_a_bad_program_is_refused_naming_file_and_function(tmp_path, edit, says):
     d = tmp_path / "prog"
@@ -229,7 +231,7 @@ def test_the_benchmark_cell_of_rekep_follows_its_program_content(tmp_path):
     assert ReKepMethod(program=d).config_digest(task) == conf["method_files_sha256"]  # by content
     (d / "stage2_subgoal_constraints.txt").write_text((d / "stage2_subgoal_constraints.txt").read_text().replace("0.15", "0.12"))
     assert ReKepMethod(program=d).config_digest(task) != conf["method_files_sha256"]
-    assert ReKepMethod().config_digest("RoboSeek-PourMilk-v1") is None  # no program for that task
+    assert ReKepMethod().config_digest("RoboSeek-DrawerPickOut-v1") is None  # no program for that task
 
 
 # ---------------------------------------------------------------- Oven Placing's program
@@ -319,3 +321,58 @@ def test_the_frozen_microwave_program_covers_every_step_and_its_first_subgoal_is
     T_new[:3, :3], T_new[:3, 3] = res.rot.as_matrix(), res.pos
     moved = transform_keypoints(T_new, kp, pr.movable, pr.T_now)[0]
     assert moved[0] < handle[0] - 0.15 and abs(moved[2] - handle[2]) < 1e-3  # toward the robot, level
+
+
+# ---------------------------------------------------------------- Pour Milk's program
+def test_the_frozen_pour_program_covers_every_step_tilts_the_held_cup_over_the_bowl_and_asks_for_the_lip():
+    """Hand-made: the cup held from its side, its lip 3.6 cm up and 3.4 cm toward the bowl from
+    the grasp point. Stage 1's sub-goal puts the hand on the cup; stage 3's (the pour) moves the
+    held cup, both of its keypoints with the hand, so that the lip is over the bowl and 4 cm below
+    the grasp point: a tilt past the horizontal, written as keypoint heights."""
+    from types import SimpleNamespace
+
+    from baselines.rekep.method import PROGRAM_FOR_TASK, _Trial
+    from roboseek_ms.tasks.steps import TaskStep
+
+    assert PROGRAM_FOR_TASK["RoboSeek-PourMilk-v1"] == "pour_milk"
+    prog = load_program(program_dir("pour_milk"))
+    assert [s.judged_step for s in prog.stages] == ["grasp_cup", "pour", "pour", "pour"]
+    assert [s.grasp_keypoint for s in prog.stages] == [0, -1, -1, -1]
+    assert [s.release_keypoint for s in prog.stages] == [-1] * 4  # the task ends with the cup held
+    assert [(k["step"], k["object"], k.get("tool", False)) for k in prog.keypoints] == [
+        ("grasp_cup", "cup", False), ("pour", "cup", True), ("pour", "bowl", False)]
+    assert "before any roboseek or" in (program_dir("pour_milk") / "README.md").read_text()
+    # the lip is asked of the prior as the pour's tool point (the cup's lip), as the executor asks it
+    pour = TaskStep("pour", "bowl", "inside", "closed", reward=lambda e: 0, success=lambda e: 0, tool=("cup", "lip"))
+    q = _Trial.query(SimpleNamespace(steps={"pour": pour}), prog.keypoints[1])
+    assert (q.name, q.object, q.keypoint, q.tool) == ("pour:tool", "cup", "lip", None)
+    assert _Trial.query(SimpleNamespace(steps={"pour": pour}), prog.keypoints[2]) is pour
+    cup = np.array([0.475, -0.10, 0.054])
+    kp = np.array([cup, cup + [0.0, 0.034, 0.036], [0.55, 0.15, 0.033]])
+    budget = SolverBudget(subgoal_maxfun=300, local_maxiter=60)
+    pr = _problem(tcp_pos=np.array([0.30, -0.05, 0.25]), keypoints=kp, movable=np.zeros(3, bool),
+                  subgoal_constraints=prog.stages[0].subgoal, is_grasp_stage=True)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    assert np.linalg.norm(res.pos - cup) <= 1e-3
+    prog.grasp_state["cup"] = True
+    z = np.array([0.475, -0.10, 0.0]) / np.linalg.norm([0.475, -0.10])  # the side grasp: approach level, x down
+    side = Rotation.from_matrix(np.stack([[0.0, 0.0, -1.0], np.cross(z, [0.0, 0.0, -1.0]), z], -1))
+    held = np.array([True, True, False])
+    st = prog.stages[2]
+    assert st.path[0](cup, kp) == 0.0  # held
+    pr = Problem(cup, side, kp, held, subgoal_constraints=st.subgoal, path_constraints=st.path)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    moved = transform_keypoints(pose(res), kp, held, pr.T_now)
+    assert moved[0][2] - moved[1][2] >= 0.04 - 1e-3  # the lip below the grasp point: tilted
+    assert np.linalg.norm(moved[1][:2] - kp[2][:2]) <= 0.05  # over the bowl
+    assert np.allclose(moved[2], kp[2])
+    upright = side.as_matrix()[:, 0] @ [0.0, 0.0, -1.0]
+    assert upright > 0.99 and res.rot.as_matrix()[:, 0] @ [0.0, 0.0, -1.0] < 0.0  # the hand turned past level
+
+
+def pose(res) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = res.rot.as_matrix(), res.pos
+    return T

@@ -8,8 +8,8 @@ left edge, the vertical handle bar about 29 cm from the hinge and 3 cm off the d
 about 33 cm wide: the task designer's nominal plan every method is given; pull the door by its
 handle to about 0.75 rad, let go, come round its free edge and push it on past a right angle from
 its inner side; grab the onigiri inside, back out, put it on the plate; the step table's names,
-gripper modes and keypoint names), the way the VLM is asked to, and frozen before any roboseek
-figure was seen. It is loaded by ``baselines.iker.program`` into a namespace holding only
+gripper modes and keypoint names), the way the VLM is asked to, and frozen
+before any roboseek figure was seen. It is loaded by ``baselines.iker.program`` into a namespace holding only
 ``torch`` and the names defined here.
 
 Conventions as in ``drawer_placing.py``: ``kp[name]`` [N, 3] and ``frame[name]`` [N, 3, 3]

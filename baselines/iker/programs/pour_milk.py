@@ -6,8 +6,8 @@ keypoints, the end-effector pose and the gripper state. No VLM wrote it: it was 
 once, from the task's description alone (a cup of milk, about 7 cm across and 9 cm tall, and a
 bowl beside it on the table; grasp the cup from its side, carry it upright over the bowl, tilt it
 about its lip so that the milk runs into the bowl, hold, bring it upright again; the step table's
-names, gripper modes and keypoint names), the way the VLM is asked to, and frozen before any
-roboseek figure was seen. It is loaded by ``baselines.iker.program`` into a namespace holding only
+names, gripper modes and keypoint names), the way the VLM is asked to, and frozen
+before any roboseek figure was seen. It is loaded by ``baselines.iker.program`` into a namespace holding only
 ``torch`` and the names defined here.
 
 Conventions as in ``drawer_placing.py``: ``kp[name]`` [N, 3] and ``frame[name]`` [N, 3, 3]
