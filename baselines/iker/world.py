@@ -69,10 +69,14 @@ TASK_WORKSPACE = {
     # about the lip (the hand turned 2 rad over the bowl) then led anywhere in the workspace
     "RoboSeek-PourMilk-v1": {"side": ((0.42, -0.17, 0.03), (0.53, -0.03, 0.08)),
                              "down": ((0.49, 0.08, 0.0), (0.61, 0.22, 0.06))},
-    # Microwave Placing (Piper): the plate lies on the table at about (0.20, -0.35), nearer the
-    # base than the task-agnostic box for what lies on the table (from 0.35 m out): its keypoint
-    # had never been drawn where the trial perceives it (the task's description)
-    "RoboSeek-MicrowavePlacing-v1": {"down": ((0.14, -0.43, 0.0), (0.27, -0.27, 0.04))},
+    # Microwave Placing (Piper; the task's description): the plate lies on the table at about
+    # (0.20, -0.35), nearer the base than the task-agnostic box for what lies on the table (from
+    # 0.35 m out), so its keypoint had never been drawn where a trial perceives it; the door's
+    # front 0.40 m out, its hinge 7 cm to the base's left and the bar near the free edge (y about
+    # -0.22), the onigiri inside near the front on that side: in the task-agnostic front_across
+    # box the bar lay anywhere across the base's front and the door's arc 30 cm to its left
+    "RoboSeek-MicrowavePlacing-v1": {"down": ((0.14, -0.43, 0.0), (0.27, -0.27, 0.04)),
+                                     "front_across": ((0.32, -0.30, 0.02), (0.52, -0.10, 0.22))},
 }
 """Per task, boxes replacing ``WORKSPACE``'s (by orientation rule) where its layout lies outside."""
 SIDE_YAW = 0.6
