@@ -22,6 +22,7 @@ from roboseek_ms.perception import (
     project,
     viewing_ray,
 )
+from roboseek_ms.perception.camera import PerceptionFailure
 from roboseek_ms.reconstruct.capture import (
     CaptureConfig,
     DepthNoise,
@@ -268,9 +269,10 @@ def test_oracle_bad_input(view):
     with pytest.raises(ValueError, match=r"no keypoint 'spout'; keypoints: \['grasp'\]"):
         NoisyOracle({"grasp": TRUE}).propose(view, ["spout"])
     far = np.array([0.0, -1.5, 0.0])  # in front of the camera, far to its side
-    with pytest.raises(ValueError, match=r"keypoint prior: pixel .* lies outside the 640x480 image .*'far'.* out of view"):
+    # out of view: a perception failure (the harness ends the trial as failed, the evaluation goes on)
+    with pytest.raises(PerceptionFailure, match=r"keypoint prior: pixel .* lies outside the 640x480 image .*'far'.* out of view"):
         NoisyOracle({"far": far}).propose(view, ["far"])
-    with pytest.raises(ValueError, match="lies behind the camera"):
+    with pytest.raises(PerceptionFailure, match="lies behind the camera"):
         NoisyOracle({"back": view.center + [0.5, 0.0, 0.5]}).propose(view, ["back"])
     with pytest.raises(ValueError, match="wrong_part_prob must be in"):
         NoisyOracle({"grasp": TRUE}, wrong_part_prob=1.5)

@@ -45,6 +45,7 @@ import numpy as np
 from roboseek_ms.perception.camera import (  # noqa: F401  (camera geometry, imported from here before)
     CameraView,
     PerceptionError,
+    PerceptionFailure,
     _fmt_px,
     lift,
     pixel_index,
@@ -179,12 +180,15 @@ class NoisyOracle(KeypointPrior):
                 raise PerceptionError("NoisyOracle: image mode needs a view (or set noise_3d for the 3-D mode)")
             uv0, z = project(target, view)
             what = f"distractor of keypoint {name!r}" if wrong else f"keypoint {name!r}"
+            # a keypoint out of the image (an object knocked off the table, then looked for again)
+            # is nothing the VLM stand-in can point at: a perception failure, which ends the
+            # trial as failed, not the evaluation
             if z <= 0:
-                raise PerceptionError(f"keypoint prior: {what} at {np.round(target, 4).tolist()} lies behind the camera")
+                raise PerceptionFailure(f"keypoint prior: {what} at {np.round(target, 4).tolist()} lies behind the camera")
             try:
                 pixel_index(uv0, view)
             except PerceptionError as e:
-                raise PerceptionError(f"{e} ({what} at {np.round(target, 4).tolist()} is out of view)") from None
+                raise PerceptionFailure(f"{e} ({what} at {np.round(target, 4).tolist()} is out of view)") from None
             uv = uv0 + self.rng.normal(0.0, self.pixel_noise, 2)
             eps = 1e-6
             lo = np.array([view.pixel_center - 0.5, view.pixel_center - 0.5])
