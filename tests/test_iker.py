@@ -477,3 +477,16 @@ def test_the_shipped_program_covers_every_step_of_microwave_placing_and_pulls_al
     bad = _write(tmp_path, program_for(MICROWAVE).read_text().replace("def done_push(", "def done_pushed("), "bad_mw.py")
     with pytest.raises(ProgramError, match="bad_mw.py: function 'done_push' missing"):
         load_program(bad, MICROWAVE_STEPS, MICROWAVE)
+
+
+def test_the_policy_input_is_as_wide_as_the_robots_arm():
+    """The Piper's 6 joints, not the Gen3's 7: IKER's policies for the Piper had been built one
+    input too wide and its training stopped at the first step (Microwave Placing)."""
+    from baselines.iker.world import obs_dim, observation
+
+    for dof in (6, 7):
+        rot = torch.eye(3).expand(2, 3, 3)
+        obs = observation(torch.zeros(2, dof), torch.zeros(2, 3), rot, [torch.zeros(2, 3)], [rot], torch.ones(2),
+                          torch.zeros(dof), torch.ones(dof))
+        assert obs.shape == (2, obs_dim(1, dof))
+    assert obs_dim(1, 6) != obs_dim(1, 7)

@@ -163,10 +163,11 @@ class IKERMethod:
 
     def _load(self, weights: dict, robot: str) -> None:
         self.policies = {}
+        dof = robot_model(robot).chain.dof
         for st in self.program.stages:
             if st.name not in weights:
                 continue
-            p = StagePolicy(obs_dim(len(st.observe)), self.train_cfg.hidden, self.train_cfg.init_log_std)
+            p = StagePolicy(obs_dim(len(st.observe), dof), self.train_cfg.hidden, self.train_cfg.init_log_std)
             p.load_state_dict(weights[st.name])
             p.eval()
             self.policies[st.name] = p

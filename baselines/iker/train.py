@@ -97,7 +97,7 @@ class StagePolicy(nn.Module):
 def train_stage(world: StageWorld, cfg: TrainConfig, policy: StagePolicy | None = None) -> tuple[StagePolicy, dict]:
     """PPO on ``world`` for ``cfg.steps_per_stage`` env steps; returns the policy and its history."""
     torch.manual_seed(cfg.seed)
-    policy = policy or StagePolicy(obs_dim(len(world.stage.observe)), cfg.hidden, cfg.init_log_std)
+    policy = policy or StagePolicy(obs_dim(len(world.stage.observe), world.n), cfg.hidden, cfg.init_log_std)
     pcfg = PPOConfig(num_steps=cfg.num_steps, num_epochs=cfg.num_epochs, num_minibatches=cfg.num_minibatches,
                      gamma=cfg.gamma, lr=cfg.lr, target_kl=0.05)
     ppo = PPO(policy, pcfg, world.num_envs, {"obs": (policy.in_dim,)}, ACTION_DIM, seed=cfg.seed)

@@ -109,7 +109,7 @@ def observation(q: torch.Tensor, ee_pos: torch.Tensor, ee_rot: torch.Tensor, kps
                 gripper: torch.Tensor, rest: torch.Tensor, half_range: torch.Tensor) -> torch.Tensor:
     """The policy's input from what the real robot has: its joints, the TCP (own FK), the gripper
     state and the stage's keypoints (positions [N, 3] and frames [N, 3, 3], world) relative to the
-    TCP. [N, 15 + 9 K]."""
+    TCP. [N, 8 + dof + 9 K]."""
     rt = ee_rot.transpose(-1, -2).float()
     parts = [((q.float() - rest) / half_range).clamp(-3, 3), ee_rot[..., :, 0].float(), ee_rot[..., :, 1].float(),
              ee_pos[:, 2:3].float() * POS_SCALE, gripper.float()[:, None]]
@@ -120,8 +120,10 @@ def observation(q: torch.Tensor, ee_pos: torch.Tensor, ee_rot: torch.Tensor, kps
     return torch.cat(parts, -1)
 
 
-def obs_dim(num_keypoints: int) -> int:
-    return 15 + 9 * num_keypoints
+def obs_dim(num_keypoints: int, dof: int = 7) -> int:
+    """:func:`observation`'s width for ``num_keypoints`` and an arm of ``dof`` joints (the Gen3's
+    7, the Piper's 6)."""
+    return 8 + dof + 9 * num_keypoints
 
 
 def _rule_frame(rule: str, b: int, gen: torch.Generator) -> torch.Tensor:
