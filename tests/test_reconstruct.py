@@ -32,7 +32,7 @@ from roboseek_ms.reconstruct.capture import (
     render_capture,
     write_capture,
 )
-from roboseek_ms.reconstruct.fusion import FusionConfig, segment, tsdf_fuse, tsdf_mesh
+from roboseek_ms.reconstruct.fusion import FusionConfig, estimate_table_plane, ransac_plane, segment, tsdf_fuse, tsdf_mesh
 from roboseek_ms.reconstruct.import_mesh import import_mesh
 from roboseek_ms.reconstruct.metrics import joint_errors, sample_mesh, sample_parts_surface, surface_metrics
 from roboseek_ms.reconstruct.package import AssetSpec, LinkSpec, link_poses, read_package, write_package
@@ -246,6 +246,36 @@ def test_two_state_prismatic_estimate(drawer_captures):
     err = joint_errors(est.as_dict(), ground_truth_joint(drawer_captures[1]))
     assert est.type == "prismatic" and err["axis_error_deg"] < 2.0, err
     assert abs(est.value - 0.12) < 0.005, est.value
+
+
+def test_reconstruction_of_one_capture_is_the_same_on_every_run(drawer_captures):
+    # open3d's parallel hash maps list the fused surface (and the down-sampled table points) in another
+    # order on each run; the joint's subsample and the table's RANSAC used to follow that order
+    a, _ = estimate_joint(*drawer_captures)
+    b, _ = estimate_joint(*drawer_captures)
+    assert np.array_equal(a.axis, b.axis) and np.array_equal(a.origin, b.origin) and a.value == b.value
+    cap = load_capture(drawer_captures[0])
+    p1, p2 = estimate_table_plane(cap, FusionConfig()), estimate_table_plane(cap, FusionConfig())
+    assert np.array_equal(p1.normal, p2.normal) and p1.offset == p2.offset
+    m1 = tsdf_mesh(tsdf_fuse(cap, FusionConfig()))
+    m2 = tsdf_mesh(tsdf_fuse(cap, FusionConfig()))
+    assert np.array_equal(m1.vertices, m2.vertices) and np.array_equal(m1.faces, m2.faces)
+
+
+def test_ransac_plane_finds_the_plane_whatever_the_point_order():
+    rng = np.random.default_rng(3)
+    n_true = np.array([0.05, -0.02, 1.0]) / np.linalg.norm([0.05, -0.02, 1.0])
+    on = rng.uniform(-0.5, 0.5, (3000, 3))
+    on -= np.outer(on @ n_true - 0.01, n_true)  # n.p = 0.01
+    on += rng.normal(0, 0.001, on.shape)
+    off = rng.uniform(-0.5, 0.5, (2000, 3))
+    pts = np.concatenate([on, off])
+    n, d, count = ransac_plane(pts, 0.004, 300, seed=0)
+    assert abs(abs(n @ n_true) - 1) < 1e-4 and abs(abs(d) - 0.01) < 1e-3
+    assert 2900 <= count <= 3300
+    n2, d2, _ = ransac_plane(pts, 0.004, 300, seed=0)
+    assert np.array_equal(n, n2) and d == d2
+    assert ransac_plane(pts[:2], 0.004) is None
 
 
 def test_template_fit_from_one_capture(drawer_captures):

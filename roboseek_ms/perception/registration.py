@@ -121,6 +121,8 @@ def register(model: PackageModel, view: CameraView, seed_point: np.ndarray, keyp
                               f"{np.round(seed_point, 3).tolist()}")
     scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near))
     scene = scene.voxel_down_sample(0.006)
+    sp = np.asarray(scene.points)  # a fixed order: open3d's down-sampling lists them differently each run
+    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sp[np.lexsort(sp.T[::-1])]))
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
     target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=30))
     k = model.keypoint(keypoint_names)

@@ -40,6 +40,10 @@ class FusionConfig:
     plane_threshold: float = 0.004
     cluster_eps: float = 0.012
     min_object_points: int = 200
+    ransac_iters: int = 1000
+    ransac_seed: int = 0
+    """The table plane's RANSAC: its own seeded sampler over points in a fixed order (open3d's
+    ``segment_plane`` and ``voxel_down_sample`` gave another plane on every run of the same capture)."""
     above_table: float = 0.006
     """Points this far above the table plane are object candidates (unmasked captures)."""
     max_object_size: float = 0.75
@@ -104,6 +108,46 @@ def _o3d_points(pts: np.ndarray):
     return pc
 
 
+def canonical_order(pts: np.ndarray) -> np.ndarray:
+    """Points sorted by (x, y, z): open3d's parallel hash maps return them in another order each run,
+    and every seeded subsample or clustering downstream depends on the order."""
+    pts = np.asarray(pts)
+    return pts[np.lexsort(pts.T[::-1])] if len(pts) else pts
+
+
+def ransac_plane(pts: np.ndarray, threshold: float, iters: int = 1000, seed: int = 0, batch: int = 100):
+    """The plane with the most points within ``threshold`` (3-point RANSAC, seeded), refitted by least
+    squares on its inliers. Returns (unit normal, d, inlier count) with n.p + d = 0, or None."""
+    pts = np.asarray(pts, float)
+    if len(pts) < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    best_n, best = None, -1
+    for start in range(0, iters, batch):
+        k = min(batch, iters - start)
+        tri = pts[rng.integers(0, len(pts), (k, 3))]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.linalg.norm(n, axis=1)
+        ok = norm > 1e-12
+        if not ok.any():
+            continue
+        n, p0 = n[ok] / norm[ok, None], tri[ok, 0]
+        d = -(n * p0).sum(1)
+        counts = (np.abs(pts @ n.T + d) < threshold).sum(0)
+        i = int(np.argmax(counts))
+        if counts[i] > best:
+            best, best_n = int(counts[i]), (n[i], d[i])
+    if best_n is None:
+        return None
+    inl = pts[np.abs(pts @ best_n[0] + best_n[1]) < threshold]
+    c = inl.mean(0)
+    n = np.linalg.svd(inl - c, full_matrices=False)[2][-1]
+    if n @ best_n[0] < 0:
+        n = -n
+    d = -float(n @ c)
+    return n, d, int((np.abs(pts @ n + d) < threshold).sum())
+
+
 def estimate_table_plane(cap: Capture, cfg: FusionConfig, exclude: list | None = None) -> Plane | None:
     pts = []
     for i, f in enumerate(cap.frames):
@@ -112,13 +156,11 @@ def estimate_table_plane(cap: Capture, cfg: FusionConfig, exclude: list | None =
     pts = np.concatenate(pts)
     if len(pts) < 100:
         return None
-    pc = _o3d_points(pts).voxel_down_sample(cfg.voxel_size * 2)
-    model, inliers = pc.segment_plane(cfg.plane_threshold, 3, 1000, probability=0.99999)
-    if len(inliers) < 0.2 * len(pc.points):
+    pts = canonical_order(np.asarray(_o3d_points(pts).voxel_down_sample(cfg.voxel_size * 2).points))
+    fit = ransac_plane(pts, cfg.plane_threshold, cfg.ransac_iters, cfg.ransac_seed)
+    if fit is None or fit[2] < 0.2 * len(pts):
         return None
-    n, d = np.asarray(model[:3], float), float(model[3])
-    s = np.linalg.norm(n)
-    n, d = n / s, d / s
+    n, d, _ = fit
     eye = np.mean([f.cam_to_world[:3, 3] for f in cap.frames], 0)
     if n @ eye + d < 0:
         n, d = -n, -d
@@ -184,7 +226,8 @@ def _segment_by_clustering(cap: Capture, cfg: FusionConfig) -> tuple[list[Segmen
                            f"frames/<id>.mask.png to say where the objects are")
     pts = np.concatenate([backproject(f.depth, cap.K, f.cam_to_world, stride=2) for f in cap.frames])
     h = pts @ plane.normal + plane.offset
-    cand = _o3d_points(pts[h > cfg.above_table]).voxel_down_sample(cfg.voxel_size)
+    cand = _o3d_points(canonical_order(np.asarray(
+        _o3d_points(pts[h > cfg.above_table]).voxel_down_sample(cfg.voxel_size).points)))
     if len(cand.points) < cfg.min_object_points:
         raise CaptureError(f"{cap.root}: no object above the table plane ({len(cand.points)} points above it, fewer "
                            f"than FusionConfig.min_object_points = {cfg.min_object_points})")
@@ -252,10 +295,17 @@ def tsdf_mesh(vbg, weight_threshold: float = 1.0):
     if len(m.triangles) == 0:
         return None
     m.compute_vertex_normals()
+    # vertices and faces in a fixed order: the grid's parallel hash map lists them differently on each run
+    v = np.asarray(m.vertices)
+    order = np.lexsort(v.T[::-1])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    f = rank[np.asarray(m.triangles)]
+    f = f[np.lexsort(np.sort(f, 1).T[::-1])]
     colors = np.asarray(m.vertex_colors)
-    tm = trimesh.Trimesh(np.asarray(m.vertices), np.asarray(m.triangles), process=False,
-                         vertex_colors=(np.clip(colors, 0, 1) * 255).astype(np.uint8) if len(colors) else None)
-    tm.vertex_normals_o3d = np.asarray(m.vertex_normals)
+    tm = trimesh.Trimesh(v[order], f, process=False,
+                         vertex_colors=(np.clip(colors[order], 0, 1) * 255).astype(np.uint8) if len(colors) else None)
+    tm.vertex_normals_o3d = np.asarray(m.vertex_normals)[order]
     return tm
 
 
