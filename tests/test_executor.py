@@ -78,7 +78,14 @@ def test_transitions_let_go_before_a_new_grasp_and_lift_before_carrying():
     env = _fake_env((0.7, 0.0, 0.16))
     w = ex.transition(_step("release"), _step("closed"), *env)
     assert w[0].gripper == ex.OPEN and float(w[0].pos[0, 2]) == pytest.approx(0.16 + ex.BACK_OFF)
+    # ... then, a top-down release, up to RISE above it (clear of the drawer's front) before moving on
+    assert [float(x.pos[0, 2]) for x in w[1:]] == pytest.approx([0.16 + ex.RISE] * 2, abs=1e-6)
+    assert all(torch.allclose(x.pos[0, :2], torch.tensor([0.7, 0.0])) for x in w)
     assert w[-1].gripper == ex.CLOSED and w[-1].hold > 0
+    # a side release backs off along its approach only (rising there would hit what is above)
+    env = _fake_env((0.46, 0.0, 0.09), horizontal[0].tolist())
+    w = ex.transition(_step("release"), _step("closed"), *env)
+    assert len(w) == 2 and float(w[-1].pos[0, 2]) == pytest.approx(0.09, abs=1e-6)
 
 
 def test_free_space_moves_go_level_then_down_and_stay_in_short_pieces():

@@ -177,9 +177,17 @@ def transition(previous, step, tcp_p: torch.Tensor, tcp_q: torch.Tensor, pos_nex
             lift = torch.cat([lift[:, :2], torch.maximum(lift[:, 2:], pos_next[:, 2:].to(p.device) + RELEASE_HEIGHT)], -1)
         return interpolate(p, q, lift, q, CLOSED, pieces=2)
     if previous.gripper == "release":  # away from what was put down
-        w = [Waypoint(p + BACK_OFF * back, q, OPEN, 0.02, 40)]
+        b = p + BACK_OFF * back
+        w = [Waypoint(b, q, OPEN, 0.02, 40)]
+        # a top-down release (into a drawer's tray) rises clear before the hand moves on: level at
+        # the release height the pads (19 mm below the TCP) caught the drawer's front panel and
+        # dragged it 16-24 mm further open, where the push then came down on it (measured, seed 20003)
+        top = torch.acos((back * up).sum(-1).clamp(-1, 1)) < SIDE_GRASP_ANGLE
+        if bool(top.all()):
+            b = b + (RISE - BACK_OFF) * up
+            w.append(Waypoint(b, q, OPEN, 0.02, 30))
         if step.gripper == "closed":
-            w.append(Waypoint(p + BACK_OFF * back, q, CLOSED, hold=GRIP_STEPS // 2))
+            w.append(Waypoint(b, q, CLOSED, hold=GRIP_STEPS // 2))
         return w
     return []
 
