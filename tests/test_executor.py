@@ -271,3 +271,49 @@ def test_the_ik_reachers_gain_is_stable_under_its_design_latency(latency):
     assert latency <= MAX_LATENCY
     assert final_error(stable_gain()) < 1e-3
     assert final_error(stable_gain(latency, margin=1.05)) > 1.0
+
+
+class _BlockedArm:
+    """A robot whose TCP moves 5 mm per control step toward the reacher's target, stopped by a wall
+    at x = ``wall`` (a shut drawer), and the reacher that asks it to."""
+
+    def __init__(self, wall: float):
+        from types import SimpleNamespace
+
+        self.num_envs, self.wall, self.facts = 1, wall, SimpleNamespace(gripper_min=0.0)
+        self.p, self.target = torch.tensor([[0.40, 0.0, 0.13]]), None
+
+    def tcp_pose(self):
+        return self.p.clone(), DOWN.clone()
+
+    def gripper_opening(self):
+        return torch.zeros(1)
+
+    def command(self, arm, grip):
+        step = self.target - self.p
+        self.p = self.p + step * (0.005 / torch.linalg.norm(step).clamp(min=0.005))
+        self.p[:, 0] = self.p[:, 0].clamp(max=self.wall)
+
+    def reset(self):
+        pass
+
+    def arm_action(self, robot, pos, quat):
+        self.target = pos
+        return torch.zeros(1, 6)
+
+
+def test_a_push_end_past_what_stops_the_hand_ends_once_the_hand_is_blocked():
+    from roboseek_ms.execute.runner import run_waypoints
+
+    end = torch.tensor([[0.53, 0.0, 0.13]])  # 3 cm past the wall
+    for stall, want in ((8, (20, 40)), (0, (50, 50))):
+        arm = _BlockedArm(wall=0.50)
+        r = run_waypoints(arm, [ex.Waypoint(end, DOWN, ex.CLOSED, 0.005, 50, stall=stall)], arm,
+                          torch.ones(1, dtype=torch.bool), budget=200)
+        # 20 steps to the wall, then ``stall`` steps gaining nothing; without it the waypoint's 50
+        assert want[0] <= int(r["steps"][0]) <= want[1], (stall, int(r["steps"][0]))
+    # a hand that keeps gaining is not cut short
+    arm = _BlockedArm(wall=1.0)
+    r = run_waypoints(arm, [ex.Waypoint(end, DOWN, ex.CLOSED, 0.005, 50, stall=8)], arm,
+                      torch.ones(1, dtype=torch.bool), budget=200)
+    assert float(torch.linalg.norm(arm.p - end)) <= 0.005

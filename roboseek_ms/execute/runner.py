@@ -18,7 +18,7 @@ from typing import Callable
 import torch
 
 from roboseek_ms.execute.robot import RobotView
-from roboseek_ms.tasks.motion import OPEN, Waypoint, free_space_path, step_motion, transition
+from roboseek_ms.tasks.motion import OPEN, STALL_GAIN, Waypoint, free_space_path, step_motion, transition
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import quat_angle, quat_to_matrix
 
@@ -73,7 +73,8 @@ class StepOutcome:
 def run_waypoints(robot: RobotView, waypoints: list[Waypoint], reacher, active: torch.Tensor, budget: int,
                   on_step: Callable | None = None) -> dict:
     """Drive every active env through ``waypoints``; an env stops at its last waypoint, when a
-    grasp hold finds the fingers stopped on something, or after ``budget`` control steps.
+    grasp hold finds the fingers stopped on something, or after ``budget`` control steps. A
+    waypoint with ``stall`` also ends where the TCP stops gaining on it (blocked).
     Returns per-env ``steps``, ``held`` and ``actuator_steps``."""
     n = robot.num_envs
     seg = torch.zeros(n, dtype=torch.long)
@@ -91,6 +92,8 @@ def run_waypoints(robot: RobotView, waypoints: list[Waypoint], reacher, active: 
     closed = robot.facts.gripper_min
     grip_prev = robot.gripper_opening().cpu()
     closing = torch.zeros(n, dtype=torch.bool)  # the fingers have begun to move in this hold
+    best = torch.full((n,), float("inf"))  # a stalling waypoint: the closest the TCP came to it ...
+    since = torch.zeros(n, dtype=torch.long)  # ... and the control steps since it last gained STALL_GAIN
     while running.any():
         idx = seg.clamp(max=last)
         starting = (in_seg == 0) & running
@@ -138,9 +141,17 @@ def run_waypoints(robot: RobotView, waypoints: list[Waypoint], reacher, active: 
                 if w.grasp and reached[e]:
                     held[e] = float(grip_now[e]) - closed > HELD_OPENING
             else:
-                there = bool(torch.linalg.norm(tcp_p[e] - pos[e]) <= w.tol)
+                d = float(torch.linalg.norm(tcp_p[e] - pos[e]))
+                there = d <= w.tol
                 turned = float(quat_angle(tcp_q[e], w.quat[e].cpu().to(tcp_q.dtype))) <= w.rot_tol
-                reached[e] = (there and turned) or in_seg[e] >= w.max_steps or bool(skip[e])
+                blocked = False
+                if w.stall > 0:
+                    if in_seg[e] == 1 or d < best[e] - STALL_GAIN:
+                        best[e], since[e] = d, 0
+                    else:
+                        since[e] += 1
+                    blocked = bool(since[e] >= w.stall)
+                reached[e] = (there and turned) or in_seg[e] >= w.max_steps or bool(skip[e]) or blocked
         grip_prev = grip_now
         closing &= ~reached
         seg = torch.where(reached & running, seg + 1, seg)

@@ -36,6 +36,7 @@ SIDE_GRASP_ANGLE = 0.5  # rad: a released grasp whose approach is this far off t
 SIDE_RISE = 0.10  # m up, holding the orientation, after backing off a side grasp
 TURN_PIECES = 6  # ... then the turn to the next grasp's orientation, in place, in this many pieces
 APPROACH_PIECES = 4  # the last APPROACH_BACKOFF before a grasp goes along the axis in this many pieces
+STALL_GAIN = 0.002  # m: a stalling waypoint's TCP that gains less than this on its target is blocked
 FREE_SPACE_PIECE = 0.08  # m: free-space moves go along a line, in pieces of at most this
 
 
@@ -60,6 +61,9 @@ class Waypoint:
     grasp: bool = False
     """A closing hold that ends as soon as the fingers stop closing (something is held), by the
     robot's own gripper reading; ``hold`` is then the most it waits."""
+    stall: int = 0
+    """> 0: a push's end, past where what is pushed stops: the waypoint ends once the TCP (own FK)
+    has come no closer than ``STALL_GAIN`` for this many control steps (it is blocked there)."""
 
 
 def approach_axis(quat: torch.Tensor) -> torch.Tensor:

@@ -23,6 +23,9 @@ SPEC = TaskSpec(ENV_ID, objects=("drawer_cabinet", "banana"), robots=("kinova_ge
                 capture={"drawer_cabinet": {"qpos": {"drawer_joint": 0.15}, "template": "drawer"}})
 PUSH_HEIGHT = 0.05  # m above the handle where close_drawer pushes the front
 PUSH_PIECE = 0.04  # m: close_drawer's push goes along a line in pieces of at most this
+PUSH_STALL = 8  # control steps: the push's end (3 cm past where the carcass stops the drawer) ends
+# once the hand gains nothing on it this long; held against the shut drawer, the actuator's hand
+# drifted down and back and pulled the drawer open again (measured, seed 20014)
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 # The derived steps' nominal offsets, in the handle grasp's TCP frame (z into the drawer, y up,
 # x = y cross z): the pull 15 cm back; the push from 5 cm above the handle and 3 cm in (the front
@@ -37,8 +40,8 @@ def push_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Way
     """close_drawer's waypoints for a keypoint ``pos`` (the front where it is when closed), from
     what the robot did: the drawer opens along the handle grasp's approach axis reversed, and the
     front is now where the pull left the hand. Over the front and in front of it (robot side), down
-    in front of it, then through the keypoint to a little past it (the carcass stops the drawer),
-    fingers closed."""
+    in front of it, then through the keypoint to a little past it (the carcass stops the drawer;
+    the push ends where the hand is blocked), fingers closed."""
     g, o = memory["grasp_handle"], memory["open_drawer"]
     axis = -approach_axis(g.tcp_quat.to(pos))  # the opening direction, toward the robot
     pulled = ((o.tcp_pos.to(pos) - g.tcp_pos.to(pos)) * axis).sum(-1, keepdim=True).clamp(min=0.0)
@@ -47,7 +50,7 @@ def push_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Way
     start, end = face + 0.045 * axis, pos - 0.03 * axis
     return [Waypoint(face + 0.07 * axis + 0.08 * up, quat, CLOSED, 0.02, 50),
             Waypoint(start, quat, CLOSED, 0.01, 30), *line(start, end, quat, CLOSED, PUSH_PIECE)[:-1],
-            Waypoint(end, quat, CLOSED, 0.005, 50)]
+            Waypoint(end, quat, CLOSED, 0.005, 50, stall=PUSH_STALL)]
 
 
 def _part(e, which: str):
