@@ -256,6 +256,44 @@ def test_the_cup_grasp_closes_level_across_a_diameter_within_the_2f85_stroke(see
     assert kp["position"][2] < spec.keypoints["rim"]["position"][2]
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_the_brush_grasp_closes_across_a_raised_handle_with_the_gen3_pads_clear_of_the_table(seed):
+    """The library fix for Barbecue (tasks.md, 4.5): the Gen3's 2F-85 pads are 38 mm long and
+    centred on the TCP, so a top-down grasp of the old brush's handle, 8 mm thick and lying flat,
+    stopped 19 mm up with the pads on the table. The handle now rises behind the ferrule: at the
+    ``grasp`` the fingers close level across it (the TCP's y level and across the brush), the
+    handle spans the TCP's height, its width leaves the 85 mm stroke at least 10 mm to spare
+    everywhere under the pads, the pads end at least 5 mm over the table, and the grasp lies within
+    1.5 cm of the centre of mass (held at the handle's far end the brush turned in the hand)."""
+    import trimesh
+
+    from roboseek_ms.agents.facts import ROBOTIQ_2F85_PAD_SIZE, ROBOTIQ_2F85_STROKE
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    spec = make_object("basting_brush", seed)
+    kp = spec.keypoints["grasp"]
+    gx, gy, gz = kp["position"]
+    R = quat_to_matrix(torch.tensor([kp["orientation"]], dtype=torch.float64))[0]
+    closing, approach = R[:, 1], R[:, 2]
+    assert abs(float(closing[2])) < 1e-9 and abs(float(closing[0])) < 1e-9, f"seed {seed}: closing {closing.tolist()}"
+    assert float(approach[2]) == pytest.approx(-1.0), f"seed {seed}: the approach {approach.tolist()} is not top-down"
+    pad_w, _, pad_l = ROBOTIQ_2F85_PAD_SIZE
+    assert gz - pad_l / 2 >= 0.005, f"seed {seed}: the pads end {(gz - pad_l / 2) * 1e3:.1f} mm over the table"
+    mesh = trimesh.util.concatenate(spec.links[0].parts)
+    for x in np.linspace(gx - pad_w / 2, gx + pad_w / 2, 5):  # across the pads' width
+        sec = mesh.section(plane_origin=[x, 0, 0], plane_normal=[1, 0, 0])
+        assert sec is not None, f"seed {seed}: nothing under the pads at x {x:.3f}"
+        v = np.asarray(sec.vertices)
+        width = float(v[:, 1].max() - v[:, 1].min())
+        assert 0.01 <= width <= ROBOTIQ_2F85_STROKE - 0.010, f"seed {seed}: {width * 1e3:.1f} mm across at x {x:.3f}"
+        assert v[:, 2].min() > gz - pad_l / 2 and v[:, 2].max() < gz + pad_l / 2, f"seed {seed}: the pads miss it"
+        assert v[:, 2].min() < gz < v[:, 2].max(), f"seed {seed}: the handle does not span the TCP's height"
+    com = np.asarray(spec.links[0].com)
+    assert abs(float(com[0]) - gx) <= 0.015, f"seed {seed}: the grasp lies {abs(com[0] - gx) * 1e3:.0f} mm from the COM"
+    face = np.asarray(spec.extra["bristle_face"])
+    assert np.allclose(face[:, 2], 0.0) and float(mesh.bounds[0, 2]) == pytest.approx(0.0, abs=1e-9)
+
+
 def test_granular_positions_do_not_overlap_and_stay_in_the_region():
     center, radius_xy, z0, r = (0.5, -0.1), 0.04, 0.01, 0.005
     pos = granular_positions(60, center, radius_xy, z0, r, seed=3)

@@ -182,32 +182,54 @@ def spoon(seed: int = 0) -> AssetSpec:
                      friction=(0.5, 0.4), provenance={"kind": "procedural", "seed": seed})
 
 
+BRUSH_GRASP_HEIGHT = 0.027
+"""m: the basting brush's ``grasp`` (on its raised handle, next to the centre of mass) over the
+table. The Gen3's 2F-85 pads are 38 mm long and centred on the TCP, so a top-down grasp of a
+handle lying flat stops with the TCP 19 mm up, the pads pinching an 8 mm handle by their lower
+edge only (tasks.md, 4.5); this handle rises behind the ferrule and runs level to a foot at its
+end instead, so that the TCP at the grasp leaves the pads 8 mm clear of the table. The grasp
+lies within 1.5 cm of the centre of mass: held 9 cm behind it (the handle's far end), the
+brush turned about the fingers' closing axis as it was carried and its bristles sagged 3-6 mm
+(measured, seeds 0 and 3)."""
+
+
 def basting_brush(seed: int = 0) -> AssetSpec:
-    """A silicone basting brush lying flat along x: a flat handle (-x), a ferrule and a bristle head (+x)."""
+    """A silicone basting brush resting on its bristle head (+x) and a foot at the end of its
+    handle (-x): behind the ferrule the flat handle rises ("offset", like an offset spatula's) and
+    runs level at ``BRUSH_GRASP_HEIGHT`` to the foot; its grasp lies on the level part next to the
+    riser. The bristles' flat bottom face (the one that strokes) lies on the table;
+    ``extra["bristle_face"]`` gives its four corners."""
     rng = np.random.default_rng(seed)
     L = rng.uniform(0.2, 0.23)
     hw, ht = rng.uniform(0.014, 0.017), 0.008  # handle width and thickness
     head_w, bl, fl = rng.uniform(0.035, 0.042), rng.uniform(0.035, 0.045), 0.02  # head width, bristle, ferrule
     xb0 = L / 2 - bl  # where the bristles start
     xf0 = xb0 - fl  # where the ferrule starts
+    x_end, x_riser = -L / 2, xf0 - 0.016  # the handle's end, where its riser ends
+    xg, zh = x_riser - 0.015, BRUSH_GRASP_HEIGHT - ht / 2  # the grasp; the level handle's underside
 
-    def chamfered(x, wid, h, c=0.002):
-        return [[x, sy * yz[0], yz[1]] for sy in (-1, 1)
+    def chamfered(x, wid, z, h, c=0.002):
+        return [[x, sy * yz[0], z + yz[1]] for sy in (-1, 1)
                 for yz in ((wid / 2 - c, 0.0), (wid / 2, c), (wid / 2, h - c), (wid / 2 - c, h))]
 
-    handle = hull(chamfered(-L / 2, hw, ht) + chamfered(xf0 + 0.004, 0.75 * hw, ht))
-    ferrule = box([(xf0 + xb0) / 2, 0, 0.0055], [fl, 0.9 * head_w, 0.011])
+    riser = hull(chamfered(xf0 + 0.004, 0.75 * hw, 0.003, ht) + chamfered(x_riser, hw, zh, ht))
+    handle = hull(chamfered(x_riser, hw, zh, ht) + chamfered(x_end, hw, zh, ht))
+    foot = box([x_end + 0.006, 0, (zh + 0.002) / 2], [0.012, 0.8 * hw, zh + 0.002])
+    ferrule = box([(xf0 + xb0) / 2, 0, 0.0065], [fl, 0.9 * head_w, 0.011])
     bristles = hull([[x, sy * wid / 2, z]
-                      for x, wid, zs in ((xb0, 0.88 * head_w, (0.001, 0.01)), (L / 2, head_w, (0.003, 0.008)))
+                      for x, wid, zs in ((xb0, 0.88 * head_w, (0.0, 0.011)), (L / 2, head_w, (0.0, 0.006)))
                       for sy in (-1, 1) for z in zs])
     wood, steel, red = (0.6, 0.42, 0.26, 1), (0.75, 0.75, 0.77, 1), (0.85, 0.2, 0.15, 1)
-    parts = [handle, ferrule, bristles]
-    vis = [colored(handle, wood), colored(ferrule, steel), colored(bristles, red)]
-    kp = {"grasp": {"link": "basting_brush", "position": [float((-L / 2 + xf0) / 2), 0.0, ht / 2],
+    parts = [riser, handle, foot, ferrule, bristles]
+    vis = [colored(riser, wood), colored(handle, wood), colored(foot, wood), colored(ferrule, steel),
+           colored(bristles, red)]
+    face = [[xb0, -0.44 * head_w, 0.0], [L / 2, -head_w / 2, 0.0], [L / 2, head_w / 2, 0.0], [xb0, 0.44 * head_w, 0.0]]
+    kp = {"grasp": {"link": "basting_brush", "position": [float(xg), 0.0, BRUSH_GRASP_HEIGHT],
                     "orientation": DOWN_QUAT},
-          "bristles": {"link": "basting_brush", "position": [float((xb0 + L / 2) / 2), 0.0, 0.0055]}}
+          "bristles": {"link": "basting_brush", "position": [float((xb0 + L / 2) / 2), 0.0, 0.0]}}
     return AssetSpec(f"basting_brush_{seed}", "basting_brush", [link("basting_brush", parts, 0.05, visual_parts=vis)],
-                     keypoints=kp, friction=(0.8, 0.6), provenance={"kind": "procedural", "seed": seed})
+                     keypoints=kp, friction=(0.8, 0.6), provenance={"kind": "procedural", "seed": seed},
+                     extra={"bristle_face": [[float(v) for v in c] for c in face], "handle_width": float(hw)})
 
 
 def skewers(seed: int = 0) -> AssetSpec:
