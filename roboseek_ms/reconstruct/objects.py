@@ -193,12 +193,16 @@ brush turned about the fingers' closing axis as it was carried and its bristles 
 (measured, seeds 0 and 3)."""
 
 
+BRUSH_HEAD_DEPTH = 0.0085  # m: the bristle head's thickness at its middle (11 mm at the ferrule, 6 at the tip)
+
+
 def basting_brush(seed: int = 0) -> AssetSpec:
     """A silicone basting brush resting on its bristle head (+x) and a foot at the end of its
     handle (-x): behind the ferrule the flat handle rises ("offset", like an offset spatula's) and
     runs level at ``BRUSH_GRASP_HEIGHT`` to the foot; its grasp lies on the level part next to the
     riser. The bristles' flat bottom face (the one that strokes) lies on the table;
-    ``extra["bristle_face"]`` gives its four corners."""
+    ``extra["bristle_face"]`` gives its four corners; the ``bristles`` keypoint lies on the head's
+    top over the face's middle, ``BRUSH_HEAD_DEPTH`` over the face (where a camera sees it)."""
     rng = np.random.default_rng(seed)
     L = rng.uniform(0.2, 0.23)
     hw, ht = rng.uniform(0.014, 0.017), 0.008  # handle width and thickness
@@ -226,7 +230,7 @@ def basting_brush(seed: int = 0) -> AssetSpec:
     face = [[xb0, -0.44 * head_w, 0.0], [L / 2, -head_w / 2, 0.0], [L / 2, head_w / 2, 0.0], [xb0, 0.44 * head_w, 0.0]]
     kp = {"grasp": {"link": "basting_brush", "position": [float(xg), 0.0, BRUSH_GRASP_HEIGHT],
                     "orientation": DOWN_QUAT},
-          "bristles": {"link": "basting_brush", "position": [float((xb0 + L / 2) / 2), 0.0, 0.0]}}
+          "bristles": {"link": "basting_brush", "position": [float((xb0 + L / 2) / 2), 0.0, BRUSH_HEAD_DEPTH]}}
     return AssetSpec(f"basting_brush_{seed}", "basting_brush", [link("basting_brush", parts, 0.05, visual_parts=vis)],
                      keypoints=kp, friction=(0.8, 0.6), provenance={"kind": "procedural", "seed": seed},
                      extra={"bristle_face": [[float(v) for v in c] for c in face], "handle_width": float(hw)})

@@ -202,3 +202,28 @@ def free_space_path(p: torch.Tensor, q: torch.Tensor, to: Waypoint) -> list[Wayp
     if float(torch.linalg.norm(to.pos.to(p) - p, dim=-1).max()) <= FREE_SPACE_PIECE:
         return []
     return out[:-1]  # ``to`` itself is the motion's own first waypoint
+
+
+STROKE_PIECE = 0.02  # m: a stroke goes in pieces of at most this (it stays on its line and height)
+
+
+def stroke(start: torch.Tensor, end: torch.Tensor, across: torch.Tensor, offsets, quat: torch.Tensor,
+           gripper: float = CLOSED, piece: float = STROKE_PIECE, tol: float = 0.006, max_steps: int = 12) -> list[Waypoint]:
+    """A brush stroke in passes: the TCP from ``start`` [N, 3] to ``end`` [N, 3] at their height,
+    once per offset in ``offsets`` (m along ``across`` [N, 3], a unit vector), back and forth (the
+    second pass runs end to start, and so on), moving over to the next pass's line at the end of
+    each; in pieces of at most ``piece`` m, holding ``quat``. The first waypoint is the first
+    pass's start (the caller comes to it from above)."""
+    if not len(offsets):
+        raise ValueError("stroke: give at least one pass offset")
+    out: list[Waypoint] = []
+    for i, o in enumerate(offsets):
+        a, b = start + float(o) * across, end + float(o) * across
+        if i % 2:
+            a, b = b, a
+        if not out:
+            out.append(Waypoint(a, quat, gripper, tol, 60))
+        else:
+            out += line(out[-1].pos, a, quat, gripper, piece, tol, max_steps)
+        out += line(a, b, quat, gripper, piece, tol, max_steps)
+    return out

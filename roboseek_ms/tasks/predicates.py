@@ -7,6 +7,8 @@ reads an env, so each can be tested on scripted states (tasks.md, 5.2, item 3).
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from roboseek_ms.utils.geometry import quat_to_matrix
@@ -84,3 +86,44 @@ def to_disc(point: torch.Tensor, centre: torch.Tensor, radius, margin: float) ->
     """[N] m from ``point`` to the disc of ``radius`` less ``margin``, horizontally (0 over it)."""
     r, _ = over_disc(point, centre)
     return (r - (radius - margin)).clamp(min=0.0)
+
+
+# ------------------------------------------------------------------ coverage (Barbecue's "oil")
+def segment_bins(x0, x1, y, z, length: float = 0.01) -> torch.Tensor:
+    """[B, 3]: the centres of bins at most ``length`` m long along x over each segment ``x0[s]`` ..
+    ``x1[s]`` at ``y[s]`` and height ``z[s]`` (a stick's food section in its object's frame),
+    segment after segment; each segment gets ceil(span / length) bins of equal length."""
+    x0, x1, y, z = (torch.as_tensor(v, dtype=torch.float32).reshape(-1) for v in (x0, x1, y, z))
+    out = []
+    for a, b, yy, zz in zip(x0.tolist(), x1.tolist(), y.tolist(), z.tolist()):
+        if not b > a:
+            raise ValueError(f"segment_bins: a segment must run toward +x, got x0 {a} and x1 {b}")
+        n = max(1, int(math.ceil((b - a) / length - 1e-6)))
+        xs = a + (b - a) * (torch.arange(n, dtype=torch.float32) + 0.5) / n
+        out.append(torch.stack([xs, torch.full_like(xs, yy), torch.full_like(xs, zz)], -1))
+    return torch.cat(out, 0) if out else torch.zeros(0, 3)
+
+
+def under_face(points: torch.Tensor, face: torch.Tensor, above: float, below: float = 0.0) -> torch.Tensor:
+    """[N, K] bool: the points [N, K, 3] lie under the planar convex polygon ``face`` [N, F, 3]
+    (its vertices in order, either winding; world) in xy, with the face at most ``above`` m over
+    each point and at most ``below`` m under it (the face's own height above the point's xy, so a
+    tilted face counts where it is low). A face seen edge-on (vertical) covers nothing."""
+    e = face.roll(-1, dims=1) - face  # [N, F, 3] edges
+    d = points[:, :, None, :2] - face[:, None, :, :2]  # [N, K, F, 2]
+    cross = e[:, None, :, 0] * d[..., 1] - e[:, None, :, 1] * d[..., 0]  # [N, K, F]
+    inside = (cross >= 0).all(-1) | (cross <= 0).all(-1)
+    n = torch.cross(face[:, 1] - face[:, 0], face[:, 2] - face[:, 0], dim=-1)  # [N, 3] the face's normal
+    nz = n[:, 2:3]
+    flat = nz.abs() > 1e-9 * torch.linalg.norm(n, dim=-1, keepdim=True).clamp(min=1e-12)
+    v0 = face[:, :1]  # [N, 1, 3]
+    z = v0[..., 2] - (n[:, None, 0] * (points[..., 0] - v0[..., 0]) + n[:, None, 1] * (points[..., 1] - v0[..., 1])) \
+        / torch.where(flat, nz, torch.ones_like(nz))
+    gap = z - points[..., 2]
+    return inside & flat & (gap <= above) & (gap >= -below)
+
+
+def coverage(oiled: torch.Tensor) -> torch.Tensor:
+    """[N] float: the share of bins oiled (``oiled`` [N, B] bool, what :func:`under_face` has hit
+    so far, or-ed over the episode)."""
+    return fraction(oiled)
