@@ -242,6 +242,46 @@ def test_coverage_on_scripted_states(env):
     assert float(u.get_info()["coverage"][0]) == 0.0
 
 
+def test_the_sim_world_finds_the_bins_the_face_and_the_bristles_on_reconstructed_packages(tmp_path):
+    """A reconstructed package carries ``top`` and ``center`` only (reconstruct/build.py) and no
+    ``bristle_face``: the food's bins, the bristles' face and their keypoint then come from the
+    collision surfaces. Here the library's packages stripped so: the same bins, the face within
+    3 mm of the library's (its bounding rectangle), the bristles within 2 mm."""
+    import json
+    import shutil
+
+    from roboseek_ms.tasks.world import library_packages
+
+    packages = {}
+    for name, src in library_packages(("basting_brush", "grill", "skewers")).items():
+        dst = tmp_path / name
+        shutil.copytree(src, dst)
+        meta = json.loads((dst / "asset.json").read_text())
+        top = max(v["position"][2] for v in meta["keypoints"].values())
+        meta["keypoints"] = {"top": {"link": name, "position": [0.0, 0.0, top]},
+                             "center": {"link": name, "position": [0.0, 0.0, 0.02]}}
+        meta.pop("bristle_face", None)
+        (dst / "asset.json").write_text(json.dumps(meta))
+        packages[name] = dst
+    sim = make("sim", packages=packages)
+    try:
+        ref = make()
+        try:
+            s, r = sim.unwrapped, ref.unwrapped
+            torch.testing.assert_close(s.bins, r.bins)
+            assert float((s.face - r.face).abs().max()) < 0.003, (s.face, r.face)
+            sim.reset(seed=2)
+            ref.reset(seed=2)
+            sb, _ = s.keypoint_pose("basting_brush", "bristles")
+            rb, _ = r.keypoint_pose("basting_brush", "bristles")
+            assert float(torch.linalg.norm(sb - rb)) < 0.002
+            assert float(s.get_info()["coverage"][0]) == 0.0
+        finally:
+            ref.close()
+    finally:
+        sim.close()
+
+
 # ------------------------------------------------------------------ scripted solution
 class TrueKeypoints:
     """PRIVILEGED (tests only): the env's ground-truth keypoints and tool point."""

@@ -219,7 +219,7 @@ def basting_brush(seed: int = 0) -> AssetSpec:
     riser = hull(chamfered(xf0 + 0.004, 0.75 * hw, 0.003, ht) + chamfered(x_riser, hw, zh, ht))
     handle = hull(chamfered(x_riser, hw, zh, ht) + chamfered(x_end, hw, zh, ht))
     foot = box([x_end + 0.006, 0, (zh + 0.002) / 2], [0.012, 0.8 * hw, zh + 0.002])
-    ferrule = box([(xf0 + xb0) / 2, 0, 0.0065], [fl, 0.9 * head_w, 0.011])
+    ferrule = box([(xf0 + xb0) / 2, 0, 0.0075], [fl, 0.9 * head_w, 0.011])  # 2 mm over the table
     bristles = hull([[x, sy * wid / 2, z]
                       for x, wid, zs in ((xb0, 0.88 * head_w, (0.0, 0.011)), (L / 2, head_w, (0.0, 0.006)))
                       for sy in (-1, 1) for z in zs])

@@ -171,7 +171,7 @@ def reward_brush_skewers(s):
     return s.coverage - 5.0 * (s.skewers_moved - MOVED_FREE).clamp(min=0.0)
 
 
-def _footprint(pts: np.ndarray, lo_z: float, tol: float = 0.003):
+def _footprint(pts: np.ndarray, lo_z: float, tol: float = 0.0015):
     """The xy rectangle (x0, x1, y0, y1) of the points within ``tol`` of ``lo_z``."""
     low = pts[pts[:, 2] <= lo_z + tol]
     return low[:, 0].min(), low[:, 0].max(), low[:, 1].min(), low[:, 1].max()
