@@ -238,7 +238,10 @@ class BarbecueEnv(RoboSeekTaskEnv):
     SPEC = SPEC
     REWARD_STATE = REWARD_STATE
     SUPPORTED_ROBOTS = list(SPEC.robots)
-    TASK_CAMERA = ([0.05, -0.5, 0.8], [0.48, -0.1, 0.05])
+    TASK_CAMERA = ([0.95, -0.15, 0.85], [0.45, -0.12, 0.05])
+    """Across the table, facing the robot: from beside the robot (the other tasks' side) the arm, once
+    it held the brush, stood between the camera and the skewers, and brush_skewers' keypoint was
+    perceived on the arm (the planner, 10 of 10 proxy-real trials, 54 cm off)."""
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, -0.1, 0.08])
     DERIVED_KEYPOINTS = {"basting_brush": (), "grill": (), "skewers": ("food_top",)}
     KEYPOINT_ALIASES = {"basting_brush": {"grasp": ("grasp", "center")}, "grill": {"rack": ("rack", "top")},
