@@ -259,7 +259,7 @@ class BarbecueEnv(RoboSeekTaskEnv):
                      motion=grasp_motion, reward=reward_grasp_brush, success=lambda e: e.brush_grasped(), budget=170,
                      doc="the fingers closed across the brush's handle, holding it"),
             TaskStep("brush_skewers", "skewers", "food_top", "closed", tool=("basting_brush", "bristles"),
-                     motion=stroke_motion, transition=lift_transition, reward=reward_brush_skewers, budget=340,
+                     motion=stroke_motion, transition=lift_transition, reward=reward_brush_skewers, budget=400,
                      success=lambda e: skewers_brushed(e),
                      doc=f"at least {COVERED:.0%} of the food on the skewers oiled by the bristles, the skewers "
                          f"moved at most {MAX_MOVED * 100:.0f} cm and still on the rack"),
