@@ -11,7 +11,6 @@ food section's near end to its far end a few millimetres over it, in passes acro
 
 from __future__ import annotations
 
-import math
 from types import SimpleNamespace
 
 import numpy as np
