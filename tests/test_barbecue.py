@@ -166,6 +166,32 @@ def test_layout_the_gen3_reaches_the_brush_the_lift_and_every_pass_of_the_stroke
 
 
 # ------------------------------------------------------------------ the env
+def test_place_brush_is_an_opt_in_third_step_and_a_bad_value_is_refused():
+    e = make(place_brush=True)
+    try:
+        u = e.unwrapped
+        assert u.step_names == [*STEPS, "place_brush"]
+        step = u.step_by_name("place_brush")
+        assert step.frame == "grasp_brush" and step.gripper == "release" and not step.perceived
+        e.reset(seed=3)
+        rest, _ = u.keypoint_pose("basting_brush", "rest")
+        grasp, _ = u.keypoint_pose("basting_brush", "grasp")
+        torch.testing.assert_close(rest, grasp)  # where it lies now is where it lay
+        assert not bool(u.evaluate()["step_success/place_brush"][0]), "lying where it lay is not put back"
+        start = u.brush.pose
+        p = start.p[0].tolist()
+        u.brush.set_pose(sapien.Pose([p[0], p[1], p[2] + 0.1], start.q[0].tolist()))
+        assert not bool(u.evaluate()["step_success/place_brush"][0]), "in the air"
+        u.brush.set_pose(sapien.Pose([p[0] + 0.03, p[1], p[2]], start.q[0].tolist()))
+        assert bool(u.evaluate()["step_success/place_brush"][0]), "lifted, then down 3 cm from where it lay"
+        u.brush.set_pose(sapien.Pose([p[0] + 0.08, p[1], p[2]], start.q[0].tolist()))
+        assert not bool(u.evaluate()["step_success/place_brush"][0]), "8 cm off"
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="place_brush must be True or False"):
+        make(place_brush="yes")
+
+
 def test_both_worlds_build_reset_and_expose_the_two_steps(env):
     from roboseek_ms.execute.robot import robot_view
     from roboseek_ms.perception.geometry import top_down_across_quat, view_points
@@ -315,17 +341,19 @@ def scripted_solution(env, seed: int) -> dict:
             "moved": float(info["skewers_moved"][0]), "tool": out["memory"]["grasp_brush"].tool_offset}
 
 
-def fresh_scripted_solution(seed: int) -> dict:
-    return in_fresh_env(make, scripted_solution, seed)
+def fresh_scripted_solution(seed: int, **kw) -> dict:
+    return in_fresh_env(lambda: make(**kw), scripted_solution, seed)
 
 
-def test_scripted_solution_oils_the_skewers_on_one_seed():
-    """Seed 1 (library world, the IK reacher): the brush grasped, the bristles measured in the hand
-    (ahead along the TCP's x and below it), the food oiled, the skewers left where they lay."""
-    r = fresh_scripted_solution(1)
+def test_scripted_solution_oils_the_skewers_and_puts_the_brush_back_on_one_seed():
+    """Seed 1 (library world, the IK reacher), with the optional third step: the brush grasped,
+    the bristles measured in the hand (ahead along the TCP's x and below it), the food oiled, the
+    skewers left where they lay, the brush let go where it lay (place_brush, derived in the
+    grasp's end TCP frame). The two-step task's seeds run in the 20-seed test."""
+    r = fresh_scripted_solution(1, place_brush=True)
     tool = r["tool"][0]
     assert 0.05 < float(tool[0]) < 0.09 and 0.015 < float(tool[2]) < 0.03, tool
-    assert r["steps"] == {"grasp_brush": True, "brush_skewers": True}, r
+    assert r["steps"] == {"grasp_brush": True, "brush_skewers": True, "place_brush": True}, r
     assert r["success"] and r["coverage"] >= COVERED and r["moved"] <= 0.01, r
 
 

@@ -24,7 +24,7 @@ from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, OPEN, Waypoint, line, step_motion, stroke
 from roboseek_ms.tasks.objects import surface_points
-from roboseek_ms.tasks.predicates import coverage, segment_bins, under_face
+from roboseek_ms.tasks.predicates import coverage, segment_bins, under_face, upright
 from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
@@ -47,6 +47,8 @@ most ``OIL_BELOW`` into it: the rigid bristles meet the food there)."""
 COVERED, MAX_MOVED = 0.7, 0.02  # brush_skewers' and the task's thresholds: coverage, skewer displacement (m)
 MOVED_FREE = 0.01  # m the skewers may move before the reward pays for it
 GRASP_RADIUS = 0.03  # m: grasp_brush done when the brush is held with the TCP this close to its grasp point
+PUT_BACK, PUT_BACK_TILT = 0.05, 0.2  # m, rad: place_brush done with the brush let go this close to where it lay, flat
+LIFTED = 0.05  # m: ... once it has been this high (the brush lying where it lay at reset is not put back)
 
 HOVER = 0.003
 """m: the bristles' face this far over the perceived food top during the stroke (tasks.md, 4.5:
@@ -152,6 +154,8 @@ REWARD_STATE = (
              read=lambda e, _: e.coverage()),
     Quantity("skewers_moved", "[N]", "m", "how far the skewers have moved from where the episode put them",
              read=lambda e, _: e.skewers_moved()),
+    Quantity("brush_from_start", "[N]", "m", "how far the brush is from where the episode laid it on the table",
+             read=lambda e, _: e.brush_from_start()),
     Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
              read=lambda e, _: e.agent.tcp_pose.p),
 )
@@ -209,7 +213,13 @@ def food_bins(pkg: dict, length: float = BIN) -> np.ndarray:
     return segment_bins(x0, x1, yc, zc, length).numpy()
 
 
-@register_env(ENV_ID, max_episode_steps=800)
+@state_reward(REWARD_STATE)
+def reward_place_brush(s):
+    """Let go, less the brush's distance from where it lay (capped at 30 cm)."""
+    return (~s.grasped).float() - s.brush_from_start.clamp(max=0.3)
+
+
+@register_env(ENV_ID, max_episode_steps=1000)
 class BarbecueEnv(RoboSeekTaskEnv):
     """
     **Task description:** the Kinova Gen3 picks up the basting brush from the table by its handle
@@ -219,7 +229,9 @@ class BarbecueEnv(RoboSeekTaskEnv):
     raised handle, top-down, the fingers closing across the handle), ``brush_skewers`` (perceived:
     the middle of the food section's top, ``food_top``; a tool step: the brush's ``bristles``,
     measured in the hand once the grasp closed, go ``HOVER`` over the food from ``HALF_STROKE``
-    before the middle to as far past it, in ``PASSES`` across the sticks, back and forth).
+    before the middle to as far past it, in ``PASSES`` across the sticks, back and forth), and with
+    ``place_brush=True`` ``place_brush`` (derived: the brush put back where the grasp closed, in
+    that TCP frame, and let go).
 
     **Randomizations:** the grill's x/y/yaw (``GRILL_JITTER``, ``GRILL_YAW`` about ``GRILL_AT``),
     the skewers' x/y/yaw on its rack, the brush's x/y/yaw (about ``BRUSH_AT``), the robot's rest
@@ -228,7 +240,8 @@ class BarbecueEnv(RoboSeekTaskEnv):
 
     **Success conditions:** at least ``COVERED`` of the food's 1 cm bins oiled (the bristles' face
     over a bin within ``OIL_ABOVE`` of the food's top, at some time in the episode), the skewers
-    moved at most ``MAX_MOVED`` and still over the rack, the brush held.
+    moved at most ``MAX_MOVED`` and still over the rack, the brush held (with ``place_brush``: let go
+    within ``PUT_BACK`` of where it lay, flat on the table).
 
     **Observations:** agent state, ``tcp_pose``, ``step_index`` and the ground-truth ``brush_pose``,
     ``skewers_pose`` and ``coverage`` (for training and tests; a method in proxy-real sees none).
@@ -242,18 +255,21 @@ class BarbecueEnv(RoboSeekTaskEnv):
     it held the brush, stood between the camera and the skewers, and brush_skewers' keypoint was
     perceived on the arm (the planner, 10 of 10 proxy-real trials, 54 cm off)."""
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, -0.1, 0.08])
-    DERIVED_KEYPOINTS = {"basting_brush": (), "grill": (), "skewers": ("food_top",)}
+    DERIVED_KEYPOINTS = {"basting_brush": ("rest",), "grill": (), "skewers": ("food_top",)}
     KEYPOINT_ALIASES = {"basting_brush": {"grasp": ("grasp", "center")}, "grill": {"rack": ("rack", "top")},
                         "skewers": {}}
     """A reconstructed package has ``top`` and ``center`` only: a method that registers one reads the
     brush's grasp at its ``center``; its ``bristles`` the task finds on the package's surface
     (:meth:`_model_keypoints`)."""
 
-    def __init__(self, *args, robot_uids: str = "kinova_gen3", **kwargs):
+    def __init__(self, *args, robot_uids: str = "kinova_gen3", place_brush: bool = False, **kwargs):
+        if not isinstance(place_brush, bool):
+            raise ValueError(f"{ENV_ID}: place_brush must be True or False, got {place_brush!r}")
+        self.place_brush = place_brush
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     def _make_steps(self) -> tuple[TaskStep, ...]:
-        return (
+        steps = (
             TaskStep("grasp_brush", "basting_brush", "grasp", "open_then_close", orient="top_down_across",
                      motion=grasp_motion, reward=reward_grasp_brush, success=lambda e: e.brush_grasped(), budget=170,
                      doc="the fingers closed across the brush's handle, holding it"),
@@ -262,6 +278,14 @@ class BarbecueEnv(RoboSeekTaskEnv):
                      success=lambda e: skewers_brushed(e),
                      doc=f"at least {COVERED:.0%} of the food on the skewers oiled by the bristles, the skewers "
                          f"moved at most {MAX_MOVED * 100:.0f} cm and still on the rack"),
+        )
+        if not self.place_brush:
+            return steps
+        return steps + (
+            TaskStep("place_brush", "basting_brush", "rest", "release", frame="grasp_brush",
+                     offset=((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)), reward=reward_place_brush,
+                     success=lambda e: e.brush_put_back(), budget=130,
+                     doc=f"the brush let go on the table within {PUT_BACK * 100:.0f} cm of where it lay"),
         )
 
     # ------------------------------------------------------------------ scene
@@ -285,6 +309,8 @@ class BarbecueEnv(RoboSeekTaskEnv):
         self._brush_surface = torch.as_tensor(surface_points(self.packages["basting_brush"]), device=dev)
         self.oiled = torch.zeros(self.num_envs, len(self.bins), dtype=torch.bool, device=dev)
         self.skewers_start = torch.zeros(self.num_envs, 3, device=dev)
+        self.brush_start = torch.zeros(self.num_envs, 7, device=dev)  # where the brush lay (p, q)
+        self.lifted = torch.zeros(self.num_envs, dtype=torch.bool, device=dev)  # the brush was ever LIFTED up
 
     def _place(self, env_idx: torch.Tensor, rng) -> None:
         b = len(env_idx)
@@ -314,6 +340,8 @@ class BarbecueEnv(RoboSeekTaskEnv):
         idx = torch.as_tensor(env_idx, device=self.device)
         self.oiled[idx] = False
         self.skewers_start[idx] = torch.as_tensor(sk, **f32).to(self.device)
+        self.brush_start[idx] = self.brush.pose.raw_pose[idx].to(self.device)
+        self.lifted[idx] = False
         self.placements = {"grill_pos": g, "grill_yaw": g_yaw, "skewers_pos": sk, "skewers_yaw": sk_yaw,
                            "brush_pos": br, "brush_yaw": br_yaw}
 
@@ -332,7 +360,14 @@ class BarbecueEnv(RoboSeekTaskEnv):
 
     def derived_keypoint(self, obj: str, name: str):
         """``food_top``: the middle of the food section's top (the mean of the coverage bins), the
-        orientation pointing down (the TCP's x along the world's x: the stroke's)."""
+        orientation pointing down (the TCP's x along the world's x: the stroke's); ``rest``: the
+        brush's grasp where the episode laid it (where place_brush puts it back)."""
+        if obj == "basting_brush" and name == "rest":
+            _, gp, gq = self._package_keypoint("basting_brush", "grasp")
+            kp = Pose.create_from_pq(p=torch.as_tensor(gp, dtype=torch.float32, device=self.device)[None],
+                                     q=torch.as_tensor(gq, dtype=torch.float32, device=self.device)[None])
+            pose = Pose.create(self.brush_start) * kp
+            return pose.p, pose.q
         if obj == "skewers" and name == "food_top":
             p = self.bin_points().mean(1)
             q = torch.tensor([[0.0, 1.0, 0.0, 0.0]], device=self.device).expand(len(p), 4)
@@ -357,6 +392,18 @@ class BarbecueEnv(RoboSeekTaskEnv):
 
     def coverage(self) -> torch.Tensor:
         return coverage(self.oiled)
+
+    def brush_from_start(self) -> torch.Tensor:
+        return torch.linalg.norm(self.brush.pose.p - self.brush_start[:, :3], dim=-1)
+
+    def brush_put_back(self) -> torch.Tensor:
+        """The judge's place_brush: the brush, once lifted ``LIFTED`` up in the episode, let go within
+        ``PUT_BACK`` of where it lay, within ``PUT_BACK_TILT`` of flat, on the table (its frame's
+        foot within 1 cm of the table top)."""
+        self.lifted |= self.brush.pose.p[:, 2] > LIFTED
+        flat = upright(self.brush.pose.q, PUT_BACK_TILT)
+        on_table = self.brush.pose.p[:, 2] < 0.01
+        return self.lifted & ~self.grasped(self.brush) & (self.brush_from_start() <= PUT_BACK) & flat & on_table
 
     def skewers_moved(self) -> torch.Tensor:
         return torch.linalg.norm(self.skewers.pose.p - self.skewers_start, dim=-1)
@@ -385,11 +432,13 @@ class BarbecueEnv(RoboSeekTaskEnv):
         state = super().get_state_dict()
         state["task"]["oiled"] = self.oiled.float()
         state["task"]["skewers_start"] = self.skewers_start.clone()
+        state["task"]["brush_start"] = self.brush_start.clone()
+        state["task"]["lifted"] = self.lifted[:, None].float()
         return state
 
     def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
         task = state.get("task") or {}
-        extra = {k: task[k] for k in ("oiled", "skewers_start") if k in task}
+        extra = {k: task[k] for k in ("oiled", "skewers_start", "brush_start", "lifted") if k in task}
         if extra:
             state = dict(state)
             state["task"] = {k: v for k, v in task.items() if k not in extra}
@@ -397,14 +446,18 @@ class BarbecueEnv(RoboSeekTaskEnv):
         for k, v in extra.items():
             t = torch.as_tensor(np.asarray(v), device=self.device)
             t = t[None] if t.ndim == 1 else t
-            setattr(self, k, t.bool() if k == "oiled" else t.float())
+            if k == "lifted":
+                t = t.reshape(-1)
+            setattr(self, k, t.bool() if k in ("oiled", "lifted") else t.float())
 
     # ------------------------------------------------------------------ task
     def _evaluate_task(self) -> dict[str, torch.Tensor]:
         self.update_oil()
         cov, moved = self.coverage(), self.skewers_moved()
         on_rack, held = self.skewers_on_rack(), self.grasped(self.brush)
-        success = (cov >= COVERED) & (moved <= MAX_MOVED) & on_rack & held
+        put_back = self.brush_put_back()  # every evaluation (it keeps whether the brush was lifted)
+        done = put_back if self.place_brush else held
+        success = (cov >= COVERED) & (moved <= MAX_MOVED) & on_rack & done
         return {"success": success, "coverage": cov, "skewers_moved": moved, "skewers_on_rack": on_rack,
                 "brush_held": held}
 
