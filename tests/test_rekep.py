@@ -376,3 +376,43 @@ def pose(res) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = res.rot.as_matrix(), res.pos
     return T
+
+
+# ---------------------------------------------------------------- Barbecue's program
+def test_the_frozen_barbecue_program_covers_every_step_and_strokes_the_held_bristles_along_the_food():
+    """Hand-made: the brush lying on the table, its bristles 7 cm along it from the grasp; the
+    food's top 10 cm up on the grill. Stage 1's sub-goal puts the hand on the handle; the stroke
+    (stage 4) carries the held bristles, with the hand, to the food's far end on its top band."""
+    from baselines.rekep.method import PROGRAM_FOR_TASK
+
+    assert PROGRAM_FOR_TASK["RoboSeek-Barbecue-v1"] == "barbecue"
+    prog = load_program(program_dir("barbecue"))
+    assert [s.judged_step for s in prog.stages] == ["grasp_brush"] + ["brush_skewers"] * 6
+    assert [s.grasp_keypoint for s in prog.stages] == [0] + [-1] * 6
+    assert [(k["object"], k.get("tool", False)) for k in prog.keypoints] == [
+        ("basting_brush", False), ("basting_brush", True), ("skewers", False)]
+    assert "before any roboseek or" in (program_dir("barbecue") / "README.md").read_text()
+    grasp = np.array([0.36, -0.34, 0.02])
+    food = np.array([0.55, 0.0, 0.10])
+    kp = np.array([grasp, grasp + [0.07, 0.0, -0.005], food])
+    budget = SolverBudget(subgoal_maxfun=300, local_maxiter=60)
+    pr = _problem(tcp_pos=np.array([0.40, -0.10, 0.30]), keypoints=kp, movable=np.zeros(3, bool),
+                  subgoal_constraints=prog.stages[0].subgoal, is_grasp_stage=True)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    assert np.linalg.norm(res.pos - grasp) <= 1e-3
+    prog.grasp_state["basting_brush"] = True
+    held = np.array([True, True, False])
+    near = kp.copy()  # the hand moved the held brush so that its bristles are at the food's near end
+    near[:2] += food + [-0.05, -0.02, 0.012] - kp[1]
+    st = prog.stages[3]
+    band = st.path[1]
+    high = near.copy()
+    high[:2, 2] += 0.02  # the held brush 2 cm higher: off the food's top band
+    assert band(near[1], near) <= 0.0 < band(high[1], high)
+    pr = Problem(near[0], DOWN, near, held, subgoal_constraints=st.subgoal, path_constraints=st.path)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    moved = transform_keypoints(pose(res), near, held, pr.T_now)
+    assert np.linalg.norm(moved[1] - (food + [0.05, -0.02, 0.012])) <= 1e-3
+    assert np.allclose(moved[2], food)
