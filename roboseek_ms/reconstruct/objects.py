@@ -251,8 +251,15 @@ def _lid_lip(r, wall):
     return (r - wall) * math.cos(math.pi / 16) - 0.004, 0.008  # lip outer radius, lip height
 
 
+PAN_GRASP_OUT = 0.010
+"""m: the pan's ``handle`` keypoint lies this far out from the rim (level), so that the 2F-85's
+pads (11 mm either side of the TCP along the handle) end 1-2 mm short of the wall."""
+
+
 def pan(seed: int = 0) -> AssetSpec:
-    """A frying pan: a disc bottom, a ring of wall segments and a long handle rising toward -x."""
+    """A frying pan: a disc bottom, a ring of wall segments and a long handle rising toward -x. Its
+    ``handle`` is grasped top-down at the handle's root (``PAN_GRASP_OUT`` out from the rim), the
+    fingers closing across the 20 mm neck."""
     rng, r, h, wall = _pan_dims(seed)
     hl = rng.uniform(0.17, 0.2)  # handle length from the rim
     tb = 0.005
@@ -267,7 +274,12 @@ def pan(seed: int = 0) -> AssetSpec:
 
     handle = [slab_x([station(-0.003, 0.02, 0.012), station(0.05, 0.02, 0.012)]),
               slab_x([station(0.05, 0.024, 0.014), station(hl, 0.03, 0.014)])]
-    g = station(0.6 * hl, 0.0, 0.0)
+    # the grasp at the handle's root, the fingers' pads (22 mm wide) 1 mm short of the wall's outer
+    # face: a 1 kg pan held 0.225 m out along its handle turned in the fingers, which squeeze a
+    # handle with about 17 N and hold about 0.3 N m about their closing axis (measured with IK:
+    # 14 degrees at a 9 cm lift, at 0.2 kg as at 1 kg); at the root the wall meets the pads' edges
+    # and stops it (docs/tasks.md, Pour Food)
+    g = station(PAN_GRASP_OUT / math.cos(rise), 0.0, 0.0)
     vis = [colored(p, (0.2, 0.2, 0.22, 1)) for p in body] + [colored(p, (0.1, 0.08, 0.07, 1)) for p in handle]
     kp = {"handle": {"link": "pan", "position": [float(g[0]), 0.0, float(g[2])], "orientation": DOWN_QUAT},
           "inside": {"link": "pan", "position": [0.0, 0.0, float(tb + 0.02)], "orientation": DOWN_QUAT},

@@ -2,6 +2,7 @@
 
 from roboseek_ms.tasks.kinova_gen3.drawer_placing import DrawerPlacingEnv
 from roboseek_ms.tasks.kinova_gen3.oven_placing import OvenPlacingEnv
+from roboseek_ms.tasks.kinova_gen3.pour_food import PourFoodEnv
 from roboseek_ms.tasks.kinova_gen3.pour_milk import PourMilkEnv
 
-__all__ = ["DrawerPlacingEnv", "OvenPlacingEnv", "PourMilkEnv"]
+__all__ = ["DrawerPlacingEnv", "OvenPlacingEnv", "PourFoodEnv", "PourMilkEnv"]
