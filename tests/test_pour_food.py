@@ -46,13 +46,14 @@ def hold(env):
 
 
 @pytest.mark.parametrize("seed", range(20))
-def test_the_pan_grasp_closes_across_the_handles_root_against_the_wall(seed):
-    """The library fix the grasp-slip measurement asked for (docs/tasks.md, Pour Food): the pan's
+def test_the_pan_grasp_closes_across_the_handles_root_and_the_wall_flares(seed):
+    """The library fixes the grasp-slip measurement asked for (docs/tasks.md, Pour Food): the pan's
     ``handle`` is a top-down grasp (approach straight down, the fingers closing level across the
     handle), on the handle's 20 mm neck (well inside the 2F-85's 85 mm stroke), with the pads'
-    edges (11 mm either side of the TCP along the handle) 0.5-4 mm short of the wall's outer face:
-    the wall stops the pan turning in the fingers. At 60 % along the handle (the library's grasp
-    before) the pan turned 14 degrees in the fingers at a 9 cm lift and was dropped in the pour."""
+    edges (11 mm either side of the TCP along the handle) 0.5-4 mm short of the rim: at 60 % along
+    the handle (the library's grasp before) the pan turned in the fingers and was dropped in the
+    pour. And the wall leans out (a frying pan's flared sides), so that the pieces roll off it
+    once the pan is tipped past about 65 degrees."""
     from roboseek_ms.agents.facts import ROBOTIQ_2F85_PAD_SIZE, ROBOTIQ_2F85_STROKE
 
     spec = make_object("pan", seed)
@@ -75,6 +76,9 @@ def test_the_pan_grasp_closes_across_the_handles_root_against_the_wall(seed):
     wall = -r + s * math.tan(math.pi / 16)
     gap = wall - (x + pad_w / 2)
     assert 0.0005 < gap.min() and gap.max() < 0.004, f"seed {seed}: the pads end {gap * 1e3} mm short of the wall"
+    bottom = max(float(np.linalg.norm(m.vertices[:, :2], axis=1).max()) for m in spec.links[0].parts
+                 if m.vertices[:, 2].max() < 0.01)
+    assert bottom < r - 0.015, f"seed {seed}: the bottom is {bottom:.3f} m across the rim's {r:.3f}: no flare"
 
 
 # ------------------------------------------------------------------ the layout
@@ -251,10 +255,11 @@ def test_the_pour_falls_back_on_the_nominal_lip_for_a_far_tool_point(env):
     torch.testing.assert_close(measured[1], nominal[1])
     truth = pour_geometry(ip, {"grasp_pan": rec})
     assert float(torch.linalg.norm(truth[1] - nominal[1])) < 0.02, "the nominal lip is near the true one"
-    # the hand turns the handle toward the plate
-    d = (ip - rec.tcp_pos)[0, :2]
+    # the hand turns the pan's heading across the line from the robot's base to the plate
     x1 = quat_to_matrix(truth[2])[0, :2, 0]
-    assert float((d / d.norm() * x1 / x1.norm()).sum()) > 0.999
+    radial = ip[0, :2] / ip[0, :2].norm()
+    assert abs(float((x1 / x1.norm() * radial).sum())) < 1e-3
+    assert float(radial[0] * x1[1] - radial[1] * x1[0]) > 0, "counter-clockwise"
 
 
 # ------------------------------------------------------------------ the scripted solution

@@ -247,10 +247,32 @@ def _pan_dims(seed: int):
 
 
 def _lid_lip(r, wall):
-    """The lid's locating lip: outer radius 4 mm inside the pan wall's inner faces (16 flat segments)."""
-    return (r - wall) * math.cos(math.pi / 16) - 0.004, 0.008  # lip outer radius, lip height
+    """The lid's locating lip: outer radius 4 mm inside the pan wall's inner faces (16 flat
+    segments, leaning out by ``PAN_FLARE``) at the lip's foot, 8 mm under the rim."""
+    lip_h = 0.008
+    return (r - wall - lip_h * math.tan(PAN_FLARE)) * math.cos(math.pi / 16) - 0.004, lip_h
 
 
+PAN_FLARE = math.radians(25)
+"""rad the pan's wall leans out from the vertical (a frying pan's flared sides): tipped about 70
+degrees the far wall already slopes down and out, and the food rolls off it (a vertical wall
+held the pieces until the pan was tipped past 90 degrees, which the loosely held pan did not
+reach: docs/tasks.md, Pour Food)."""
+
+
+def flared_ring(r0: float, r1: float, wall: float, z0: float, z1: float, segments: int) -> list[trimesh.Trimesh]:
+    """A wall of ``segments`` convex pieces leaning out from radius ``r0`` (outer) at ``z0`` to
+    ``r1`` at ``z1``, ``wall`` thick."""
+    parts = []
+    for i in range(segments):
+        a0, a1 = 2 * math.pi * i / segments, 2 * math.pi * (i + 1) / segments
+        pts = [[rr * math.cos(a), rr * math.sin(a), z] for a in (a0, a1)
+               for rr, z in ((r0 - wall, z0), (r0, z0), (r1 - wall, z1), (r1, z1))]
+        parts.append(trimesh.convex.convex_hull(np.array(pts)))
+    return parts
+
+
+PAN_MASS = 1.0  # kg (tasks.md, 4.4; 0.6 kg turned in the fingers as much)
 PAN_GRASP_OUT = 0.010
 """m: the pan's ``handle`` keypoint lies this far out from the rim (level), so that the 2F-85's
 pads (11 mm either side of the TCP along the handle) end 1-2 mm short of the wall."""
@@ -263,28 +285,28 @@ def pan(seed: int = 0) -> AssetSpec:
     rng, r, h, wall = _pan_dims(seed)
     hl = rng.uniform(0.17, 0.2)  # handle length from the rim
     tb = 0.005
-    bottom = trimesh.creation.cylinder(radius=r, height=tb, sections=32)
+    rb = r - h * math.tan(PAN_FLARE)  # the bottom's radius: the wall flares out to the rim
+    bottom = trimesh.creation.cylinder(radius=rb, height=tb, sections=32)
     bottom.apply_translation([0, 0, tb / 2])
-    body = [bottom] + ring(r, wall, h - tb, tb, 16)
+    body = [bottom] + flared_ring(rb, r, wall, tb, h, 16)
     rise, z0 = math.radians(12), 0.75 * h  # the handle's axis: from the wall at z0, rising 12 degrees
 
     def station(sd, wid, th):
         x, z = -r - sd * math.cos(rise), z0 + sd * math.sin(rise)
         return (x, wid, z - th / 2, th)
 
-    handle = [slab_x([station(-0.003, 0.02, 0.012), station(0.05, 0.02, 0.012)]),
+    handle = [slab_x([station(-0.003 - 0.25 * h * math.tan(PAN_FLARE), 0.02, 0.012), station(0.05, 0.02, 0.012)]),
               slab_x([station(0.05, 0.024, 0.014), station(hl, 0.03, 0.014)])]
-    # the grasp at the handle's root, the fingers' pads (22 mm wide) 1 mm short of the wall's outer
-    # face: a 1 kg pan held 0.225 m out along its handle turned in the fingers, which squeeze a
-    # handle with about 17 N and hold about 0.3 N m about their closing axis (measured with IK:
-    # 14 degrees at a 9 cm lift, at 0.2 kg as at 1 kg); at the root the wall meets the pads' edges
-    # and stops it (docs/tasks.md, Pour Food)
+    # the grasp at the handle's root, the fingers' pads (22 mm wide) 1-2 mm short of the rim: held
+    # 60 % along the handle (0.225 m from the pan's middle) the pan turned in the fingers, which
+    # squeeze a handle with about 17 N (14 degrees at a 9 cm lift, at 0.2 kg as at 1 kg), and a
+    # pour dropped it; held at the root it turns 25-30 degrees and stays held (docs/tasks.md)
     g = station(PAN_GRASP_OUT / math.cos(rise), 0.0, 0.0)
     vis = [colored(p, (0.2, 0.2, 0.22, 1)) for p in body] + [colored(p, (0.1, 0.08, 0.07, 1)) for p in handle]
     kp = {"handle": {"link": "pan", "position": [float(g[0]), 0.0, float(g[2])], "orientation": DOWN_QUAT},
           "inside": {"link": "pan", "position": [0.0, 0.0, float(tb + 0.02)], "orientation": DOWN_QUAT},
           "rim": {"link": "pan", "position": [float(r), 0.0, float(h)]}}
-    return AssetSpec(f"pan_{seed}", "pan", [link("pan", body + handle, 1.0, visual_parts=vis)], keypoints=kp,
+    return AssetSpec(f"pan_{seed}", "pan", [link("pan", body + handle, PAN_MASS, visual_parts=vis)], keypoints=kp,
                      friction=(0.7, 0.5), provenance={"kind": "procedural", "seed": seed})
 
 

@@ -2,11 +2,13 @@
 its handle, pour the food out onto the plate (the paper's "Pour Food": "lift the lid of the pan and
 pour the food out"; tasks.md, 4.4).
 
-The food is a :class:`~roboseek_ms.tasks.granular.GranularFill` of 25 pieces of 6.7 mm (1.2 g),
-laid out in the pan each episode under its lid. The pour is a tool step, as Pour Milk's: the held
-pan's lip (its rim point on the plate's side, across the handle; measured in the TCP frame once the
-grasp closed) is brought over the plate, and the hand rolls the pan about the handle's direction
-through the lip, in pieces, holds, and rolls it back (:func:`pour_motion`).
+The food is a :class:`~roboseek_ms.tasks.granular.GranularFill` of 25 pieces of 6.7 mm radius
+(1.2 g), laid out in the pan each episode under its lid. The pour is a tool step, as Pour Milk's:
+the held pan's lip (its far rim, across the pan along the handle; measured in the TCP frame once
+the grasp closed) is brought over the plate, and the hand tips the pan forward, its far side
+down, in pieces, holds, and tips it back (:func:`pour_motion`). The pan turns 25-30 degrees in
+the fingers once lifted (the simulated 2F-85 squeezes its handle with about 17 N): the pour is
+planned to tolerate it (a high carry, a tip about the TCP; docs/tasks.md, Pour Food).
 """
 
 from __future__ import annotations
@@ -54,23 +56,26 @@ AT_REST = 0.05  # m/s: the lid set down is at rest below this speed
 
 TABLE_Z = 0.0
 """The table's height, the robot's knowledge of its workspace."""
-LIFT = 0.10  # m straight up with the pan before it is carried (tasks.md, 4.4)
-TURN_PIECES = 6  # the hand turns the pan toward the plate, in place, in this many pieces
-POUR_ANGLE = math.radians(125)
-"""rad the pan tips forward about the pivot: past 90 degrees its far wall slopes down and out and
-the pieces resting against it roll off."""
-POUR_PIECES = 10  # the tip goes in this many pieces (each 12.5 degrees)
+LIFT = 0.20
+"""m straight up with the pan before it is carried: held at its handle's root, the pan turns 25-30
+degrees in the fingers, its far side down, once off the table (the grasp-slip measurement), and
+its far rim hangs about 11 cm below the TCP (a 10 cm lift dragged the plate 15 cm)."""
+TURN_PIECES = 6  # the hand turns the pan's heading, in place, in this many pieces
+POUR_ANGLE = math.radians(75)
+"""rad the hand tips about the TCP, the pan's far side down: with the 25-30 degrees it turns in the
+fingers the pan tips about 100 degrees, past the 65 at which the pieces roll off its flared far
+wall."""
+POUR_PIECES = 10  # the tip goes in this many pieces (7.5 degrees each)
 POUR_HOLD = 20  # control steps (1 s) held tipped
-PIVOT_BEYOND = 0.03
-"""m: the pivot lies this far beyond the perceived plate ``center``, away from the pan: the lip
-passes over the plate's middle as the pieces leave it (at about 110 degrees)."""
-PIVOT_ABOVE = 0.14
-"""m: the pivot this far above the perceived plate ``center`` (the plate's rim top): the tipped
-pan's rim stays about 3 cm over the plate."""
-PIVOT_BACK = 0.125
-"""m: the pan tips about a point this far back from its lip toward the handle, at the lip's height
-(the library pan's radius: about its middle, so that the hand rises by less than the handle's
-length)."""
+PIVOT_BEYOND = -0.045
+"""m along the heading from the perceived plate ``center`` to the TCP where it tips (negative: on
+the near side): the tipped pan's far rim, where the pieces leave, then lies over the plate."""
+PIVOT_ABOVE = 0.30
+"""m: the TCP this far above the perceived plate ``center`` (the plate's rim top) where it tips: the
+tipped pan's rim, about 26 cm below the TCP, passes 4 cm over the plate."""
+PIVOT_BACK = 0.26
+"""m from the pan's lip back to the point it tips about (at the lip's height): the TCP (the library
+pan held at its handle's root: its far rim 0.26 m along the handle)."""
 NOMINAL_LIP = (0.26, 0.0, -0.009)
 """m, the TCP frame: where the lip is when no tool point was measured, or the measured one lies
 further than ``TOOL_REACH``: along the handle (the TCP's x) across the pan, 9 mm up (the TCP's z
@@ -90,24 +95,24 @@ def _unit_xy(v: torch.Tensor) -> torch.Tensor:
 
 def lift_transition(previous, tcp_p, tcp_q, pos, quat, memory) -> list[Waypoint]:
     """pour_food's transition from the grasp: the pan lifted ``LIFT`` straight up, fingers closed,
-    in pieces (off the table before it turns toward the plate)."""
+    in pieces (off the table and clear of the plate before it turns and moves)."""
     up = torch.zeros_like(tcp_p)
     up[:, 2] = LIFT
-    return [Waypoint(tcp_p, tcp_q, CLOSED, hold=4), *line(tcp_p, tcp_p + up, tcp_q, CLOSED, 0.025, tol=0.015)]
+    return [Waypoint(tcp_p, tcp_q, CLOSED, hold=4), *line(tcp_p, tcp_p + up, tcp_q, CLOSED, 0.04, tol=0.015)]
 
 
 def pour_geometry(pos: torch.Tensor, memory: dict):
     """(pivot [N, 3], TCP start [N, 3], hand quat [N, 4], tip axis [N, 3], turn [N] rad) of the pour
     for the perceived plate ``center`` ``pos``, from what grasp_pan did: its end TCP pose and the
     tool point it measured (else ``NOMINAL_LIP``). The hand turns about the vertical by ``turn``
-    so that the handle points from where it grasped toward the plate (``d``), the pan then level
-    with its lip ``PIVOT_BACK`` beyond the pivot along ``d``; the tip turns about ``up x d``
-    (the far side down)."""
+    so that the handle points along ``d``, across the line from the robot's base to the plate
+    (counter-clockwise), the pan's lip ``PIVOT_BACK`` beyond the pivot along ``d``; the tip turns
+    about ``up x d`` (the far side down)."""
     g = memory.get("grasp_pan")
     if g is None:
         raise KeyError("pour_food acts with the pan grasped by grasp_pan: no grasp_pan in the episode's memory")
     tcp0, q0 = g.tcp_pos.to(pos), g.tcp_quat.to(pos)
-    d = _unit_xy(pos - tcp0)
+    d = _unit_xy(torch.stack([-pos[:, 1], pos[:, 0], torch.zeros_like(pos[:, 0])], -1))
     x0 = _unit_xy(quat_to_matrix(q0)[..., :, 0])
     turn = torch.atan2(d[:, 1], d[:, 0]) - torch.atan2(x0[:, 1], x0[:, 0])
     turn = torch.atan2(torch.sin(turn), torch.cos(turn))
@@ -132,17 +137,26 @@ def tipped(pivot, start, q1, axis, angle: float):
     return pivot + (R @ (start - pivot)[..., None])[..., 0], quat_mul(r, q1)
 
 
+def _carry(tcp0: torch.Tensor, start: torch.Tensor, q1: torch.Tensor) -> list[Waypoint]:
+    """From above the grasp (``LIFT`` up) to the pour's start, level, in pieces of at most 5 cm."""
+    top = tcp0.clone()
+    top[:, 2] += LIFT
+    w = line(top, start, q1, CLOSED, 0.05, tol=0.02, max_steps=25)
+    w[-1].tol, w[-1].max_steps = 0.01, 40
+    return w
+
+
 def pour_motion(pos: torch.Tensor, quat: torch.Tensor, memory: dict) -> list[Waypoint]:
     """pour_food's waypoints for the perceived plate ``center`` (:func:`pour_geometry`): the hand
-    turns the lifted pan toward the plate in place (``TURN_PIECES``), carries it level over the
-    plate, tips it ``POUR_ANGLE`` in ``POUR_PIECES`` pieces, holds ``POUR_HOLD`` steps and tips it
-    back level."""
+    turns the lifted pan's heading in place (``TURN_PIECES``), carries it over the plate, tips it
+    ``POUR_ANGLE`` in ``POUR_PIECES`` pieces, holds ``POUR_HOLD`` steps and tips it back."""
     pivot, start, q1, axis, turn = pour_geometry(pos, memory)
-    q0 = memory["grasp_pan"].tcp_quat.to(pos)
-    zero = torch.zeros_like(pos)
-    w = [Waypoint(zero, quat_mul(yaw_quat(turn * (i / TURN_PIECES)), q0), CLOSED, 0.02, 15, relative=True,
-                  rot_tol=0.1) for i in range(1, TURN_PIECES + 1)]
-    w.append(Waypoint(start, q1, CLOSED, 0.015, 60))
+    g = memory["grasp_pan"]
+    q0, top = g.tcp_quat.to(pos), g.tcp_pos.to(pos).clone()
+    top[:, 2] += LIFT
+    w = [Waypoint(top, quat_mul(yaw_quat(turn * (i / TURN_PIECES)), q0), CLOSED, 0.02, 15, rot_tol=0.1)
+         for i in range(1, TURN_PIECES + 1)]
+    w += _carry(memory["grasp_pan"].tcp_pos.to(pos), start, q1)
     w.append(Waypoint(start, q1, CLOSED, hold=6))
     for i in range(1, POUR_PIECES + 1):
         p, q = tipped(pivot, start, q1, axis, POUR_ANGLE * i / POUR_PIECES)
@@ -212,10 +226,10 @@ class PourFoodEnv(RoboSeekTaskEnv):
     **Steps** (``task_steps``, in order): ``grasp_lid`` (perceived: the lid's ``knob``, top-down),
     ``remove_lid`` (derived in grasp_lid's end TCP frame: ``LID_ASIDE`` over and down onto the
     table, let go), ``grasp_pan`` (perceived: the pan's ``handle``, top-down, the fingers closing
-    across it), ``pour_food`` (perceived: the plate's ``center``; a tool step: the pan's ``lip``,
-    its rim point on the plate's side, measured in the hand once the grasp closed, goes
-    ``LIP_IN`` from the plate's centre toward the pan and ``LIP_ABOVE`` over it, and the pan rolls
-    ``POUR_ANGLE`` about the lip along the handle's direction in pieces, holds, and rolls back).
+    across its root), ``pour_food`` (perceived: the plate's ``center``; a tool step: the pan's
+    ``lip``, its far rim, measured in the hand once the grasp closed, places the TCP
+    ``PIVOT_ABOVE`` over the plate, the pan's heading across the line from the robot to the
+    plate, and the hand tips the pan ``POUR_ANGLE`` forward in pieces, holds, and tips it back).
 
     **Randomizations:** the pan's and the plate's x/y (``PLACE_JITTER`` about ``PAN_AT`` and
     ``PLATE_AT``), the pan's yaw (``PAN_YAW``, the handle toward the robot) and the plate's, the
@@ -373,8 +387,8 @@ class PourFoodEnv(RoboSeekTaskEnv):
 
     # ------------------------------------------------------------------ keypoints
     def derived_keypoint(self, obj: str, name: str):
-        """``lip``: the pan's rim point across its handle on the plate's side (the tool point the
-        pour turns about); ``lid_rest``: the TCP pose on the knob with the lid set down on the
+        """``lip``: the pan's far rim, across the pan from the handle (the tool point the pour places
+        over the plate); ``lid_rest``: the TCP pose on the knob with the lid set down on the
         table ``LID_ASIDE`` from the pan's centre (ground truth of what remove_lid aims at)."""
         pan = self.pan_pose()
         if obj == "pan" and name == "lip":
