@@ -36,6 +36,7 @@ SIDE_GRASP_ANGLE = 0.5  # rad: a released grasp whose approach is this far off t
 SIDE_RISE = 0.10  # m up, holding the orientation, after backing off a side grasp
 TURN_PIECES = 6  # ... then the turn to the next grasp's orientation, in place, in this many pieces
 APPROACH_PIECES = 4  # the last APPROACH_BACKOFF before a grasp goes along the axis in this many pieces
+STALL_GAIN = 0.002  # m: a stalling waypoint's TCP that gains less than this on its target is blocked
 FREE_SPACE_PIECE = 0.08  # m: free-space moves go along a line, in pieces of at most this
 
 
@@ -60,6 +61,9 @@ class Waypoint:
     grasp: bool = False
     """A closing hold that ends as soon as the fingers stop closing (something is held), by the
     robot's own gripper reading; ``hold`` is then the most it waits."""
+    stall: int = 0
+    """> 0: a push's end, past where what is pushed stops: the waypoint ends once the TCP (own FK)
+    has come no closer than ``STALL_GAIN`` for this many control steps (it is blocked there)."""
 
 
 def approach_axis(quat: torch.Tensor) -> torch.Tensor:
@@ -177,9 +181,17 @@ def transition(previous, step, tcp_p: torch.Tensor, tcp_q: torch.Tensor, pos_nex
             lift = torch.cat([lift[:, :2], torch.maximum(lift[:, 2:], pos_next[:, 2:].to(p.device) + RELEASE_HEIGHT)], -1)
         return interpolate(p, q, lift, q, CLOSED, pieces=2)
     if previous.gripper == "release":  # away from what was put down
-        w = [Waypoint(p + BACK_OFF * back, q, OPEN, 0.02, 40)]
+        b = p + BACK_OFF * back
+        w = [Waypoint(b, q, OPEN, 0.02, 40)]
+        # a top-down release (into a drawer's tray) rises clear before the hand moves on: level at
+        # the release height the pads (19 mm below the TCP) caught the drawer's front panel and
+        # dragged it 16-24 mm further open, where the push then came down on it (measured, seed 20003)
+        top = torch.acos((back * up).sum(-1).clamp(-1, 1)) < SIDE_GRASP_ANGLE
+        if bool(top.all()):
+            b = b + (RISE - BACK_OFF) * up
+            w.append(Waypoint(b, q, OPEN, 0.02, 30))
         if step.gripper == "closed":
-            w.append(Waypoint(p + BACK_OFF * back, q, CLOSED, hold=GRIP_STEPS // 2))
+            w.append(Waypoint(b, q, CLOSED, hold=GRIP_STEPS // 2))
         return w
     return []
 
