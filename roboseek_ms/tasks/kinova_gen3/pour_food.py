@@ -41,7 +41,8 @@ spheres, not its 80-face hulls (hulls jam: tasks.md, 3.3)."""
 SPEC = TaskSpec(ENV_ID, objects=("pan", "pan_lid", "plate"), robots=("kinova_gen3",), fills=("food",))
 PAN_AT, PLATE_AT = (0.55, 0.05), (0.45, -0.25)
 """m, the placements' centres (tasks.md, 4.4). The pan's handle points at the robot (yaw about 0:
-the library pan's handle runs toward its frame's -x), its grasp 0.225 m nearer the base."""
+the library pan's handle runs toward its frame's -x; tasks.md's "pi +- 0.15" points it away), its
+grasp (the handle's root) 0.135 m nearer the base."""
 PLACE_JITTER = (0.03, 0.03)  # m, uniform in x and in y about each centre
 PAN_YAW = 0.15  # rad, the pan's yaw uniform in +-this about 0 (the handle toward the robot)
 LID_ASIDE = (-0.08, 0.27)
@@ -111,7 +112,7 @@ def pour_geometry(pos: torch.Tensor, memory: dict):
     g = memory.get("grasp_pan")
     if g is None:
         raise KeyError("pour_food acts with the pan grasped by grasp_pan: no grasp_pan in the episode's memory")
-    tcp0, q0 = g.tcp_pos.to(pos), g.tcp_quat.to(pos)
+    q0 = g.tcp_quat.to(pos)
     d = _unit_xy(torch.stack([-pos[:, 1], pos[:, 0], torch.zeros_like(pos[:, 0])], -1))
     x0 = _unit_xy(quat_to_matrix(q0)[..., :, 0])
     turn = torch.atan2(d[:, 1], d[:, 0]) - torch.atan2(x0[:, 1], x0[:, 0])
