@@ -315,8 +315,8 @@ def test_scripted_solution_pours_on_one_seed():
 @pytest.mark.seeds20
 @pytest.mark.slow
 def test_scripted_solution_succeeds_on_19_of_20_seeds():
-    """The privileged scripted solution over seeds 0-19 (library world): goal 95 %. Measured: passed,
-    298 s for the 20 on a shared 2-core CPU."""
+    """The privileged scripted solution over seeds 0-19 (library world): goal 95 %. Measured: 20 of
+    20 (96-100 % on the plate), 160-298 s for the 20 on a shared 2-core CPU."""
     results = {seed: fresh_scripted_solution(seed) for seed in range(20)}
     failed = {s: {k: v for k, v in r.items() if k != "tool"} for s, r in results.items() if not r["success"]}
     assert len(failed) <= 1, failed
