@@ -444,3 +444,26 @@ def test_packages_load_on_the_gpu_simulator_with_one_shape_per_part(library):
         assert torch.isfinite(env.assets[0].pose.p).all()
     finally:
         env.close()
+
+
+def test_a_library_package_cached_by_older_code_is_rewritten(tmp_path, monkeypatch):
+    import json
+
+    from roboseek_ms.reconstruct.objects import library_spec
+    from roboseek_ms.tasks.world import library_packages
+
+    monkeypatch.setenv("ROBOSEEK_CACHE", str(tmp_path))
+    p = library_packages(["bread"])["bread"]
+    meta = json.loads((p / "asset.json").read_text())
+    assert meta["provenance"]["digest"] == library_spec("bread").provenance["digest"]
+    stamp = (p / "asset.json").stat().st_mtime_ns
+    assert library_packages(["bread"])["bread"] == p and (p / "asset.json").stat().st_mtime_ns == stamp, \
+        "a current package is reused as it is"
+    # the package as an older library wrote it: other keypoints, no matching digest
+    meta["keypoints"]["grasp"]["position"] = [0.0, 0.0, 0.5]
+    meta["provenance"]["digest"] = "0" * 16
+    (p / "asset.json").write_text(json.dumps(meta))
+    library_packages(["bread"])
+    again = json.loads((p / "asset.json").read_text())
+    assert again["provenance"]["digest"] == library_spec("bread").provenance["digest"]
+    assert again["keypoints"]["grasp"]["position"] != [0.0, 0.0, 0.5]

@@ -420,7 +420,32 @@ def make_object(category: str, seed: int = 0) -> AssetSpec:
     return LIBRARY[category](seed)
 
 
+def spec_digest(spec: AssetSpec) -> str:
+    """A digest of everything a package is written from (geometry, masses, keypoints, joints,
+    friction, extras): a cached library package whose digest differs was written by older code."""
+    import hashlib
+    import json
+
+    h = hashlib.sha256()
+    meta = {k: getattr(spec, k) for k in ("name", "category", "keypoints", "joints", "friction", "density", "extra")}
+    meta["provenance"] = {k: v for k, v in spec.provenance.items() if k != "digest"}
+    h.update(json.dumps(meta, sort_keys=True, default=str).encode())
+    for lk in spec.links:
+        h.update(json.dumps([lk.name, lk.mass, list(lk.com), list(lk.inertia)], default=float).encode())
+        for mesh in (*lk.parts, *lk.visual_meshes):
+            h.update(np.round(np.asarray(mesh.vertices, np.float64), 7).tobytes())
+            h.update(np.asarray(mesh.faces, np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def library_spec(category: str, seed: int = 0) -> AssetSpec:
+    """``make_object`` with its digest in the provenance (``provenance["digest"]``)."""
+    spec = make_object(category, seed)
+    spec.provenance = {**spec.provenance, "digest": spec_digest(spec)}
+    return spec
+
+
 def write_library(out_dir: str | Path, seed: int = 0, categories=None, overwrite: bool = True) -> dict[str, Path]:
     out = Path(out_dir)
-    return {c: write_package(make_object(c, seed), out / f"{c}_{seed}", overwrite=overwrite)
+    return {c: write_package(library_spec(c, seed), out / f"{c}_{seed}", overwrite=overwrite)
             for c in (categories or LIBRARY)}

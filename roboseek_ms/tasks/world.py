@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
 from pathlib import Path
 
-from roboseek_ms.reconstruct.objects import write_library
+from roboseek_ms.reconstruct.objects import library_spec, write_library
 from roboseek_ms.reconstruct.package import read_package
 from roboseek_ms.utils.io import config_from_dict
 
@@ -34,20 +35,28 @@ def library_dir() -> Path:
     return Path(root) / "library"
 
 
+@lru_cache(maxsize=None)
+def _digest(category: str, seed: int) -> str:
+    return library_spec(category, seed).provenance["digest"]
+
+
 def library_packages(objects, seed: int = 0) -> dict[str, Path]:
-    """The ground-truth packages of ``objects`` (library categories), written once into
-    :func:`library_dir`."""
+    """The ground-truth packages of ``objects`` (library categories), written into
+    :func:`library_dir` where missing, unreadable or written from another version of the library
+    (its digest differs: a cache left by older code is rewritten, not used)."""
 
     out = library_dir()
     paths = {c: out / f"{c}_{seed}" for c in objects}
-    missing = []
+    stale = []
     for c, p in paths.items():
         try:
-            read_package(p)
+            ok = read_package(p)["provenance"].get("digest") == _digest(c, seed)
         except Exception:
-            missing.append(c)
-    if missing:
-        paths.update(write_library(out, seed=seed, categories=missing, overwrite=True))
+            ok = False
+        if not ok:
+            stale.append(c)
+    if stale:
+        paths.update(write_library(out, seed=seed, categories=stale, overwrite=True))
     return paths
 
 
