@@ -2,8 +2,8 @@
 
 A pointing prior's pixel is noisy and now and then lands on the wrong part; the reconstructed
 package knows the whole object. Seeded by the prior's lifted point, the package's surface is
-aligned to the depth points around it (a yaw grid for the coarse pose, then point-to-plane ICP,
-open3d), and the step's keypoint is read off the registered package. A keypoint refined by CEM
+aligned to the depth points around it (a yaw grid for the coarse pose, then point-to-plane ICP of
+our own, deterministic), and the step's keypoint is read off the registered package. A keypoint refined by CEM
 in the package's frame then carries into the trial with its object.
 
 The scene's points are the view's (only the visible surface); the model's are sampled over the
@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
-import open3d as o3d
 import trimesh
 
 from roboseek_ms.perception.camera import CameraView, PerceptionError, PerceptionFailure
@@ -103,6 +103,70 @@ def coarse_yaws(model: PackageModel, scene: np.ndarray, seed_point: np.ndarray, 
     return np.array([a0, a0 - 0.25, a0 + 0.25])
 
 
+def voxel_means(points: np.ndarray, size: float) -> np.ndarray:
+    """The mean of the points in each ``size`` voxel, in a fixed order (open3d's ``voxel_down_sample``
+    sums them in another order on each run, and ICP from a point cloud that differs in its last bits
+    chose another yaw for the same view: measured, a banana 10 cm off on one run in two)."""
+    keys = np.floor(points / size).astype(np.int64)
+    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    cnt = np.bincount(inv, minlength=len(uniq)).astype(float)
+    return np.stack([np.bincount(inv, points[:, i], minlength=len(uniq)) / cnt for i in range(3)], -1)
+
+
+def surface_normals(points: np.ndarray, tree, radius: float = 0.02, max_nn: int = 30) -> np.ndarray:
+    """Unit normals [M, 3] of a point set from its ``max_nn`` nearest neighbours within ``radius``
+    (the smallest principal axis; unoriented, as point-to-plane ICP needs)."""
+    d, j = tree.query(points, k=max_nn, distance_upper_bound=radius)
+    ok = np.isfinite(d)
+    nb = np.where(ok[..., None], points[np.minimum(j, len(points) - 1)], 0.0)
+    cnt = ok.sum(1, keepdims=True).clip(min=1)
+    mean = nb.sum(1) / cnt
+    c = np.where(ok[..., None], nb - mean[:, None], 0.0)
+    cov = np.einsum("mki,mkj->mij", c, c)
+    n = np.linalg.eigh(cov)[1][:, :, 0]
+    n[ok.sum(1) < 3] = (0.0, 0.0, 1.0)
+    return n
+
+
+def icp_point_to_plane(src: np.ndarray, tgt: np.ndarray, normals: np.ndarray, tree, max_dist: float,
+                       init: np.ndarray, max_iter: int = 30, tol: float = 1e-6) -> tuple[np.ndarray, float, float]:
+    """Point-to-plane ICP of ``src`` onto ``tgt`` (with ``normals``, KD-tree ``tree``) from ``init``
+    [4, 4] (src -> tgt): pairs nearest within ``max_dist``, a linearised least-squares step per
+    iteration, until fitness and inlier RMSE change less than ``tol``. Returns (T, fitness: the
+    share of ``src`` paired, inlier RMSE). Written here in place of open3d's ``registration_icp``,
+    which gave another pose for the same inputs from run to run (a banana's keypoint 1 or 10 cm off)."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.array(init, dtype=float)
+
+    def pairs(T):
+        q = src @ T[:3, :3].T + T[:3, 3]
+        d, j = tree.query(q, distance_upper_bound=max_dist)
+        ok = np.isfinite(d)
+        fit = float(ok.mean())
+        rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else 0.0
+        return q, j, ok, fit, rmse
+
+    q, j, ok, fit, rmse = pairs(T)
+    for _ in range(max_iter):
+        if ok.sum() < 6:
+            break
+        p, t, n = q[ok], tgt[j[ok]], normals[j[ok]]
+        A = np.hstack([np.cross(p, n), n])
+        x = np.linalg.lstsq(A, ((t - p) * n).sum(-1), rcond=None)[0]
+        D = np.eye(4)
+        D[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        D[:3, 3] = x[3:]
+        T = D @ T
+        q, j, ok, fit2, rmse2 = pairs(T)
+        done = abs(fit2 - fit) < tol and abs(rmse2 - rmse) < tol
+        fit, rmse = fit2, rmse2
+        if done:
+            break
+    return T, fit, rmse
+
+
 def register(model: PackageModel, view: CameraView, seed_point: np.ndarray, keypoint_names, max_dist: float = 0.01,
              table_z: float = 0.0, min_points: int = 50, crop: float | None = None,
              exclude: np.ndarray | None = None) -> Registration:
@@ -119,24 +183,21 @@ def register(model: PackageModel, view: CameraView, seed_point: np.ndarray, keyp
     if len(near) < min_points:
         raise PerceptionFailure(f"registration of {model.name!r}: only {len(near)} depth points within {crop:.2f} m of "
                               f"{np.round(seed_point, 3).tolist()}")
-    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near))
-    scene = scene.voxel_down_sample(0.006)
-    sp = np.asarray(scene.points)  # a fixed order: open3d's down-sampling lists them differently each run
-    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sp[np.lexsort(sp.T[::-1])]))
-    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=30))
+    from scipy.spatial import cKDTree
+
+    scene = voxel_means(near, 0.006)
+    tree = cKDTree(model.points)
+    normals = surface_normals(model.points, tree)
     k = model.keypoint(keypoint_names)
     best = None
-    reg = o3d.pipelines.registration
     for a in coarse_yaws(model, near, seed_point, k, view.center):
         R = _yaw(a)
         T0 = np.eye(4)  # model -> world
         T0[:3, :3], T0[:3, 3] = R, seed_point - R @ k
         init = np.linalg.inv(T0)  # scene (world) -> model
         for d in (4 * max_dist, max_dist):
-            res = reg.registration_icp(scene, target, d, init, reg.TransformationEstimationPointToPlane(),
-                                       reg.ICPConvergenceCriteria(max_iteration=30))
-            init = res.transformation
+            init, fitness, rmse = icp_point_to_plane(scene, model.points, normals, tree, d, init)
+        res = SimpleNamespace(transformation=init, fitness=fitness, inlier_rmse=rmse)
         cand = Registration(np.linalg.inv(res.transformation), float(res.fitness), float(res.inlier_rmse), float(a))
         if best is None or (cand.fitness, -cand.rmse) > (best.fitness, -best.rmse):
             best = cand
