@@ -140,3 +140,34 @@ def test_a_point_lifted_onto_the_table_beside_an_object_snaps_onto_it():
     far = np.array([top[:, 0].mean() + 0.2, top[:, 1].mean(), 0.0])
     np.testing.assert_allclose(snap_to_object(view, far), far)  # nothing within reach: as it is
     np.testing.assert_allclose(snap_to_object(view, snapped), snapped)  # above the table: as it is
+
+
+def test_point_to_plane_icp_recovers_a_known_pose_and_repeats_it_exactly():
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    from roboseek_ms.perception.registration import icp_point_to_plane, surface_normals
+
+    rng = np.random.default_rng(0)
+    # a box-like model: three faces of a 10 x 6 x 4 cm box
+    faces = [np.c_[rng.uniform(-.05, .05, 800), rng.uniform(-.03, .03, 800), np.full(800, .02)],
+             np.c_[np.full(600, .05), rng.uniform(-.03, .03, 600), rng.uniform(-.02, .02, 600)],
+             np.c_[rng.uniform(-.05, .05, 600), np.full(600, .03), rng.uniform(-.02, .02, 600)]]
+    model = np.concatenate(faces)
+    tree = cKDTree(model)
+    normals = surface_normals(model, tree)
+    inner = (np.abs(model[:800, 0]) < 0.02) & (np.abs(model[:800, 1]) < 0.005)  # 2.5 cm from every edge
+    assert inner.sum() > 20 and np.abs(normals[:800][inner, 2]).min() > 0.99, "the top face's normals are vertical"
+    T_true = np.eye(4)  # scene -> model
+    T_true[:3, :3] = Rotation.from_rotvec([0.0, 0.0, 0.12]).as_matrix()
+    T_true[:3, 3] = [0.008, -0.006, 0.003]
+    scene = (model[::3] - T_true[:3, 3]) @ T_true[:3, :3] + rng.normal(0, 0.0005, (len(model[::3]), 3))
+    T, fit, rmse = icp_point_to_plane(scene, model, normals, tree, 0.02, np.eye(4))
+    np.testing.assert_allclose(T, T_true, atol=2e-3)
+    assert fit > 0.98 and rmse < 0.002
+    T2, fit2, rmse2 = icp_point_to_plane(scene, model, normals, tree, 0.02, np.eye(4))
+    assert np.array_equal(T, T2) and (fit, rmse) == (fit2, rmse2)
+    # pairs beyond the distance are not paired: from far off nothing is found
+    far = np.eye(4)
+    far[:3, 3] = [0.5, 0.0, 0.0]
+    assert icp_point_to_plane(scene, model, normals, tree, 0.02, far)[1] == 0.0
