@@ -45,3 +45,48 @@ def in_fresh_env(make, run, seed: int):
         return run(e, seed)
     finally:
         e.close()
+
+
+class TrueKeypoints:
+    """PRIVILEGED (tests only): the env's ground-truth keypoints (and tool points, for a step with
+    a ``tool``); ``derived="nominal"``: derived steps from the task's nominal offsets instead."""
+
+    def __init__(self, u, derived: str = "true"):
+        from roboseek_ms.eval.methods import nominal_offsets
+        from roboseek_ms.execute.episode import KeypointSource
+
+        self.u = u
+        self.derived = KeypointSource(offsets=nominal_offsets(u.task_steps)) if derived == "nominal" else None
+
+    def __call__(self, robot, step, memory):
+        from roboseek_ms.tasks.steps import step_keypoint_pose
+
+        if self.derived is not None and not step.perceived:
+            return self.derived(robot, step, memory)
+        return step_keypoint_pose(self.u, step)
+
+    def tool_point(self, robot, step, memory):
+        return self.u.keypoint_pose(*step.tool)[0]
+
+
+def run_scripted(env, seed: int, derived: str = "true", after=None):
+    """PRIVILEGED (tests only, never a method): the executor under the boundary with
+    :class:`TrueKeypoints`, the IK reacher, from ``env.reset(seed)``. Returns (the unwrapped env,
+    the judge's verdict per step, ``execute_task``'s result, ``evaluate()``). ``after(step)``: called
+    after each step is judged."""
+    from roboseek_ms.execute.episode import execute_task
+    from roboseek_ms.execute.reachers import load_reacher
+    from roboseek_ms.execute.robot import robot_view
+
+    u = env.unwrapped
+    env.reset(seed=seed)
+    robot = robot_view(env, seed)
+    judged = {}
+
+    def judge(st, o):
+        judged[st.name] = bool(st.success(u)[0])
+        if after is not None:
+            after(st)
+
+    out = execute_task(robot, u.task_steps, TrueKeypoints(u, derived), load_reacher(robot.facts, "ik"), after_step=judge)
+    return u, judged, out, u.evaluate()

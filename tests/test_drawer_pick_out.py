@@ -14,7 +14,7 @@ from roboseek_ms.tasks.piper.drawer_pick_out import ENV_ID
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
 
-from reach_search import best_ik, in_fresh_env  # noqa: E402
+from reach_search import best_ik, in_fresh_env, run_scripted  # noqa: E402
 
 STEPS = ["grasp_handle", "open_drawer", "grasp_item", "place_item"]
 
@@ -61,7 +61,7 @@ def reach_rows(env, seeds=range(6)) -> list:
         closed = u.drawer_link.pose.to_transformation_matrix()[0].double()
         axis = (closed[:3, :3] @ torch.as_tensor(u.drawer_model.axis, dtype=torch.float64))
 
-        def drawer_at(opening):
+        def drawer_at(opening, closed=closed, axis=axis):
             T = closed.clone()
             T[:3, 3] += axis * opening
             return T
@@ -184,23 +184,8 @@ def scripted_solution(env, seed: int) -> dict:
     """PRIVILEGED (tests only, never a method): the executor under the boundary with the env's
     ground-truth keypoints for the perceived steps and the task's nominal offsets for the derived
     one, the IK reacher. Returns the judge's verdicts."""
-    from roboseek_ms.eval.methods import nominal_offsets
-    from roboseek_ms.execute.episode import KeypointSource, execute_task
-    from roboseek_ms.execute.reachers import load_reacher
-    from roboseek_ms.execute.robot import robot_view
-
-    u = env.unwrapped
-    env.reset(seed=seed)
-    robot = robot_view(env, seed)
-    derived = KeypointSource(offsets=nominal_offsets(u.task_steps))
-
-    def keypoints(robot, step, memory):
-        return step_keypoint_pose(u, step) if step.perceived else derived(robot, step, memory)
-
-    judged = {}
-    execute_task(robot, u.task_steps, keypoints, load_reacher(robot.facts, "ik"),
-                 after_step=lambda st, o: judged.__setitem__(st.name, bool(st.success(u)[0])))
-    return {"success": bool(u.evaluate()["success"][0]), "steps": judged}
+    u, judged, out, info = run_scripted(env, seed, derived="nominal")
+    return {"success": bool(info["success"][0]), "steps": judged}
 
 
 def fresh_scripted_solution(seed: int) -> dict:

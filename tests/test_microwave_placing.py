@@ -16,7 +16,7 @@ from roboseek_ms.tasks.piper.microwave_placing import DOOR_OPEN, ENV_ID, PULL_EN
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
 
-from reach_search import best_ik, in_fresh_env  # noqa: E402
+from reach_search import best_ik, in_fresh_env, run_scripted  # noqa: E402
 
 STEPS = ["grasp_handle", "open_door", "push_door", "grasp_onigiri", "place_onigiri"]
 
@@ -293,27 +293,11 @@ def scripted_solution(env, seed: int) -> dict:
     """PRIVILEGED (tests only, never a method): the executor under the boundary with the env's
     ground-truth keypoints for the perceived steps and the task's nominal offsets for the derived
     ones, the IK reacher. Returns the judge's verdicts."""
-    from roboseek_ms.eval.methods import nominal_offsets
-    from roboseek_ms.execute.episode import KeypointSource, execute_task
-    from roboseek_ms.execute.reachers import load_reacher
-    from roboseek_ms.execute.robot import robot_view
-
+    doors = {}
     u = env.unwrapped
-    env.reset(seed=seed)
-    robot = robot_view(env, seed)
-    derived = KeypointSource(offsets=nominal_offsets(u.task_steps))
-
-    def keypoints(robot, step, memory):
-        return step_keypoint_pose(u, step) if step.perceived else derived(robot, step, memory)
-
-    judged, doors = {}, {}
-
-    def after(st, o):
-        judged[st.name] = bool(st.success(u)[0])
-        doors[st.name] = round(float(u.door_angle[0]), 3)
-
-    execute_task(robot, u.task_steps, keypoints, load_reacher(robot.facts, "ik"), after_step=after)
-    return {"success": bool(u.evaluate()["success"][0]), "steps": judged, "door": doors}
+    u, judged, out, info = run_scripted(env, seed, derived="nominal",
+                                        after=lambda st: doors.__setitem__(st.name, round(float(u.door_angle[0]), 3)))
+    return {"success": bool(info["success"][0]), "steps": judged, "door": doors}
 
 
 def fresh_scripted_solution(seed: int) -> dict:

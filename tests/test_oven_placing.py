@@ -15,7 +15,7 @@ from roboseek_ms.tasks.motion import APPROACH_BACKOFF, arc
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
 
-from reach_search import best_ik, in_fresh_env  # noqa: E402
+from reach_search import best_ik, in_fresh_env, run_scripted  # noqa: E402
 
 STEPS = ["grasp_handle", "open_door", "grasp_bread", "place_bread"]
 
@@ -102,23 +102,8 @@ def scripted_solution(env, seed: int) -> dict:
     """PRIVILEGED (tests only, never a method): the executor under the boundary with the env's
     ground-truth keypoints for the perceived steps and the task's nominal offsets for the derived
     one, the IK reacher. Returns the judge's verdicts."""
-    from roboseek_ms.eval.methods import nominal_offsets
-    from roboseek_ms.execute.episode import KeypointSource, execute_task
-    from roboseek_ms.execute.reachers import load_reacher
-    from roboseek_ms.execute.robot import robot_view
-
-    u = env.unwrapped
-    env.reset(seed=seed)
-    robot = robot_view(env, seed)
-    derived = KeypointSource(offsets=nominal_offsets(u.task_steps))
-
-    def keypoints(robot, step, memory):
-        return step_keypoint_pose(u, step) if step.perceived else derived(robot, step, memory)
-
-    judged = {}
-    execute_task(robot, u.task_steps, keypoints, load_reacher(robot.facts, "ik"),
-                 after_step=lambda st, o: judged.__setitem__(st.name, bool(st.success(u)[0])))
-    return {"success": bool(u.evaluate()["success"][0]), "steps": judged, "door": float(u.door_angle[0])}
+    u, judged, out, info = run_scripted(env, seed, derived="nominal")
+    return {"success": bool(info["success"][0]), "steps": judged, "door": float(u.door_angle[0])}
 
 
 def test_both_worlds_build_reset_and_expose_the_four_steps(env):

@@ -18,7 +18,7 @@ from roboseek_ms.tasks.motion import APPROACH_BACKOFF
 from roboseek_ms.tasks.steps import step_keypoint_pose
 from roboseek_ms.utils.geometry import quat_to_matrix
 
-from reach_search import best_ik, in_fresh_env  # noqa: E402
+from reach_search import best_ik, in_fresh_env, run_scripted  # noqa: E402
 
 STEPS = ["grasp_cup", "pour"]
 HAND = ("end_effector_link", "robotiq_arg2f_base_link", "tcp")  # what holds the cup (it is in the bowl's air)
@@ -178,34 +178,11 @@ def test_the_milk_is_in_the_state_dict(env):
     torch.testing.assert_close(u.milk.positions(), before)
 
 
-class TrueKeypoints:
-    """PRIVILEGED (tests only): the env's ground-truth keypoints and tool point."""
-
-    def __init__(self, u):
-        self.u = u
-
-    def __call__(self, robot, step, memory):
-        return step_keypoint_pose(self.u, step)
-
-    def tool_point(self, robot, step, memory):
-        return self.u.keypoint_pose(*step.tool)[0]
-
-
 def scripted_solution(env, seed: int) -> dict:
     """PRIVILEGED (tests only, never a method): the executor under the boundary with the env's
     ground-truth keypoints and the ground-truth lip as the tool point, the IK reacher. Returns the
     judge's verdicts."""
-    from roboseek_ms.execute.episode import execute_task
-    from roboseek_ms.execute.reachers import load_reacher
-    from roboseek_ms.execute.robot import robot_view
-
-    u = env.unwrapped
-    env.reset(seed=seed)
-    robot = robot_view(env, seed)
-    judged = {}
-    out = execute_task(robot, u.task_steps, TrueKeypoints(u), load_reacher(robot.facts, "ik"),
-                       after_step=lambda st, o: judged.__setitem__(st.name, bool(st.success(u)[0])))
-    info = u.evaluate()
+    u, judged, out, info = run_scripted(env, seed)
     return {"success": bool(info["success"][0]), "steps": judged, "in_bowl": float(info["milk_in_bowl"][0]),
             "spilled": float(info["milk_spilled"][0]), "tool": out["memory"]["grasp_cup"].tool_offset}
 

@@ -41,7 +41,6 @@ from roboseek_ms.rl.ppo import PPOConfig
 from roboseek_ms.rl.runner import OnPolicyRunner, RunnerConfig
 from roboseek_ms.tasks.reach_twin import KinematicReachEnv, StartPool, TwinRandomization
 from roboseek_ms.utils.geometry import quat_to_matrix
-from roboseek_ms.utils.io import save_atomic
 
 
 # ------------------------------------------------------------------------------ recording
