@@ -127,6 +127,19 @@ def _largest_clusters(pts, eps: float, keep_fraction: float = 0.1):
     return np.isin(labels, good)
 
 
+def even_subsample(pts: np.ndarray, n: int, cell: float = 0.002) -> np.ndarray:
+    """Indices (sorted) of at most ``n`` of ``pts`` spread evenly over the surface: one per cell of a
+    grid whose cell grows by 15 % until at most ``n`` cells hold points. A random draw of the same
+    size left the drawer's axis 0.2 to 2.1 degrees off by the draw on one capture."""
+    if len(pts) <= n:
+        return np.arange(len(pts))
+    while True:
+        _, idx = np.unique(np.floor(pts / cell).astype(np.int64), axis=0, return_index=True)
+        if len(idx) <= n:
+            return np.sort(idx)
+        cell *= 1.15
+
+
 def icp_with_normals(pa, na, pb, nb, T0, vs: float, tree=None):
     """Point-to-plane ICP that pairs points only when their normals agree (a panel's outer face
     never matches its inner face). Returns (T, fitness, rmse)."""
@@ -341,13 +354,10 @@ def estimate_joint(capture_closed, capture_open, cfg: ArticulationConfig = Artic
     eps = 3 * cfg.fusion.voxel_size
     ka, kb = _largest_clusters(pa, eps), _largest_clusters(pb, eps)
     pa, na, pb, nb = pa[ka], na[ka], pb[kb], nb[kb]
-    rng = np.random.default_rng(0)
-    if len(pa) > cfg.max_points:
-        sel = rng.choice(len(pa), cfg.max_points, replace=False)
-        pa, na = pa[sel], na[sel]
-    if len(pb) > 2 * cfg.max_points:
-        sel = rng.choice(len(pb), 2 * cfg.max_points, replace=False)
-        pb, nb = pb[sel], nb[sel]
+    sel = even_subsample(pa, cfg.max_points)
+    pa, na = pa[sel], na[sel]
+    sel = even_subsample(pb, 2 * cfg.max_points)
+    pb, nb = pb[sel], nb[sel]
     if len(pa) < 50 or len(pb) < 50:
         raise CaptureError(f"{capture_closed} and {capture_open}: the object looks the same in both "
                            f"({len(pa)} / {len(pb)} changed surface points); is the joint moved in the second?")
