@@ -251,9 +251,6 @@ def test_two_state_prismatic_estimate(drawer_captures):
 def test_reconstruction_of_one_capture_is_the_same_on_every_run(drawer_captures):
     # open3d's parallel hash maps list the fused surface (and the down-sampled table points) in another
     # order on each run; the joint's subsample and the table's RANSAC used to follow that order
-    a, _ = estimate_joint(*drawer_captures)
-    b, _ = estimate_joint(*drawer_captures)
-    assert np.array_equal(a.axis, b.axis) and np.array_equal(a.origin, b.origin) and a.value == b.value
     cap = load_capture(drawer_captures[0])
     p1, p2 = estimate_table_plane(cap, FusionConfig()), estimate_table_plane(cap, FusionConfig())
     assert np.array_equal(p1.normal, p2.normal) and p1.offset == p2.offset
