@@ -35,6 +35,15 @@ class PackageModel:
     extent: float
     """The largest horizontal distance from a keypoint to the surface (m): how far to crop."""
 
+    def surface(self):
+        """(KD-tree, normals) of ``points``, built once per model: every registration of it uses them."""
+        if getattr(self, "_surface", None) is None:
+            from scipy.spatial import cKDTree
+
+            tree = cKDTree(self.points)
+            self._surface = (tree, surface_normals(self.points, tree))
+        return self._surface
+
     @classmethod
     def from_package(cls, pkg_dir, qpos: dict | None = None, n: int = 6000, seed: int = 0) -> PackageModel:
         pkg = read_package(pkg_dir)
@@ -183,11 +192,8 @@ def register(model: PackageModel, view: CameraView, seed_point: np.ndarray, keyp
     if len(near) < min_points:
         raise PerceptionFailure(f"registration of {model.name!r}: only {len(near)} depth points within {crop:.2f} m of "
                               f"{np.round(seed_point, 3).tolist()}")
-    from scipy.spatial import cKDTree
-
     scene = voxel_means(near, 0.006)
-    tree = cKDTree(model.points)
-    normals = surface_normals(model.points, tree)
+    tree, normals = model.surface()
     k = model.keypoint(keypoint_names)
     best = None
     for a in coarse_yaws(model, near, seed_point, k, view.center):
