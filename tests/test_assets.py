@@ -294,6 +294,60 @@ def test_the_brush_grasp_closes_across_a_raised_handle_with_the_gen3_pads_clear_
     assert np.allclose(face[:, 2], 0.0) and float(mesh.bounds[0, 2]) == pytest.approx(0.0, abs=1e-9)
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_the_spoon_grasp_closes_across_a_raised_grip_with_the_gen3_pads_clear_of_the_table(seed):
+    """The library fix for Scoop Cereal (tasks.md, 4.7): the old spoon's 2.5 mm handle lay on the
+    table, where the Gen3's 38 mm pads (centred on the TCP) stop the TCP 19 mm up. The neck now
+    rises behind the spoon's bowl to a level grip: at the ``grasp`` the fingers close level across
+    it, top-down, the grip spans the TCP's height and is 10 mm to the stroke less 10 mm wide
+    everywhere under the pads, the pads end at least 5 mm over the table, the grasp lies over the
+    centre of mass (a grasp off it turns the spoon about the closing axis), and the bowl's
+    ``spoon_bowl`` holds its ``scoop`` point and lies on the table."""
+    import trimesh
+
+    from roboseek_ms.agents.facts import ROBOTIQ_2F85_PAD_SIZE, ROBOTIQ_2F85_STROKE
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    spec = make_object("spoon", seed)
+    kp = spec.keypoints["grasp"]
+    gx, gy, gz = kp["position"]
+    R = quat_to_matrix(torch.tensor([kp["orientation"]], dtype=torch.float64))[0]
+    closing, approach = R[:, 1], R[:, 2]
+    assert abs(float(closing[2])) < 1e-9 and abs(float(closing[0])) < 1e-9, f"seed {seed}: closing {closing.tolist()}"
+    assert float(approach[2]) == pytest.approx(-1.0), f"seed {seed}: the approach {approach.tolist()} is not top-down"
+    pad_w, _, pad_l = ROBOTIQ_2F85_PAD_SIZE
+    assert gz - pad_l / 2 >= 0.005, f"seed {seed}: the pads end {(gz - pad_l / 2) * 1e3:.1f} mm over the table"
+    mesh = trimesh.util.concatenate(spec.links[0].parts)
+    for x in np.linspace(gx - pad_w / 2, gx + pad_w / 2, 5):  # across the pads' width
+        sec = mesh.section(plane_origin=[x, 0, 0], plane_normal=[1, 0, 0])
+        assert sec is not None, f"seed {seed}: nothing under the pads at x {x:.3f}"
+        v = np.asarray(sec.vertices)
+        width = float(v[:, 1].max() - v[:, 1].min())
+        assert 0.01 <= width <= ROBOTIQ_2F85_STROKE - 0.010, f"seed {seed}: {width * 1e3:.1f} mm across at x {x:.3f}"
+        assert v[:, 2].min() > gz - pad_l / 2 and v[:, 2].max() < gz + pad_l / 2, f"seed {seed}: the pads miss it"
+        assert v[:, 2].min() < gz < v[:, 2].max(), f"seed {seed}: the grip does not span the TCP's height"
+    com = np.asarray(spec.links[0].com)
+    assert abs(float(com[0]) - gx) <= 0.005, f"seed {seed}: the grasp lies {abs(com[0] - gx) * 1e3:.0f} mm from the COM"
+    bowl = spec.extra["spoon_bowl"]
+    c, (a, b) = np.asarray(bowl["center"]), bowl["half_axes"]
+    sp = np.asarray(spec.keypoints["scoop"]["position"])
+    assert ((sp[0] - c[0]) / a) ** 2 + ((sp[1] - c[1]) / b) ** 2 < 0.1 and 0.0 < sp[2] - c[2] < bowl["depth"]
+    assert float(mesh.bounds[0, 2]) == pytest.approx(0.0, abs=1e-9) and abs(c[2]) < 1e-9
+
+
+def test_the_cereal_bowl_is_a_wider_heavier_bowl_and_the_bowl_is_unchanged():
+    """Scoop Cereal's source (its own category beside ``bowl``): 17-18 cm across, 5-5.5 cm deep,
+    0.8 kg; ``bowl`` keeps its sizes and mass (Pour Milk's bowl) for every seed."""
+    for seed in range(5):
+        src, bowl = make_object("cereal_bowl", seed), make_object("bowl", seed)
+        r, _, h = src.keypoints["rim"]["position"]
+        assert 0.085 <= r <= 0.09 and 0.05 <= h <= 0.055 and src.links[0].mass == 0.8
+        rng = np.random.default_rng(seed)
+        r0, h0 = rng.uniform(0.07, 0.08), rng.uniform(0.05, 0.06)
+        assert bowl.keypoints["rim"]["position"] == [r0, 0.0, h0] and bowl.links[0].mass == 0.3
+        assert bowl.name == f"bowl_{seed}" and src.name == f"cereal_bowl_{seed}"
+
+
 def test_granular_positions_do_not_overlap_and_stay_in_the_region():
     center, radius_xy, z0, r = (0.5, -0.1), 0.04, 0.01, 0.005
     pos = granular_positions(60, center, radius_xy, z0, r, seed=3)
@@ -423,7 +477,7 @@ def test_writing_is_atomic_and_refuses_degenerate_parts(tmp_path):
     with pytest.raises(KeyError, match="unknown object category 'teapot'"):
         make_object("teapot")
     assert set(LIBRARY) >= {"banana", "bread", "cup", "drawer_cabinet", "oven", "microwave", "spoon", "basting_brush",
-                            "grill", "skewers", "pan", "pan_lid", "cereal_container", "cereal", "food"}
+                            "grill", "skewers", "pan", "pan_lid", "cereal_container", "cereal", "food", "cereal_bowl"}
 
 
 @pytest.mark.gpu

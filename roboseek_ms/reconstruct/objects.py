@@ -19,7 +19,7 @@ import trimesh
 
 from roboseek_ms.reconstruct.appliances import drawer_cabinet, grill, microwave, oven
 from roboseek_ms.reconstruct.package import AssetSpec, write_package
-from roboseek_ms.reconstruct.shapes import DOWN_QUAT, FRONT_QUAT_Y, box, colored, hull, link, ring, slab_x
+from roboseek_ms.reconstruct.shapes import DOWN_QUAT, FRONT_QUAT_Y, box, colored, hull, link, mass_props, ring, slab_x
 
 
 def banana(seed: int = 0) -> AssetSpec:
@@ -82,8 +82,21 @@ def cup(seed: int = 0) -> AssetSpec:
 
 
 def bowl(seed: int = 0) -> AssetSpec:
+    return _bowl(seed, "bowl", (0.07, 0.08), (0.05, 0.06))
+
+
+def cereal_bowl(seed: int = 0) -> AssetSpec:
+    """A wide bowl of cereal to scoop from (Scoop Cereal's source, tasks.md, 4.7), 17-18 cm across
+    and 5-5.5 cm deep, 0.8 kg (a ceramic mixing bowl: the 0.3 kg of ``bowl`` slid 2.3 cm under the
+    spoon's drag through the pile), the ``bowl``'s shape: a category of its own so that a task can hold it
+    beside a ``bowl`` (and the pipeline capture both). The cereal is the task's fill."""
+    return _bowl(seed, "cereal_bowl", (0.085, 0.09), (0.05, 0.055), mass=0.8)
+
+
+def _bowl(seed: int, category: str, r_range, h_range, mass: float = 0.3) -> AssetSpec:
+    """A flared bowl named ``category``, its rim's radius and its height drawn from the ranges."""
     rng = np.random.default_rng(seed)
-    r, h = rng.uniform(0.07, 0.08), rng.uniform(0.05, 0.06)
+    r, h = rng.uniform(*r_range), rng.uniform(*h_range)
     base = trimesh.creation.cylinder(radius=r * 0.5, height=0.008, sections=24)
     base.apply_translation([0, 0, 0.004])
     parts = [base]
@@ -96,9 +109,9 @@ def bowl(seed: int = 0) -> AssetSpec:
             pts = [[rr * math.cos(a), rr * math.sin(a), z] for a in (a0, a1)
                    for rr, z in ((r0 - 0.004, z0), (r0, z0), (r1 - 0.004, z1), (r1, z1))]
             parts.append(trimesh.convex.convex_hull(np.array(pts)))
-    kp = {"inside": {"link": "bowl", "position": [0.0, 0.0, float(h * 0.6)], "orientation": DOWN_QUAT},
-          "rim": {"link": "bowl", "position": [float(r), 0.0, float(h)]}}
-    return AssetSpec(f"bowl_{seed}", "bowl", [link("bowl", parts, 0.3, (0.85, 0.88, 0.9, 1))], keypoints=kp,
+    kp = {"inside": {"link": category, "position": [0.0, 0.0, float(h * 0.6)], "orientation": DOWN_QUAT},
+          "rim": {"link": category, "position": [float(r), 0.0, float(h)]}}
+    return AssetSpec(f"{category}_{seed}", category, [link(category, parts, mass, (0.85, 0.88, 0.9, 1))], keypoints=kp,
                      provenance={"kind": "procedural", "seed": seed})
 
 
@@ -148,9 +161,24 @@ def onigiri(seed: int = 0) -> AssetSpec:
 # ---------------------------------------------------------------------------------- kitchen set
 
 
+SPOON_GRASP_HEIGHT = 0.027
+"""m: the spoon's ``grasp`` (on its raised grip, at the centre of mass) over the table. As for the
+basting brush (``BRUSH_GRASP_HEIGHT``): the Gen3's 2F-85 pads are 38 mm long and centred on the
+TCP, so a top-down grasp of a handle lying flat stops with the TCP 19 mm up, the pads on the
+table (tasks.md, 4.7); this spoon's neck rises behind its bowl to a level grip, like a serving
+spoon's, so that the TCP at the grasp leaves the pads 8 mm clear of the table."""
+SPOON_GRIP_THICKNESS = 0.007
+"""m: the grip's thickness (what the pads pinch; a 2.5 mm steel strip gave them a contact patch
+too short to hold the spoon's turn about the closing axis while it scoops)."""
+
+
 def spoon(seed: int = 0) -> AssetSpec:
-    """A tablespoon lying face up along x: a shallow elliptical bowl (+x) on the table and a handle
-    sloping down to its tip (-x), which touches the table too."""
+    """A serving spoon resting face up along x on its bowl (+x) and a foot at the end of its grip
+    (-x): a shallow elliptical bowl, a neck rising from its back rim to a level grip
+    ``SPOON_GRASP_HEIGHT`` up (the Gen3's pads clear the table at the grasp), the ``grasp`` on the
+    grip over the centre of mass, top-down, the fingers closing across; ``scoop`` at the bowl's
+    middle; ``extra["spoon_bowl"]`` gives the bowl's centre, half-axes and depth (what holds a
+    scoop)."""
     rng = np.random.default_rng(seed)
     L = rng.uniform(0.17, 0.19)
     a, b = rng.uniform(0.026, 0.03), rng.uniform(0.018, 0.021)  # bowl half-length (x), half-width (y)
@@ -167,19 +195,21 @@ def spoon(seed: int = 0) -> AssetSpec:
         a0, a1 = 2 * math.pi * i / n, 2 * math.pi * (i + 1) / n
         parts.append(hull([ring(s, z, g) for g in (a0, a1)
                             for s, z in ((0.5 - ds, w), (0.5, 0.0), (1.0 - ds, d), (1.0, d - w))]))
-    th = 0.0025  # handle thickness; its underside slopes from the bowl's rim down to the tip at z = 0
-    x0, x1, xm = xb - a + 0.004, -L / 2, xb - a - 0.045
-
-    def zb(x):
-        return (d - th) * (x - x1) / (x0 - x1)
-
-    parts.append(slab_x([(x0, 0.008, zb(x0), th), (xm, 0.012, zb(xm), th)]))  # neck
-    parts.append(slab_x([(xm, 0.012, zb(xm), th), (x1 + 0.008, 0.023, zb(x1 + 0.008), th), (x1, 0.015, 0.0, th)]))
-    xg = (xm + x1) / 2
-    kp = {"grasp": {"link": "spoon", "position": [float(xg), 0.0, float(zb(xg) + th / 2)], "orientation": DOWN_QUAT},
+    th, tg = 0.0025, SPOON_GRIP_THICKNESS  # the neck's steel, the grip
+    zg = SPOON_GRASP_HEIGHT - tg / 2  # the grip's underside
+    x0, xr, x1 = xb - a + 0.004, xb - a - 0.028, -L / 2  # the neck's start (on the rim), the riser's end, the end
+    neck = slab_x([(x0, 0.008, d - th, th), (xr, 0.012, zg + tg - th, th)])
+    grip = slab_x([(xr, 0.012, zg, tg), (x1 + 0.01, 0.02, zg, tg), (x1, 0.016, zg, tg)])
+    foot = box([x1 + 0.008, 0.0, (zg + 0.002) / 2], [0.01, 0.012, zg + 0.002])
+    parts += [neck, grip, foot]
+    com_x = float(mass_props(parts, 0.045)[0][0])
+    xg = min(com_x, xr - 0.015)  # on the level grip, clear of the riser
+    kp = {"grasp": {"link": "spoon", "position": [xg, 0.0, SPOON_GRASP_HEIGHT], "orientation": DOWN_QUAT},
           "scoop": {"link": "spoon", "position": [float(xb), 0.0, float(w + 0.003)]}}
     return AssetSpec(f"spoon_{seed}", "spoon", [link("spoon", parts, 0.045, (0.8, 0.8, 0.83, 1))], keypoints=kp,
-                     friction=(0.5, 0.4), provenance={"kind": "procedural", "seed": seed})
+                     friction=(0.5, 0.4), provenance={"kind": "procedural", "seed": seed},
+                     extra={"spoon_bowl": {"center": [float(xb), 0.0, 0.0], "half_axes": [float(a), float(b)],
+                                           "depth": float(d)}})
 
 
 BRUSH_GRASP_HEIGHT = 0.027
@@ -440,7 +470,7 @@ def granular_positions(n: int, center, radius_xy: float, z0: float, r: float, se
 
 
 LIBRARY: dict[str, Callable[[int], AssetSpec]] = {
-    "banana": banana, "bread": bread, "cup": cup, "bowl": bowl, "plate": plate, "milk_carton": milk_carton,
+    "banana": banana, "bread": bread, "cup": cup, "bowl": bowl, "cereal_bowl": cereal_bowl, "plate": plate, "milk_carton": milk_carton,
     "onigiri": onigiri, "drawer_cabinet": drawer_cabinet,
     "oven": oven, "microwave": microwave, "spoon": spoon, "basting_brush": basting_brush, "grill": grill,
     "skewers": skewers, "pan": pan, "pan_lid": pan_lid, "cereal_container": cereal_container,
