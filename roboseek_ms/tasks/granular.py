@@ -46,6 +46,10 @@ class GranularSpec:
     friction: tuple[float, float] = (0.2, 0.15)
     angular_damping: float = 0.5
     rgba: tuple = (0.97, 0.97, 0.95, 1.0)
+    max_depenetration_velocity: float | None = None
+    """m/s: the most PhysX may push a particle out of an overlap per step (None: PhysX's default,
+    unbounded). A tool pressed into a pile of light pieces squeezes them into each other and the
+    container; unbounded, the pile burst (Scoop Cereal: pieces at 4 m/s, the bowl thrown 13 cm)."""
 
     def __post_init__(self):
         for f, v, ok in (("count", self.count, self.count >= 0), ("radius", self.radius, self.radius > 0),
@@ -53,6 +57,9 @@ class GranularSpec:
                                                               self.angular_damping >= 0)):
             if not ok:
                 raise ValueError(f"GranularSpec {self.name!r}: field {f!r} out of range, got {v!r}")
+        if self.max_depenetration_velocity is not None and not self.max_depenetration_velocity > 0:
+            raise ValueError(f"GranularSpec {self.name!r}: field 'max_depenetration_velocity' must be > 0 m/s or None, "
+                             f"got {self.max_depenetration_velocity!r}")
         if len(self.friction) != 2 or min(self.friction) < 0:
             raise ValueError(f"GranularSpec {self.name!r}: field 'friction' must be (static, dynamic) >= 0, "
                              f"got {self.friction!r}")
@@ -76,6 +83,8 @@ class GranularFill:
             a = b.build(name=f"{spec.name}_{i}")
             for body in a._bodies:
                 body.set_angular_damping(float(spec.angular_damping))
+                if spec.max_depenetration_velocity is not None:
+                    body.set_max_depenetration_velocity(float(spec.max_depenetration_velocity))
                 for s in body.collision_shapes:
                     s.set_contact_offset(float(contact_offset))
             self.particles.append(a)

@@ -239,3 +239,50 @@ def stroke(start: torch.Tensor, end: torch.Tensor, across: torch.Tensor, offsets
             out += line(out[-1].pos, a, quat, gripper, piece, tol, max_steps)
         out += line(a, b, quat, gripper, piece, tol, max_steps)
     return out
+
+
+# ------------------------------------------------------------------ a held tool's point, a scoop
+def tcp_for_tool(tool_pos: torch.Tensor, tool_offset: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+    """The TCP position [N, 3] that puts a held tool's point (``tool_offset`` [N, 3], in the TCP
+    frame, as measured once the grasp closed) at ``tool_pos`` [N, 3] with the hand at ``quat``."""
+    return tool_pos - (quat_to_matrix(quat) @ tool_offset.to(tool_pos)[..., None])[..., 0]
+
+
+def pitched(quat: torch.Tensor, heading: torch.Tensor, angle) -> torch.Tensor:
+    """``quat`` [N, 4] turned ``angle`` rad (scalar or [N]) about the horizontal axis across
+    ``heading`` [N, 3] (unit, horizontal): positive tips what points along ``heading`` down."""
+    up = torch.zeros_like(heading)
+    up[:, 2] = 1.0
+    axis = torch.cross(up, heading, dim=-1)
+    a = torch.as_tensor(angle, dtype=heading.dtype).expand(len(heading)).clone()
+    return quat_mul(axis_angle_to_quat(axis, a), quat)
+
+
+def scoop(entry: torch.Tensor, heading: torch.Tensor, level_quat: torch.Tensor, tool_offset: torch.Tensor,
+          dip: float, drag: float, drop: float, level_to: float, lift: float, lift_tilt: float,
+          above: float = 0.08, drag_pieces: int = 8, lift_pieces: int = 6, gripper: float = CLOSED,
+          tol: float = 0.006, max_steps: int = 20) -> list[Waypoint]:
+    """A scoop with a held tool (a spoon), as TCP waypoints: the tool point (``tool_offset`` [N, 3]
+    in the TCP frame) over ``entry`` [N, 3] by ``above``, tipped ``dip`` rad down along
+    ``heading`` [N, 3] (unit, horizontal; the hand at ``level_quat`` [N, 4] holds the tool level
+    and pointing along it); down onto ``entry`` (tip-down); the drag: ``drag`` m along ``heading``
+    while it sinks ``drop`` m and levels to ``level_to`` rad, in ``drag_pieces``; the lift:
+    ``lift`` m straight up while it turns to ``lift_tilt`` rad (negative: tip up, so that the load
+    stays), in ``lift_pieces``. Every pose a function of the entry and the measured tool point."""
+    up = torch.zeros_like(entry)
+    up[:, 2] = 1.0
+
+    def at(tool, angle, tol_=tol, steps=max_steps):
+        q = pitched(level_quat, heading, angle)
+        return Waypoint(tcp_for_tool(tool, tool_offset, q), q, gripper, tol_, steps, rot_tol=0.08)
+
+    w = [at(entry + above * up, dip, 0.015, 80)]
+    w += [at(entry + above * up * (1 - i / 4), dip) for i in range(1, 5)]
+    for i in range(1, drag_pieces + 1):
+        f = i / drag_pieces
+        w.append(at(entry + f * drag * heading - f * drop * up, dip + f * (level_to - dip)))
+    end = entry + drag * heading - drop * up
+    for i in range(1, lift_pieces + 1):
+        f = i / lift_pieces
+        w.append(at(end + f * lift * up, level_to + f * (lift_tilt - level_to), 0.01))
+    return w

@@ -127,3 +127,23 @@ def coverage(oiled: torch.Tensor) -> torch.Tensor:
     """[N] float: the share of bins oiled (``oiled`` [N, B] bool, what :func:`under_face` has hit
     so far, or-ed over the episode)."""
     return fraction(oiled)
+
+
+# ------------------------------------------------------------------ a spoon's load (Scoop Cereal)
+def points_in_spoon(points: torch.Tensor, frame_pos: torch.Tensor, frame_quat: torch.Tensor, center, half_axes,
+                    z_lo, z_hi) -> torch.Tensor:
+    """[N, K] bool: the points [N, K, 3] lie in a spoon's bowl, the elliptic cylinder of the spoon's
+    frame (pos [N, 3], quat [N, 4]) about ``center`` ([3], the bowl's middle on its bottom) with
+    half-axes ``half_axes`` (along the frame's x, y) and between ``z_lo`` and ``z_hi`` over the
+    centre along the frame's z."""
+    local = to_frame(points, frame_pos, frame_quat)
+    c = torch.as_tensor(center, dtype=points.dtype, device=points.device).reshape(-1, 1, 3)
+    a, b = (float(v) for v in half_axes)
+    d = local - c
+    inside = (d[..., 0] / a) ** 2 + (d[..., 1] / b) ** 2 < 1.0
+    return inside & (d[..., 2] > float(z_lo)) & (d[..., 2] < float(z_hi))
+
+
+def count(mask: torch.Tensor) -> torch.Tensor:
+    """[N] long: how many True in each row of ``mask`` [N, K]."""
+    return mask.long().sum(-1)

@@ -5,5 +5,6 @@ from roboseek_ms.tasks.kinova_gen3.drawer_placing import DrawerPlacingEnv
 from roboseek_ms.tasks.kinova_gen3.oven_placing import OvenPlacingEnv
 from roboseek_ms.tasks.kinova_gen3.pour_food import PourFoodEnv
 from roboseek_ms.tasks.kinova_gen3.pour_milk import PourMilkEnv
+from roboseek_ms.tasks.kinova_gen3.scoop_cereal import ScoopCerealEnv
 
-__all__ = ["BarbecueEnv", "DrawerPlacingEnv", "OvenPlacingEnv", "PourFoodEnv", "PourMilkEnv"]
+__all__ = ["BarbecueEnv", "DrawerPlacingEnv", "OvenPlacingEnv", "PourFoodEnv", "PourMilkEnv", "ScoopCerealEnv"]
