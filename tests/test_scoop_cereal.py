@@ -14,7 +14,7 @@ import torch
 
 import roboseek_ms  # noqa: F401
 from roboseek_ms.execute.runner import StepRecord
-from roboseek_ms.tasks.kinova_gen3.scoop_cereal import (DIP, DRAG, DUMP_ABOVE, ENV_ID, IN_TARGET, INSIDE_OVER_FLOOR,
+from roboseek_ms.tasks.kinova_gen3.scoop_cereal import (DIP, DRAG, DUMP_ABOVE, DUMP_ROLL, ENV_ID, IN_TARGET, INSIDE_OVER_FLOOR,
                                                         LEVEL_TO, LIFT_TILT, SCOOP_LIFT, SPOON_TIP, TIP_OVER_FLOOR,
                                                         dump_motion, flared_layout, grasp_motion, lift_transition,
                                                         scoop_motion)
@@ -118,7 +118,7 @@ def test_the_scoop_enters_tip_down_drags_levelling_over_the_floor_and_lifts_tipp
 
 def test_the_dump_rolls_the_spoon_about_its_point_over_the_target_bowl():
     """The spoon's point stays ``DUMP_ABOVE`` over the perceived inside of the target bowl while the
-    spoon rolls about its own axis to 120 degrees and back; a tool point measured off the spoon
+    spoon rolls about its own axis to ``DUMP_ROLL`` and back; a tool point measured off the spoon
     falls back on the nominal one."""
     tool = (0.09, 0.0, 0.0225)
     inside = torch.tensor([[0.5, 0.15, 0.03]])
@@ -128,9 +128,9 @@ def test_the_dump_rolls_the_spoon_about_its_point_over_the_target_bowl():
     over = inside[0] + torch.tensor([0.0, 0.0, DUMP_ABOVE])
     torch.testing.assert_close(pts[1:-1], over.expand(len(pts) - 2, 3), atol=1e-5, rtol=0)
     assert float(pts[0, 2]) > float(over[2]) + 0.04 and float(pts[-1, 2]) > float(over[2]) + 0.04
-    rolls = [float(torch.acos(quat_to_matrix(x.quat)[0, :, 1] @ quat_to_matrix(w[1].quat)[0, :, 1]).clamp(-1, 1))
+    rolls = [float(torch.acos((quat_to_matrix(x.quat)[0, :, 1] @ quat_to_matrix(w[1].quat)[0, :, 1]).clamp(-1, 1)))
              for x in w]
-    assert max(rolls) == pytest.approx(math.radians(120), abs=1e-3)
+    assert max(rolls) == pytest.approx(DUMP_ROLL, abs=1e-3)
     far = {"grasp_spoon": _record((0.0, 0.3, 0.0))}
     nominal = {"grasp_spoon": StepRecord("grasp_spoon", *([torch.zeros(1, 3), torch.tensor([[0.0, 1.0, 0.0, 0.0]])] * 2),
                                          torch.ones(1, dtype=torch.bool))}
@@ -288,20 +288,22 @@ def test_the_counts_on_scripted_states(env):
 
 
 def test_the_cereal_stays_in_its_bowl_at_rest_and_in_the_state_dict(env):
-    """One second of physics with the arm still: no piece leaves the cereal bowl (the layout is at
-    rest, not a pile that bursts); the fill's poses come back with the state dict."""
+    """One second of physics with the arm still: no piece leaves the cereal bowl (the layout settles
+    by at most its lattice's slack, not a pile that bursts); the fill's poses at reset come back
+    with the state dict."""
     u = env.unwrapped
     env.reset(seed=2)
     state = u.get_state_dict()
+    laid = u.cereal.positions().clone()
     for _ in range(20):
         env.step(torch.zeros(env.action_space.shape))
     info = u.get_info()
     assert int(info["in_source"][0]) == 150 and float(info["cereal_spilled"][0]) == 0.0
     assert float(u.cereal.velocities().norm(dim=-1).max()) < 0.05
-    moved = u.cereal.positions().clone()
+    settled = u.cereal.positions().clone()
+    assert float((settled - laid).norm(dim=-1).max()) < 0.03, "settled within a piece's size"
     u.set_state_dict(state)
-    back = u.cereal.positions()
-    assert float((back - moved).abs().max()) < 0.01 and float((back - moved).abs().max()) >= 0.0
+    torch.testing.assert_close(u.cereal.positions(), laid, atol=1e-5, rtol=0)
 
 
 # ------------------------------------------------------------------ scripted solution

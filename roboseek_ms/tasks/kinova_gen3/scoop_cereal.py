@@ -87,7 +87,9 @@ enough for the pads to meet the bowl's near wall (the library cereal bowl)."""
 SCOOP_LIFT = 0.12  # m up after the drag
 LIFT_TILT = math.radians(-10)  # rad: tipped up while it lifts (the load stays)
 DUMP_ABOVE = 0.05  # m: the spoon's bowl point this far over the perceived ``inside`` point of the target bowl
-DUMP_ROLL = math.radians(120)  # rad the spoon is rolled about its own axis to let its load fall
+DUMP_ROLL = math.radians(95)
+"""rad the spoon is rolled about its own axis to let its load fall (its bowl then faces sideways;
+at 120 degrees the wrist came within 2 cm of the target bowl's rim: the reach search)."""
 DUMP_PIECES = 12
 DUMP_HOLD = 20  # control steps (1 s) held rolled
 CARRY_Z = 0.16  # m: the spoon's bowl point carried at least this high between the bowls
