@@ -21,13 +21,14 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
+from roboseek_ms.reconstruct.objects import granular_positions
 from roboseek_ms.rewardgen.runtime import Quantity, state_reward
 from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.granular import GranularFill, GranularSpec
 from roboseek_ms.tasks.motion import CLOSED, OPEN, Waypoint, line, pitched, scoop, step_motion, tcp_for_tool
 from roboseek_ms.tasks.objects import surface_points
-from roboseek_ms.tasks.predicates import count, fraction, points_in_cylinder, points_in_spoon, spilled, upright
+from roboseek_ms.tasks.predicates import count, fraction, points_in_cylinder, points_in_spoon, spilled
 from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
@@ -146,13 +147,11 @@ def level_hand(heading: torch.Tensor) -> torch.Tensor:
 def scoop_geometry(pos: torch.Tensor, memory: dict):
     """(entry [N, 3], heading [N, 3], level hand quat [N, 4], tool offset [N, 3]) of the scoop for
     the perceived ``inside`` point ``pos`` of the cereal bowl: the heading from the robot's base
-    (the TCP where the grasp closed, horizontally) toward the bowl, the entry ``SCOOP_BACK`` short
+    toward the bowl, the entry ``SCOOP_BACK`` short
     of the middle along it, its tip ``TIP_OVER_FLOOR[0]`` over the floor the task expects under
     ``pos`` (``INSIDE_OVER_FLOOR`` down) with the spoon tipped ``DIP``."""
-    g = memory.get("grasp_spoon")
     t = tool_offset(memory, pos)
-    base = torch.zeros_like(pos) if g is None else torch.zeros_like(pos)  # the robot stands at the origin
-    heading = _unit_xy(pos - base)
+    heading = _unit_xy(pos)  # from the robot's base (the world's origin, where the task stands it)
     entry = pos - SCOOP_BACK * heading
     entry[:, 2] = pos[:, 2] - INSIDE_OVER_FLOOR + tool_over_tip(DIP) + TIP_OVER_FLOOR[0]
     return entry, heading, level_hand(heading), t
@@ -360,7 +359,6 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
     def _place(self, env_idx: torch.Tensor, rng) -> None:
         b = len(env_idx)
         jx, jy = self.placement_jitter
-        f32 = dict(dtype=torch.float32)
         poses = {}
         for name, at in (("cereal_bowl", SOURCE_AT), ("bowl", TARGET_AT)):
             ax, ay, az = self._axis[name]
@@ -486,8 +484,6 @@ def flared_layout(n: int, foot, floor: float, rim_radius: float, height: float, 
     from half the rim's radius at the floor to the rim, 4 mm walls in 12 sides), less a margin (
     every centre jittered by up to 0.1 r; a wall sloping 45 degrees keeps a sphere's centre 1.4 r
     from it, hence the extra half radius of margin)."""
-    from roboseek_ms.reconstruct.objects import granular_positions
-
     foot = np.asarray(foot, dtype=float)
     cell, jit = 2.25 * r, 0.1 * r
     out, k = [], 0
