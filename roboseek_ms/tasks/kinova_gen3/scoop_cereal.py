@@ -274,7 +274,10 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
     SPEC = SPEC
     REWARD_STATE = REWARD_STATE
     SUPPORTED_ROBOTS = list(SPEC.robots)
-    TASK_CAMERA = ([0.05, -0.45, 0.8], [0.48, 0.0, 0.05])
+    TASK_CAMERA = ([0.82, -0.08, 0.6], [0.42, -0.08, 0.02])
+    """Across the table, facing the robot (as Barbecue's): from beside the robot the arm holding the
+    spoon stood between the camera and the cereal bowl, and scoop's keypoint was perceived on the
+    arm (the planner, 10 of 10 proxy-real trials, 46-57 cm off)."""
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, 0.0, 0.08])
     DERIVED_KEYPOINTS = {"spoon": (), "cereal_bowl": (), "bowl": ()}
     KEYPOINT_ALIASES = {"spoon": {"grasp": ("grasp", "center"), "scoop": ("scoop", "top")},
