@@ -31,9 +31,11 @@ def make(count: int):
                     cereal=dataclasses.replace(CEREAL, count=count))
 
 
-def at_rest_ms(count: int, steps: int, seed: int) -> float:
+def at_rest_ms(count: int, steps: int, seed: int) -> tuple[float, float, float]:
+    """(ms per env.step, per get_state_dict, per set_state_dict) with the arm still."""
     env = make(count)
     try:
+        u = env.unwrapped
         env.reset(seed=seed)
         a = torch.zeros(env.action_space.shape)
         for _ in range(10):
@@ -41,7 +43,15 @@ def at_rest_ms(count: int, steps: int, seed: int) -> float:
         t = time.perf_counter()
         for _ in range(steps):
             env.step(a)
-        return (time.perf_counter() - t) / steps * 1e3
+        step = (time.perf_counter() - t) / steps * 1e3
+        t = time.perf_counter()
+        for _ in range(10):
+            state = u.get_state_dict()
+        get = (time.perf_counter() - t) / 10 * 1e3
+        t = time.perf_counter()
+        for _ in range(10):
+            u.set_state_dict(state)
+        return step, get, (time.perf_counter() - t) / 10 * 1e3
     finally:
         env.close()
 
@@ -78,15 +88,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--report", type=Path)
     args = ap.parse_args(argv)
     seeds = range(args.seeds)
-    rest = {c: statistics.median(at_rest_ms(c, args.steps, s) for s in seeds) for c in (0, CEREAL.count)}
+    runs_rest = {c: [at_rest_ms(c, args.steps, s) for s in seeds] for c in (0, CEREAL.count)}
+    rest = {c: statistics.median(r[0] for r in v) for c, v in runs_rest.items()}
+    snap = {c: (statistics.median(r[1] for r in v), statistics.median(r[2] for r in v)) for c, v in runs_rest.items()}
     runs = [scripted_ms(s) for s in seeds]
     out = {"env_id": ENV_ID, "pieces": CEREAL.count, "steps": args.steps, "seeds": list(seeds),
            "ms_per_step_at_rest_no_cereal": rest[0], "ms_per_step_at_rest_cereal": rest[CEREAL.count],
+           "ms_get_state_dict": {str(c): v[0] for c, v in snap.items()},
+           "ms_set_state_dict": {str(c): v[1] for c, v in snap.items()},
            "ms_per_step_scripted_episode": statistics.median(r[0] for r in runs),
            "scripted_episode_steps": [r[1] for r in runs]}
     print(f"{ENV_ID}: env.step at rest {rest[0]:.1f} ms without cereal, {rest[CEREAL.count]:.1f} ms with "
           f"{CEREAL.count} pieces (+{rest[CEREAL.count] - rest[0]:.1f}); over the scripted episode "
-          f"{out['ms_per_step_scripted_episode']:.1f} ms per control step ({out['scripted_episode_steps']} steps)")
+          f"{out['ms_per_step_scripted_episode']:.1f} ms per control step ({out['scripted_episode_steps']} steps); "
+          f"get_state_dict {snap[0][0]:.1f} / {snap[CEREAL.count][0]:.1f} ms, set_state_dict {snap[0][1]:.1f} / "
+          f"{snap[CEREAL.count][1]:.1f} ms (without / with the cereal)")
     if args.report:
         save_atomic(out, args.report)
     return out
