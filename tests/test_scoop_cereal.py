@@ -249,8 +249,39 @@ def test_both_worlds_build_reset_and_expose_the_three_steps(env):
         real.close()
     with pytest.raises(ValueError, match="placement_jitter"):
         make(placement_jitter=(0.1, 0.0))
-    with pytest.raises(ValueError, match="place_spoon"):
-        make(place_spoon=True)
+
+
+def test_place_spoon_is_an_opt_in_fourth_step_and_a_bad_value_is_refused():
+    import sapien
+
+    e = make(place_spoon=True)
+    try:
+        u = e.unwrapped
+        assert u.step_names == [*STEPS, "place_spoon"]
+        step = u.step_by_name("place_spoon")
+        assert step.frame == "grasp_spoon" and step.gripper == "release" and not step.perceived
+        e.reset(seed=3)
+        rest, _ = u.keypoint_pose("spoon", "rest")
+        grasp, _ = u.keypoint_pose("spoon", "grasp")
+        torch.testing.assert_close(rest, grasp)  # where it lies now is where it lay
+        assert not bool(u.evaluate()["step_success/place_spoon"][0]), "lying where it lay is not put back"
+        start = u.spoon.pose
+        p = start.p[0].tolist()
+        u.spoon.set_pose(sapien.Pose([p[0], p[1], p[2] + 0.1], start.q[0].tolist()))
+        assert not bool(u.evaluate()["step_success/place_spoon"][0]), "in the air"
+        state = u.get_state_dict()  # it was lifted: that comes back with the state
+        u.spoon.set_pose(sapien.Pose([p[0] + 0.03, p[1], p[2]], start.q[0].tolist()))
+        assert bool(u.evaluate()["step_success/place_spoon"][0]), "lifted, then down 3 cm from where it lay"
+        u.spoon.set_pose(sapien.Pose([p[0] + 0.08, p[1], p[2]], start.q[0].tolist()))
+        assert not bool(u.evaluate()["step_success/place_spoon"][0]), "8 cm off"
+        e.reset(seed=3)
+        u.set_state_dict(state)
+        u.spoon.set_pose(sapien.Pose([p[0] + 0.03, p[1], p[2]], start.q[0].tolist()))
+        assert bool(u.evaluate()["step_success/place_spoon"][0]), "the lift restored with the state"
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="place_spoon must be True or False"):
+        make(place_spoon="yes")
 
 
 def _teleport(u, pts):
@@ -320,14 +351,16 @@ def fresh_scripted_solution(seed: int, **kw) -> dict:
     return in_fresh_env(lambda: make(**kw), scripted_solution, seed)
 
 
-def test_scripted_solution_scoops_cereal_into_the_bowl_on_one_seed():
-    """Seed 0 (library world, the IK reacher): the spoon grasped, its bowl measured in the hand
-    (ahead along the TCP's x and below it), the scoop lifts pieces out of the cereal bowl, the dump
-    puts at least ``IN_TARGET`` into the target bowl, little spilled."""
-    r = fresh_scripted_solution(0)
+def test_scripted_solution_scoops_cereal_into_the_bowl_and_puts_the_spoon_back_on_one_seed():
+    """Seed 0 (library world, the IK reacher), with the optional fourth step: the spoon grasped,
+    its bowl measured in the hand (ahead along the TCP's x and below it), the scoop lifts pieces
+    out of the cereal bowl, the dump puts at least ``IN_TARGET`` into the target bowl, little
+    spilled, the spoon let go where it lay (place_spoon, derived in the grasp's end TCP frame). The
+    three-step task's seeds run in the 20-seed test."""
+    r = fresh_scripted_solution(0, place_spoon=True)
     tool = r["tool"][0]
     assert 0.07 < float(tool[0]) < 0.11 and 0.015 < float(tool[2]) < 0.035, tool
-    assert r["steps"] == {"grasp_spoon": True, "scoop": True, "dump": True}, r
+    assert r["steps"] == {"grasp_spoon": True, "scoop": True, "dump": True, "place_spoon": True}, r
     assert r["success"] and r["in_target"] >= IN_TARGET and r["spilled"] <= 0.1, r
 
 

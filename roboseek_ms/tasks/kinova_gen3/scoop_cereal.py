@@ -28,7 +28,7 @@ from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.granular import GranularFill, GranularSpec
 from roboseek_ms.tasks.motion import CLOSED, OPEN, Waypoint, line, pitched, scoop, step_motion, tcp_for_tool
 from roboseek_ms.tasks.objects import surface_points
-from roboseek_ms.tasks.predicates import count, fraction, points_in_cylinder, points_in_spoon, spilled
+from roboseek_ms.tasks.predicates import count, fraction, points_in_cylinder, points_in_spoon, spilled, upright
 from roboseek_ms.tasks.rewards import distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
@@ -52,6 +52,8 @@ IN_SPOON, IN_TARGET, MAX_SPILLED = 5, 5, 0.1
 """Pieces in the spoon after the scoop, pieces in the target bowl (the dump's and the task's), and
 the share of the fill that may end on the table (tasks.md, 4.7)."""
 GRASP_RADIUS = 0.03  # m: grasp_spoon done when the spoon is held with the TCP this close to its grasp
+PUT_BACK, PUT_BACK_TILT = 0.05, 0.2  # m, rad: place_spoon done with the spoon let go this close to where it lay, flat
+LIFTED = 0.05  # m: ... once it has been this high (the spoon lying where it lay at reset is not put back)
 FLOOR = 0.008  # m: the library bowls' floor (their base) over their foot
 MAX_DEPENETRATION = 0.3
 """m/s: the most PhysX pushes the spoon and the cereal bowl out of an overlap per step (as the
@@ -220,6 +222,8 @@ REWARD_STATE = (
              read=lambda e, _: e.cereal_counts()["in_target"].float()),
     Quantity("spilled", "[N]", "fraction", "the share of the cereal in neither bowl nor the spoon (on the table)",
              read=lambda e, _: e.cereal_spilled()),
+    Quantity("spoon_from_start", "[N]", "m", "how far the spoon is from where the episode laid it on the table",
+             read=lambda e, _: e.spoon_from_start()),
     Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
              read=lambda e, _: e.agent.tcp_pose.p),
 )
@@ -236,6 +240,12 @@ def reward_grasp_spoon(s):
 def reward_scoop(s):
     """The pieces in the spoon over a full load (16), less the share spilled."""
     return (s.in_spoon / 16.0).clamp(max=1.0) - s.spilled
+
+
+@state_reward(REWARD_STATE)
+def reward_place_spoon(s):
+    """Let go, less the spoon's distance from where it lay (capped at 30 cm)."""
+    return (~s.grasped).float() - s.spoon_from_start.clamp(max=0.3)
 
 
 @state_reward(REWARD_STATE)
@@ -256,7 +266,8 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
     closed, enters ``SCOOP_BACK`` short of the middle tipped ``DIP`` down, drags ``DRAG`` while
     levelling, and lifts tipped up), ``dump`` (perceived: the target bowl's ``inside``; the same
     tool point carried ``DUMP_ABOVE`` over it, the spoon rolled ``DUMP_ROLL`` about its axis, held,
-    rolled back).
+    rolled back), and with ``place_spoon=True`` ``place_spoon`` (derived: the spoon put back where
+    the grasp closed, in that TCP frame, and let go).
 
     **Randomizations:** the bowls' x/y (``PLACE_JITTER`` about ``SOURCE_AT`` and ``TARGET_AT``) and
     yaw, the spoon's x/y/yaw (about ``SPOON_AT``), the cereal's layout, the robot's rest pose plus
@@ -264,7 +275,8 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
     the cereal's friction and mass (x 0.8-1.2 each).
 
     **Success conditions:** at least ``IN_TARGET`` pieces in the target bowl, at most
-    ``MAX_SPILLED`` of the fill on the table (in neither bowl nor the spoon), the spoon held.
+    ``MAX_SPILLED`` of the fill on the table (in neither bowl nor the spoon), the spoon held (with
+    ``place_spoon``: let go within ``PUT_BACK`` of where it lay, flat on the table).
 
     **Observations:** agent state, ``tcp_pose``, ``step_index`` and the ground-truth ``spoon_pose``,
     ``cereal_bowl_pose``, ``bowl_pose`` and ``in_target`` (for training and tests; a method in
@@ -279,7 +291,7 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
     spoon stood between the camera and the cereal bowl, and scoop's keypoint was perceived on the
     arm (the planner, 10 of 10 proxy-real trials, 46-57 cm off)."""
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, 0.0, 0.08])
-    DERIVED_KEYPOINTS = {"spoon": (), "cereal_bowl": (), "bowl": ()}
+    DERIVED_KEYPOINTS = {"spoon": ("rest",), "cereal_bowl": (), "bowl": ()}
     KEYPOINT_ALIASES = {"spoon": {"grasp": ("grasp", "center"), "scoop": ("scoop", "top")},
                         "cereal_bowl": {"inside": ("inside", "center")}, "bowl": {"inside": ("inside", "center")}}
     """A reconstructed package has ``top`` and ``center`` only: a method that registers one reads the
@@ -292,8 +304,9 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
             raise ValueError(f"{ENV_ID}: placement_jitter must be (x, y) in [0, 0.05] m, got {placement_jitter!r}")
         if not isinstance(cereal, GranularSpec):
             raise ValueError(f"{ENV_ID}: cereal must be a GranularSpec, got {cereal!r}")
-        if place_spoon is not False:
-            raise ValueError(f"{ENV_ID}: place_spoon (the optional fourth step) is not built yet; got {place_spoon!r}")
+        if not isinstance(place_spoon, bool):
+            raise ValueError(f"{ENV_ID}: place_spoon must be True or False, got {place_spoon!r}")
+        self.place_spoon = place_spoon
         self.placement_jitter = jit
         self.cereal_spec = cereal
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
@@ -311,7 +324,12 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
                      reward=reward_dump, budget=220,
                      success=lambda e: e.cereal_counts()["in_target"] >= IN_TARGET,
                      doc=f"at least {IN_TARGET} cereal pieces in the target bowl"),
-        )
+        ) + ((
+            TaskStep("place_spoon", "spoon", "rest", "release", frame="grasp_spoon",
+                     offset=((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)), reward=reward_place_spoon,
+                     success=lambda e: e.spoon_put_back(), budget=130,
+                     doc=f"the spoon let go on the table within {PUT_BACK * 100:.0f} cm of where it lay"),
+        ) if self.place_spoon else ())
 
     # ------------------------------------------------------------------ scene
     def _load_task_scene(self, options: dict):
@@ -335,6 +353,8 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
         self.target_radius, self.target_height = self._container("bowl")
         self.spoon_bowl = spoon_bowl(self.packages["spoon"])
         self._spoon_surface = torch.as_tensor(surface_points(self.packages["spoon"]), device=self.device)
+        self.spoon_start = torch.zeros(self.num_envs, 7, device=self.device)  # where the spoon lay (p, q)
+        self.lifted = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)  # the spoon was ever LIFTED up
 
     def _container(self, obj: str) -> tuple[float, float]:
         """(rim radius, height) m of an upright bowl, its axis's foot in its link frame
@@ -375,6 +395,9 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
                        SPOON_AT[1] + rng.uniform(-SPOON_JITTER, SPOON_JITTER), np.full(b, 0.001)], -1).reshape(b, 3)
         sy = np.asarray(rng.uniform(-SPOON_YAW, SPOON_YAW)).reshape(b)
         self._put(self.spoon, sp, sy)
+        idx = torch.as_tensor(env_idx, device=self.device)
+        self.spoon_start[idx] = self.spoon.pose.raw_pose[idx].to(self.device)
+        self.lifted[idx] = False
         seeds = np.asarray(rng.randint(0, 2 ** 31 - 1)).reshape(b)
         src = poses["cereal_bowl"][0]
         pos = np.stack([self.layout(src[i], seed=int(seeds[i])) for i in range(b)])
@@ -407,7 +430,52 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
             self.cereal.set_physics(e, float(fs[i]), float(ms[i]))
         self.world_params["physics"] |= {"cereal_friction_scale": fs.tolist(), "cereal_mass_scale": ms.tolist()}
 
+    # ------------------------------------------------------------------ keypoints
+    def derived_keypoint(self, obj: str, name: str):
+        """``rest``: the spoon's grasp where the episode laid it (where place_spoon puts it back)."""
+        if obj == "spoon" and name == "rest":
+            _, gp, gq = self._package_keypoint("spoon", "grasp")
+            kp = Pose.create_from_pq(p=torch.as_tensor(gp, dtype=torch.float32, device=self.device)[None],
+                                     q=torch.as_tensor(gq, dtype=torch.float32, device=self.device)[None])
+            pose = Pose.create(self.spoon_start) * kp
+            return pose.p, pose.q
+        raise KeyError(f"{ENV_ID}: no derived keypoint {name!r} of {obj!r}; valid: {self.DERIVED_KEYPOINTS.get(obj, ())}")
+
     # ------------------------------------------------------------------ state
+    def spoon_from_start(self) -> torch.Tensor:
+        return torch.linalg.norm(self.spoon.pose.p - self.spoon_start[:, :3], dim=-1)
+
+    def spoon_put_back(self) -> torch.Tensor:
+        """The judge's place_spoon: the spoon, once lifted ``LIFTED`` up in the episode, let go within
+        ``PUT_BACK`` of where it lay, within ``PUT_BACK_TILT`` of flat, on the table (its frame's foot
+        within 1 cm of the table top)."""
+        self.lifted |= self.spoon.pose.p[:, 2] > LIFTED
+        flat = upright(self.spoon.pose.q, PUT_BACK_TILT)
+        on_table = self.spoon.pose.p[:, 2] < 0.01
+        return self.lifted & ~self.grasped(self.spoon) & (self.spoon_from_start() <= PUT_BACK) & flat & on_table
+
+    def get_state_dict(self):
+        """The base's, plus where the spoon lay and whether it was lifted (place_spoon's judge)."""
+        state = super().get_state_dict()
+        state["task"]["spoon_start"] = self.spoon_start.clone()
+        state["task"]["lifted"] = self.lifted[:, None].float()
+        return state
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
+        task = state.get("task") or {}
+        extra = {k: task[k] for k in ("spoon_start", "lifted") if k in task}
+        if extra:
+            state = dict(state)
+            state["task"] = {k: v for k, v in task.items() if k not in extra}
+        super().set_state_dict(state, env_idx)
+        for k, v in extra.items():
+            t = torch.as_tensor(np.asarray(v), device=self.device)
+            t = t[None] if t.ndim == 1 else t
+            if k == "lifted":
+                self.lifted = t.reshape(-1).bool()
+            else:
+                self.spoon_start = t.float()
+
     def tcp_to_spoon(self) -> torch.Tensor:
         return self._memoised("tcp_to_spoon", lambda: distance_to_points(
             self.agent.tcp_pose.p, self.spoon.pose.to_transformation_matrix(), self._spoon_surface)).clone()
@@ -454,7 +522,9 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
         c = self.cereal_counts()
         spill = self.cereal_spilled()
         held = self.grasped(self.spoon)
-        success = (c["in_target"] >= IN_TARGET) & (spill <= MAX_SPILLED) & held
+        put_back = self.spoon_put_back()  # every evaluation (it keeps whether the spoon was lifted)
+        done = put_back if self.place_spoon else held
+        success = (c["in_target"] >= IN_TARGET) & (spill <= MAX_SPILLED) & done
         return {"success": success, "in_spoon": c["in_spoon"], "in_source": c["in_source"],
                 "in_target": c["in_target"], "cereal_spilled": spill, "spoon_held": held}
 
