@@ -65,6 +65,8 @@ def test_a_bad_granular_spec_is_refused_by_field():
         GranularSpec("milk", 10, -0.004, 1e-4)
     with pytest.raises(ValueError, match="'friction'"):
         GranularSpec("milk", 10, 0.004, 1e-4, friction=(0.2, -1.0))
+    with pytest.raises(ValueError, match="'max_depenetration_velocity' must be > 0 m/s or None, got 0.0"):
+        GranularSpec("cereal", 10, 0.004, 1e-4, max_depenetration_velocity=0.0)
 
 
 class ShakeEnv(ReachEnv):

@@ -15,7 +15,8 @@ import torch
 import roboseek_ms  # noqa: F401
 from roboseek_ms.execute.runner import StepRecord
 from roboseek_ms.tasks.kinova_gen3.scoop_cereal import (DIP, DRAG, DUMP_ABOVE, DUMP_ROLL, ENV_ID, IN_TARGET, INSIDE_OVER_FLOOR,
-                                                        LEVEL_TO, LIFT_TILT, SCOOP_LIFT, SPOON_TIP, TIP_OVER_FLOOR,
+                                                        LEVEL_TO, LIFT_TILT, MAX_DEPENETRATION, SCOOP_LIFT,
+                                                        SPOON_CONTACT_OFFSET, SPOON_TIP, TIP_OVER_FLOOR,
                                                         dump_motion, flared_layout, grasp_motion, lift_transition,
                                                         scoop_motion)
 from roboseek_ms.tasks.motion import CLOSED, pitched, tcp_for_tool
@@ -243,6 +244,10 @@ def test_both_worlds_build_reset_and_expose_the_three_steps(env):
             assert float(R[2, 2]) == pytest.approx(-1.0, abs=1e-5), "top-down"
             assert abs(float(R[:, 1] @ spoon_x)) < 1e-5 and abs(float(R[2, 1])) < 1e-5, "closing level, across"
             assert float(gp[0, 2]) > PAD_HALF + 0.005, "the pads clear the table"
+            piece, spoon = u.cereal.particles[0]._bodies[0], u.spoon._bodies[0]
+            assert piece.get_max_depenetration_velocity() == pytest.approx(MAX_DEPENETRATION)
+            assert spoon.get_max_depenetration_velocity() == pytest.approx(MAX_DEPENETRATION)
+            assert spoon.collision_shapes[0].get_contact_offset() == pytest.approx(SPOON_CONTACT_OFFSET)
         phys = real.unwrapped.world_params["physics"]
         assert set(phys) >= {"friction_scale", "mass_scale", "cereal_friction_scale", "cereal_mass_scale"}
     finally:
