@@ -341,3 +341,39 @@ def test_scripted_solution_succeeds_on_19_of_20_seeds():
     results = {seed: fresh_scripted_solution(seed) for seed in range(20)}
     failed = {s: {k: v for k, v in r.items() if k != "tool"} for s, r in results.items() if not r["success"]}
     assert len(failed) <= 1, failed
+
+
+def test_a_registered_reconstruction_answers_food_top_at_the_food_sections_middle(tmp_path, env):
+    """brush_skewers is perceived on ``food_top``, a keypoint the task derives from its bins; a
+    reconstructed package has ``top`` and ``center`` only, so the method's registration must find it
+    another way (the pipeline stopped there: "package 'skewers' has none of the keypoints
+    ['food_top']"). Through the task's aliases the registered model answers ``center_top``: here
+    the library skewers stripped to a reconstruction's keypoints (``center`` at the surface's centre
+    of mass, ``top`` over the frame's origin), within 1 cm of the bins' middle and 3 mm of the food's
+    top; its ``top`` alone is further off."""
+    import json
+    import shutil
+
+    import numpy as np
+    import trimesh
+
+    from roboseek_ms.perception.registration import PackageModel
+    from roboseek_ms.tasks.world import library_packages
+
+    src = library_packages(("skewers",))["skewers"]
+    dst = tmp_path / "skewers"
+    shutil.copytree(src, dst)
+    meta = json.loads((dst / "asset.json").read_text())
+    link = meta["links"][0]
+    mesh = trimesh.util.concatenate([trimesh.load(dst / rel, force="mesh") for rel in link["collision_parts"]])
+    top = float(mesh.bounds[1, 2])
+    meta["keypoints"] = {"top": {"link": link["name"], "position": [0.0, 0.0, top]},
+                         "center": {"link": link["name"], "position": [float(x) for x in mesh.center_mass]}}
+    (dst / "asset.json").write_text(json.dumps(meta))
+    model = PackageModel.from_package(dst)
+    u = env.unwrapped
+    truth = u.bins.mean(0).cpu().numpy()  # the derived food_top in the skewers' frame
+    got = model.keypoint(u.KEYPOINT_ALIASES["skewers"]["food_top"])
+    assert np.linalg.norm(got[:2] - truth[:2]) < 0.01, (got, truth)
+    assert abs(got[2] - truth[2]) < 0.003, (got, truth)
+    assert np.linalg.norm(model.keypoint(("top",))[:2] - truth[:2]) > np.linalg.norm(got[:2] - truth[:2])

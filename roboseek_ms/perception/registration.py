@@ -61,15 +61,29 @@ class PackageModel:
         for name, kp in pkg.get("keypoints", {}).items():
             T = poses[kp["link"]]
             kps[name] = T[:3, :3] @ np.asarray(kp["position"], float) + T[:3, 3]
-        c = np.asarray(pts)[:, :2]
+        pts = np.asarray(pts, dtype=float)
+        if "center" in kps and "center_top" not in kps:
+            kps["center_top"] = center_top(pts, kps["center"])
+        c = pts[:, :2]
         extent = max(float(np.linalg.norm(c - k[:2], axis=-1).max()) for k in kps.values()) if kps else 0.3
-        return cls(pkg["name"], np.asarray(pts, dtype=float), kps, extent)
+        return cls(pkg["name"], pts, kps, extent)
 
     def keypoint(self, names) -> np.ndarray:
         for n in names:
             if n in self.keypoints:
                 return self.keypoints[n]
         raise PerceptionError(f"package {self.name!r} has none of the keypoints {list(names)}; it has {sorted(self.keypoints)}")
+
+
+def center_top(points: np.ndarray, center: np.ndarray, radius: float = 0.01) -> np.ndarray:
+    """The surface's highest point over the centre of mass (within ``radius`` of its vertical):
+    the top of the object where it is thickest, what a camera above sees of its middle. A
+    reconstructed package has only ``top`` (its bounds' height over the frame's origin) and
+    ``center``; a task aliases a derived keypoint on an object's top face to this one
+    (Barbecue's ``food_top``)."""
+    near = points[np.linalg.norm(points[:, :2] - center[:2], axis=-1) <= radius]
+    z = float(near[:, 2].max()) if len(near) else float(points[:, 2].max())
+    return np.array([float(center[0]), float(center[1]), z])
 
 
 @dataclass

@@ -257,10 +257,13 @@ class BarbecueEnv(RoboSeekTaskEnv):
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, -0.1, 0.08])
     DERIVED_KEYPOINTS = {"basting_brush": ("rest",), "grill": (), "skewers": ("food_top",)}
     KEYPOINT_ALIASES = {"basting_brush": {"grasp": ("grasp", "center")}, "grill": {"rack": ("rack", "top")},
-                        "skewers": {}}
+                        "skewers": {"food_top": ("food_top", "center_top")}}
     """A reconstructed package has ``top`` and ``center`` only: a method that registers one reads the
     brush's grasp at its ``center``; its ``bristles`` the task finds on the package's surface
-    (:meth:`_model_keypoints`)."""
+    (:meth:`_model_keypoints`); the skewers' ``food_top`` (derived from the task's bins, which a
+    method cannot read) at the registered surface's ``center_top``, the top over the centre of mass
+    (``perception/registration.py``): the food is nearly all of the skewers' volume, so that is the
+    food section's middle. The ground truth is the derived keypoint, looked up first."""
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", place_brush: bool = False, **kwargs):
         if not isinstance(place_brush, bool):
