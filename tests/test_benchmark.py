@@ -289,3 +289,36 @@ def test_the_command_names_the_flag_at_fault(tmp_path, capsys):
         assert says in " ".join(capsys.readouterr().err.split())
     assert main(["benchmark", "--out", str(tmp_path / "none"), "--tables-only"]) == 2
     assert "no benchmark store" in capsys.readouterr().err
+
+
+def _task_attention(path, env, robot):
+    import json
+
+    path.write_text(json.dumps({"format": "roboseek-attention/2", "env": env, "robot": robot, "steps": {}}))
+    return path
+
+
+def test_one_attention_file_per_task_goes_to_that_tasks_cells_alone(tmp_path):
+    """Table 1 needs roboseek on every task, and each task has its own pipeline run: each file's
+    ``env`` and ``robot`` say whose cells it is for; a task with none runs no roboseek cell and a
+    line says so; two files for one task and robot, or an env-less file beside others, are refused."""
+    oven = "RoboSeek-OvenPlacing-v1"
+    pick = "RoboSeek-DrawerPickOut-v1"
+    a = _task_attention(tmp_path / "drawer.json", TASK, "kinova_gen3")
+    b = _task_attention(tmp_path / "oven.json", oven, "kinova_gen3")
+    lines = []
+    cfg = BenchmarkCmd(out=tmp_path, tasks=(TASK, oven, pick), methods=("roboseek",), attention=(a, b), trials=2)
+    cells = {c.key.task: c for c in plan(cfg, log=lines.append)}
+    assert sorted(cells) == sorted([TASK, oven])
+    assert cells[TASK].cmd.attention == a and cells[oven].cmd.attention == b
+    assert cells[TASK].config["attention_sha256"] != cells[oven].config["attention_sha256"]
+    assert any(pick in x and "skipped" in x and "--attention" in x for x in lines), lines
+    with pytest.raises(ValueError, match="both for"):
+        BenchmarkCmd(out=tmp_path, attention=(a, _task_attention(tmp_path / "again.json", TASK, "kinova_gen3")))
+    legacy = _attention(tmp_path / "legacy.json", actuators=False)
+    with pytest.raises(ValueError, match="only one"):
+        BenchmarkCmd(out=tmp_path, attention=(a, legacy))
+    with pytest.raises(ValueError, match="unknown|not a registered|RoboSeek-Nope-v1"):
+        BenchmarkCmd(out=tmp_path, attention=(_task_attention(tmp_path / "bad.json", "RoboSeek-Nope-v1", "piper"),))
+    one = BenchmarkCmd(out=tmp_path, tasks=(TASK, oven), methods=("roboseek",), attention=legacy, trials=2)
+    assert [c.cmd.attention for c in plan(one, log=lambda *_: None)] == [legacy, legacy]  # for every task

@@ -30,6 +30,7 @@ from roboseek_ms.rl.runner import git_revision
 from roboseek_ms.tasks.registry import check_env_id, check_robot_uid, task_class, task_ids
 from roboseek_ms.tasks.world import check_world
 from roboseek_ms.utils.flags import PositiveInt
+from roboseek_ms.utils.io import read_json
 
 QUICK = {"tasks": ("RoboSeek-DrawerPlacing-v1",), "methods": ("planner", "roboseek"), "worlds": ("proxy-real",),
          "variants": ("full",), "trials": 3}
@@ -72,12 +73,14 @@ class BenchmarkCmd:
     ``ray://host:port``, ``auto``; ``local`` starts a fresh local instance); one CPU per task,
     each Ray worker builds its own env. Needs the ``ray`` extra (``pip install roboseek-ms[ray]``);
     replaces --workers."""
-    attention: Path | None = None
-    """roboseek's attention file (``roboseek pipeline``'s); without one roboseek is skipped."""
-    attention_no_dr: Path | None = None
-    """The attention file of a ``--actuator-variant no-dr`` pipeline run (the no-dr variant's cells)."""
-    attention_no_te: Path | None = None
-    """The attention file of a ``--actuator-variant no-te`` pipeline run (the no-te variant's cells)."""
+    attention: tuple[Path, ...] = ()
+    """roboseek's attention files (``roboseek pipeline``'s), one per task and robot: each file's
+    ``env`` and ``robot`` fields say which cells it is for (one file without them is for every
+    task); a task without one runs no roboseek cell (a line says so)."""
+    attention_no_dr: tuple[Path, ...] = ()
+    """The attention files of ``--actuator-variant no-dr`` pipeline runs (the no-dr variant's cells)."""
+    attention_no_te: tuple[Path, ...] = ()
+    """The attention files of ``--actuator-variant no-te`` pipeline runs (the no-te variant's cells)."""
     packages_dir: Path | None = None
     """Reconstructed packages for the sim world."""
     reacher: str = "ik"
@@ -89,24 +92,33 @@ class BenchmarkCmd:
     progress: bool = True
 
     def __post_init__(self):
+        for field in ("attention", "attention_no_dr", "attention_no_te"):  # one file, or several
+            value = getattr(self, field)
+            value = () if value is None else (value,) if isinstance(value, (str, Path)) else value
+            object.__setattr__(self, field, tuple(Path(f) for f in value))
         if self.tables_only:
             return
+        for field in ("attention", "attention_no_dr", "attention_no_te"):
+            flag = "--" + field.replace("_", "-")
+            for f in getattr(self, field):
+                if not f.is_file():
+                    raise FileNotFoundError(f"{flag} {f}: no such file")
+            attention_targets(getattr(self, field), flag)  # two files for one task and robot are refused
         for v in self.resolved("variants"):
             if v not in VARIANTS:
                 raise ValueError(f"--variants: unknown variant {v!r}; valid: {list(VARIANTS)}")
             if v in ABLATIONS:
                 flag = f"--attention-{v}"
-                f = self.variant_attention(v)
-                if f is None:
+                files = self.variant_files(v)
+                if not files:
                     raise ValueError(f"--variants {v}: Table 2's ablation ({ABLATIONS[v]}) needs {flag} FILE, the "
                                      f"attention file of `roboseek pipeline --reacher actuator --actuator-variant {v}`")
-                if not Path(f).is_file():
-                    raise FileNotFoundError(f"{flag} {f}: no such file")
-                got = read_attention_variant(Path(f))
-                if got != v:
-                    raise ValueError(f"{flag} {f}: its per-step actuators are "
-                                     f"{'absent' if got is None else 'the ' + repr(got) + ' variant'}, not {v!r} "
-                                     f"(field 'actuator_variant'; `roboseek pipeline --actuator-variant {v}` writes one)")
+                for f in files:
+                    got = read_attention_variant(f)
+                    if got != v:
+                        raise ValueError(f"{flag} {f}: its per-step actuators are "
+                                         f"{'absent' if got is None else 'the ' + repr(got) + ' variant'}, not {v!r} "
+                                         f"(field 'actuator_variant'; `roboseek pipeline --actuator-variant {v}` writes one)")
         for w in self.resolved("worlds"):
             check_world(w)
         if "sim" in self.resolved("worlds") and self.packages_dir is None:
@@ -122,12 +134,16 @@ class BenchmarkCmd:
             raise ValueError("--ray: give the Ray cluster's address (host:port, ray://host:port, auto or local)")
         if self.ray is not None:
             import_ray()
-        if self.attention is not None and not Path(self.attention).is_file():
-            raise FileNotFoundError(f"--attention {self.attention}: no such file")
 
-    def variant_attention(self, variant: str) -> Path | None:
-        """roboseek's attention file for a variant's cells."""
+    def variant_files(self, variant: str) -> tuple[Path, ...]:
+        """roboseek's attention files for a variant's cells."""
         return {"full": self.attention, "no-dr": self.attention_no_dr, "no-te": self.attention_no_te}[variant]
+
+    def variant_attention(self, variant: str, task: str, robot: str) -> Path | None:
+        """roboseek's attention file for a variant's cells of ``task`` on ``robot`` (None: none given)."""
+        flag = "--attention" + ("" if variant == "full" else f"-{variant}")
+        targets = attention_targets(self.variant_files(variant), flag)
+        return targets.get((task, robot), targets.get((None, None)))
 
     def resolved(self, field: str):
         """A field after --quick and the defaults."""
@@ -150,15 +166,43 @@ class CellPlan:
     cmd: EvalCmd
 
 
+def attention_targets(files: tuple[Path, ...], flag: str = "--attention") -> dict[tuple, Path]:
+    """{(env id, robot uid): file} from each attention file's ``env`` and ``robot`` fields
+    (``roboseek pipeline`` writes both); a file without ``env`` is for every task, ``(None, None)``,
+    and then must be the only one. Two files for one task and robot are refused, naming both."""
+    out: dict[tuple, Path] = {}
+    for f in files:
+        d = read_json(Path(f))
+        env, robot = d.get("env"), d.get("robot")
+        if env is not None and not isinstance(env, str):
+            raise ValueError(f"{flag} {f}: field 'env' must be a task id, got {env!r}")
+        key = (None, None) if env is None else (env, robot)
+        if env is not None:
+            check_env_id(env)
+            if robot is None:
+                raise ValueError(f"{flag} {f}: field 'robot' is missing (the file names env {env!r}); "
+                                 f"`roboseek pipeline` writes both")
+        if key in out:
+            what = "every task" if env is None else f"{env} on {robot}"
+            raise ValueError(f"{flag}: {out[key]} and {f} are both for {what}; give one file per task and robot")
+        out[key] = Path(f)
+    if (None, None) in out and len(out) > 1:
+        raise ValueError(f"{flag} {out[(None, None)]}: a file without field 'env' is for every task, so it must be "
+                         f"the only one; it was given beside {[str(v) for k, v in out.items() if k != (None, None)]}")
+    return out
+
+
 def _packages_hash(env_id: str, root: Path | None) -> str | None:
     if root is None:
         return None
     return config_hash({c: file_sha256(Path(root) / c / "asset.json") for c in task_class(env_id).SPEC.objects})
 
 
-def method_config(cfg: BenchmarkCmd, task: str, method: str, world: str, variant: str = "full") -> dict:
+def method_config(cfg: BenchmarkCmd, task: str, method: str, world: str, variant: str = "full",
+                  robot: str | None = None) -> dict:
     """The canonical config a cell's hash is taken over (files by their sha256, never by path)."""
-    attention = cfg.variant_attention(variant) if method == "roboseek" else None
+    robot = robot or task_class(task).SUPPORTED_ROBOTS[0]
+    attention = cfg.variant_attention(variant, task, robot) if method == "roboseek" else None
     conf = {"method": method, "attention_sha256": file_sha256(attention), "reacher": cell_reacher(cfg, variant),
             "checkpoint_sha256": file_sha256(cfg.checkpoint), "registration": cfg.registration,
             "pixel_noise": cfg.pixel_noise, "wrong_part_prob": cfg.wrong_part_prob,
@@ -180,10 +224,11 @@ def plan(cfg: BenchmarkCmd, log=print) -> list[CellPlan]:
     """The cells to run, in order (task, robot, method, world, variant)."""
     cells = []
     methods = list(cfg.resolved("methods"))
-    if "roboseek" in methods and all(cfg.variant_attention(v) is None for v in cfg.resolved("variants")):
+    if "roboseek" in methods and all(not cfg.variant_files(v) for v in cfg.resolved("variants")):
         log("roboseek skipped: it needs --attention FILE (roboseek pipeline's); without one it would be the "
             "prior alone, which is the planner")
         methods.remove("roboseek")
+    told: set = set()
     for task in cfg.resolved("tasks"):
         supported = list(task_class(task).SUPPORTED_ROBOTS)
         for robot in (cfg.robots or supported):
@@ -195,10 +240,15 @@ def plan(cfg: BenchmarkCmd, log=print) -> list[CellPlan]:
                     for variant in cfg.resolved("variants"):
                         if variant in ABLATIONS and method != "roboseek":
                             continue  # the ablations are of roboseek's actuator
-                        if variant == "full" and method == "roboseek" and cfg.attention is None:
+                        attention = cfg.variant_attention(variant, task, robot) if method == "roboseek" else None
+                        if method == "roboseek" and attention is None:
+                            if cfg.variant_files(variant) and (task, robot, variant) not in told:
+                                told.add((task, robot, variant))
+                                flag = "--attention" + ("" if variant == "full" else f"-{variant}")
+                                log(f"{task} {robot}: roboseek ({variant}) skipped: no {flag} file is for this task "
+                                    f"and robot (`roboseek pipeline --task ... --robot {robot}` writes one)")
                             continue
-                        conf = method_config(cfg, task, method, world, variant)
-                        attention = cfg.variant_attention(variant) if method == "roboseek" else None
+                        conf = method_config(cfg, task, method, world, variant, robot)
                         cmd = EvalCmd(env=task, robot=robot, method=method, world=world, trials=cfg.resolved("trials"),
                                       seed=cfg.seed, attention=attention, packages_dir=cfg.packages_dir,
                                       reacher=cell_reacher(cfg, variant), checkpoint=cfg.checkpoint,
@@ -344,7 +394,10 @@ def run_benchmark(cfg: BenchmarkCmd, argv: list[str] | None = None, log=print) -
     cells = plan(cfg, log)
     rev = git_revision()
     with Store(out / STORE_NAME) as store:
-        run_id = store.begin_run(rev, argv, {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()})
+        def plain(v):
+            return str(v) if isinstance(v, Path) else [plain(x) for x in v] if isinstance(v, (tuple, list)) else v
+
+        run_id = store.begin_run(rev, argv, {k: plain(v) for k, v in asdict(cfg).items()})
         done = run_cells(cfg, store, cells, run_id, rev, log)
         store.finish_run(run_id)
         paths = write_tables(store, out)
