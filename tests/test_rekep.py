@@ -416,3 +416,79 @@ def test_the_frozen_barbecue_program_covers_every_step_and_strokes_the_held_bris
     moved = transform_keypoints(pose(res), near, held, pr.T_now)
     assert np.linalg.norm(moved[1] - (food + [0.05, -0.02, 0.012])) <= 1e-3
     assert np.allclose(moved[2], food)
+
+
+# ---------------------------------------------------------------- Pour Food's and Drawer Pick-Out's programs
+def test_the_frozen_pour_food_program_sets_the_lid_aside_and_tips_the_held_pan_over_the_plate():
+    """Hand-made: the pan's handle root at (0.42, 0.05), its far rim 26 cm beyond, the lid's knob
+    over the pan's middle, the plate at (0.45, -0.25). Stage 2 carries the held lid 28 cm from the
+    pan's middle, away from the plate, down to 6 cm; stage 5 tips the held pan (handle and rim
+    with the hand) so that the rim is over the plate and 12 cm or more below the handle."""
+    from baselines.rekep.method import PROGRAM_FOR_TASK
+
+    assert PROGRAM_FOR_TASK["RoboSeek-PourFood-v1"] == "pour_food"
+    prog = load_program(program_dir("pour_food"))
+    assert [s.judged_step for s in prog.stages] == ["grasp_lid", "remove_lid", "grasp_pan"] + ["pour_food"] * 3
+    assert [s.grasp_keypoint for s in prog.stages] == [0, -1, 1, -1, -1, -1]
+    assert [(k["object"], k.get("tool", False)) for k in prog.keypoints] == [
+        ("lid", False), ("pan", False), ("pan", True), ("plate", False)]
+    assert "before any roboseek or" in (program_dir("pour_food") / "README.md").read_text()
+    handle, rim, plate = np.array([0.42, 0.05, 0.06]), np.array([0.68, 0.05, 0.07]), np.array([0.45, -0.25, 0.02])
+    knob = np.array([0.55, 0.05, 0.12])
+    kp = np.array([knob, handle, rim, plate])
+    budget = SolverBudget(subgoal_maxfun=400, local_maxiter=80)
+    prog.grasp_state["lid"] = True
+    st = prog.stages[1]
+    pr = Problem(knob, DOWN, kp, np.array([True, False, False, False]), subgoal_constraints=st.subgoal,
+                 path_constraints=st.path)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    lid = transform_keypoints(pose(res), kp, pr.movable, pr.T_now)[0]
+    middle = (handle + rim) / 2
+    assert abs(np.linalg.norm(lid[:2] - middle[:2]) - 0.28) < 0.01 and abs(lid[2] - 0.06) < 0.01
+    assert np.linalg.norm(lid[:2] - plate[:2]) > np.linalg.norm(middle[:2] - plate[:2])  # away from the plate
+    prog.grasp_state.update(lid=False, pan=True)
+    held = np.array([False, True, True, False])
+    over = kp.copy()  # the hand carried the held pan so that its rim is 15 cm over the plate (stage 4's end)
+    over[1:3] += plate + [0.0, 0.0, 0.15] - rim
+    st = prog.stages[4]
+    pr = Problem(over[1], DOWN, over, held, subgoal_constraints=st.subgoal, path_constraints=st.path)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    moved = transform_keypoints(pose(res), over, held, pr.T_now)
+    assert moved[1][2] - moved[2][2] >= 0.12 - 1e-3  # tipped: the rim below the handle
+    assert np.linalg.norm(moved[2][:2] - plate[:2]) <= 0.06 + 1e-3 and abs(moved[2][2] - plate[2] - 0.07) <= 0.011
+
+
+def test_the_frozen_drawer_pick_out_program_pulls_the_drawer_and_lets_the_item_go_over_the_plate():
+    """Hand-made: the Piper's drawer handle at x = 0.47 m, 10 cm up; the item in the drawer; the
+    plate to the side. Stage 2 pulls the held handle 22 cm toward the robot; stage 5 carries the
+    held item 4 cm over the plate's middle and lets it go."""
+    from baselines.rekep.method import PROGRAM_FOR_TASK
+
+    assert PROGRAM_FOR_TASK["RoboSeek-DrawerPickOut-v1"] == "drawer_pick_out"
+    prog = load_program(program_dir("drawer_pick_out"))
+    assert [s.judged_step for s in prog.stages] == ["grasp_handle", "open_drawer", "grasp_item", "place_item",
+                                                    "place_item"]
+    assert [s.grasp_keypoint for s in prog.stages] == [0, -1, 1, -1, -1]
+    assert [s.release_keypoint for s in prog.stages] == [-1, 0, -1, -1, 1]
+    assert "before any roboseek or" in (program_dir("drawer_pick_out") / "README.md").read_text()
+    handle, item, plate = np.array([0.47, 0.0, 0.10]), np.array([0.58, 0.0, 0.12]), np.array([0.30, -0.25, 0.02])
+    kp = np.array([handle, item, handle, plate])
+    budget = SolverBudget(subgoal_maxfun=300, local_maxiter=60)
+    prog.grasp_state["drawer"] = True
+    st = prog.stages[1]
+    pr = Problem(handle, Rotation.from_euler("y", np.pi / 2), kp, np.array([True, False, False, False]),
+                 subgoal_constraints=st.subgoal, path_constraints=st.path)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    moved = transform_keypoints(pose(res), kp, pr.movable, pr.T_now)[0]
+    assert np.allclose(moved, handle + [-0.22, 0.0, 0.0], atol=2e-3)
+    prog.grasp_state.update(drawer=False, item=True)
+    st = prog.stages[4]
+    pr = Problem(item + [0, 0, 0.15], DOWN, kp, np.array([False, True, False, False]),
+                 subgoal_constraints=st.subgoal, path_constraints=st.path)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    moved = transform_keypoints(pose(res), kp, pr.movable, pr.T_now)[1]
+    assert np.allclose(moved, plate + [0.0, 0.0, 0.04], atol=2e-3)
