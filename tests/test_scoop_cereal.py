@@ -342,6 +342,49 @@ def test_the_cereal_stays_in_its_bowl_at_rest_and_in_the_state_dict(env):
     torch.testing.assert_close(u.cereal.positions(), laid, atol=1e-5, rtol=0)
 
 
+def test_the_sim_world_finds_the_bowls_the_spoons_bowl_and_its_point_on_reconstructed_packages(tmp_path):
+    """A reconstructed package carries ``top`` and ``center`` only (reconstruct/build.py), no
+    ``rim`` and no ``spoon_bowl``: the bowls' rims and floors, the spoon's bowl and its ``scoop``
+    point then come from the collision surfaces. Here the library's packages stripped so: the
+    rims within 5 mm, the spoon's bowl within 3 mm of the library's, its point within 3 mm, and the
+    fill laid out in the cereal bowl stays in it."""
+    import json
+    import shutil
+
+    from roboseek_ms.tasks.world import library_packages
+
+    packages = {}
+    for name, src in library_packages(("spoon", "cereal_bowl", "bowl")).items():
+        dst = tmp_path / name
+        shutil.copytree(src, dst)
+        meta = json.loads((dst / "asset.json").read_text())
+        top = max(v["position"][2] for v in meta["keypoints"].values())
+        meta["keypoints"] = {"top": {"link": name, "position": [0.0, 0.0, top]},
+                             "center": {"link": name, "position": [0.0, 0.0, 0.02]}}
+        meta.pop("spoon_bowl", None)
+        (dst / "asset.json").write_text(json.dumps(meta))
+        packages[name] = dst
+    sim = make("sim", packages=packages)
+    ref = make()
+    try:
+        s, r = sim.unwrapped, ref.unwrapped
+        assert abs(s.source_radius - r.source_radius) < 0.005 and abs(s.target_radius - r.target_radius) < 0.005
+        (sc, sa, _), (rc, ra, _) = s.spoon_bowl, r.spoon_bowl
+        assert np.abs(np.subtract(sc, rc)).max() < 0.003 and np.abs(np.subtract(sa, ra)).max() < 0.003, (s.spoon_bowl, r.spoon_bowl)
+        sim.reset(seed=2)
+        ref.reset(seed=2)
+        sp, _ = s.keypoint_pose("spoon", "scoop")
+        rp, _ = r.keypoint_pose("spoon", "scoop")
+        assert float(torch.linalg.norm(sp - rp)) < 0.003
+        for _ in range(10):
+            sim.step(torch.zeros(sim.action_space.shape))
+        info = s.get_info()
+        assert int(info["in_source"][0]) == 150 and float(info["cereal_spilled"][0]) == 0.0
+    finally:
+        ref.close()
+        sim.close()
+
+
 # ------------------------------------------------------------------ scripted solution
 def scripted_solution(env, seed: int) -> dict:
     """PRIVILEGED (tests only, never a method): the executor under the boundary with the env's

@@ -39,8 +39,9 @@ CEREAL = GranularSpec("cereal", count=150, radius=0.0045, mass=1e-4, friction=(0
                       rgba=(0.9, 0.7, 0.3, 1.0), max_depenetration_velocity=0.3)
 """150 spheres of 4.5 mm, 0.1 g, the library cereal's friction (tasks.md, 3.3-3.4: rigid spheres
 scoop only from a fill deeper than one layer; 150 gave 8-16 pieces per scoop in the spike). The
-depenetration speed is bounded: unbounded, the held spoon pressed into the pile burst it (seeds 1
-and 2: a quarter to nine tenths of the fill thrown out, the bowl 12 cm); at 0.3 m/s none left."""
+depenetration speed is bounded: unbounded, the held spoon pressed into the pile burst it (seeds 1-3:
+a quarter to nine tenths of the fill thrown out, a bowl off the table); at 0.3 m/s at most 2 % of
+the fill left the bowls (20 seeds, the scripted solution)."""
 SPEC = TaskSpec(ENV_ID, objects=("spoon", "cereal_bowl", "bowl"), robots=("kinova_gen3",), fills=("cereal",))
 SOURCE_AT, TARGET_AT, PLACE_JITTER = (0.50, -0.12), (0.50, 0.15), (0.03, 0.03)
 """m: the cereal bowl's and the target bowl's centres, and the uniform jitter (x, y) about each
@@ -80,7 +81,7 @@ SPOON_TIP = (0.028, 0.0045)
 bowl, 26-30 mm in half-length, its point 4.5 mm over its bottom; the task designer's knowledge)."""
 INSIDE_OVER_FLOOR = 0.023
 """m: the perceived ``inside`` point of a bowl lies this far over its floor (the library bowls'
-``inside`` at 60 % of their height: 2.3-2.8 cm over the floor; the task designer's knowledge, CEM
+``inside`` at 60 % of their height: 2.2-2.8 cm over the floor; the task designer's knowledge, CEM
 refines the perceived point)."""
 DIP = math.radians(45)  # rad tip-down at the entry
 DRAG = 0.065  # m dragged along the heading
@@ -292,10 +293,11 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
     arm (the planner, 10 of 10 proxy-real trials, 46-57 cm off)."""
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, 0.0, 0.08])
     DERIVED_KEYPOINTS = {"spoon": ("rest",), "cereal_bowl": (), "bowl": ()}
-    KEYPOINT_ALIASES = {"spoon": {"grasp": ("grasp", "center"), "scoop": ("scoop", "top")},
+    KEYPOINT_ALIASES = {"spoon": {"grasp": ("grasp", "center")},
                         "cereal_bowl": {"inside": ("inside", "center")}, "bowl": {"inside": ("inside", "center")}}
     """A reconstructed package has ``top`` and ``center`` only: a method that registers one reads the
-    spoon's grasp at its ``center``, its bowl point at its ``top``, a bowl's inside at its ``center``."""
+    spoon's grasp at its ``center`` and a bowl's inside at its ``center``; the spoon's bowl point the
+    task finds on the package's surface (:meth:`_model_keypoints`)."""
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", placement_jitter: tuple = PLACE_JITTER,
                  cereal: GranularSpec = CEREAL, place_spoon: bool = False, **kwargs):
@@ -431,6 +433,15 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
         self.world_params["physics"] |= {"cereal_friction_scale": fs.tolist(), "cereal_mass_scale": ms.tolist()}
 
     # ------------------------------------------------------------------ keypoints
+    def _model_keypoints(self, obj: str) -> dict:
+        """A spoon package without ``scoop`` (a reconstruction) gets it over its bowl's middle
+        (:func:`spoon_bowl`), ``SPOON_TIP[1]`` over the bowl's bottom (the library's)."""
+        pkg = self.packages[obj]
+        if obj != "spoon" or "scoop" in pkg["keypoints"]:
+            return {}
+        (x, y, z), _, _ = spoon_bowl(pkg)
+        return {"scoop": (pkg["links"][0]["name"], np.array([x, y, z + SPOON_TIP[1]]), np.array([0.0, 1.0, 0.0, 0.0]))}
+
     def derived_keypoint(self, obj: str, name: str):
         """``rest``: the spoon's grasp where the episode laid it (where place_spoon puts it back)."""
         if obj == "spoon" and name == "rest":
@@ -535,18 +546,24 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
 
 def spoon_bowl(pkg: dict):
     """((x, y, z) of the bowl's middle on its bottom, (a, b) half-axes, depth) of a spoon package's
-    bowl in its link frame: the library's ``spoon_bowl``, else (a reconstructed package) the +x
-    third of its collision surface (the library spoon lies along x, its bowl at +x): its footprint's
-    middle and half-extents, its depth the height of its points there."""
+    bowl in its link frame: the library's ``spoon_bowl``, else (a reconstructed package) from its
+    collision surface, the spoon lying along x with its bowl at +x (the library's pose): the middle
+    of the lowest points' footprint on the +x half (the bowl's flat bottom), the half-length to the
+    surface's +x end, the half-width across the middle half of it, the depth the highest point
+    inside that ellipse."""
     if "spoon_bowl" in pkg:
         s = pkg["spoon_bowl"]
         return tuple(float(v) for v in s["center"]), tuple(float(v) for v in s["half_axes"]), float(s["depth"])
-    pts = surface_points(pkg).astype(float)
-    x_lo, x_hi = pts[:, 0].min(), pts[:, 0].max()
-    head = pts[pts[:, 0] >= x_hi - (x_hi - x_lo) / 3]
-    lo, hi = head.min(0), head.max(0)
-    c = (lo + hi) / 2
-    return (float(c[0]), float(c[1]), float(lo[2])), (float(hi[0] - c[0]), float(hi[1] - c[1])), float(hi[2] - lo[2])
+    pts = surface_points(pkg, n=8192).astype(float)
+    mid = (pts[:, 0].min() + pts[:, 0].max()) / 2
+    head = pts[pts[:, 0] > mid]
+    z0 = head[:, 2].min()
+    low = head[head[:, 2] <= z0 + 0.002]
+    cx, cy = (low[:, 0].min() + low[:, 0].max()) / 2, (low[:, 1].min() + low[:, 1].max()) / 2
+    a = float(head[:, 0].max() - cx)
+    b = float(np.abs(head[np.abs(head[:, 0] - cx) < a / 2, 1] - cy).max())
+    inside = ((head[:, 0] - cx) / a) ** 2 + ((head[:, 1] - cy) / b) ** 2 < 0.8
+    return (float(cx), float(cy), float(z0)), (a, b), float(head[inside, 2].max() - z0)
 
 
 def flared_layout(n: int, foot, floor: float, rim_radius: float, height: float, r: float, seed: int = 0) -> np.ndarray:
