@@ -119,8 +119,8 @@ def test_the_scoop_enters_tip_down_drags_levelling_over_the_floor_and_lifts_tipp
 
 def test_the_dump_rolls_the_spoon_about_its_point_over_the_target_bowl():
     """The spoon's point stays ``DUMP_ABOVE`` over the perceived inside of the target bowl while the
-    spoon rolls about its own axis to ``DUMP_ROLL`` and back; a tool point measured off the spoon
-    falls back on the nominal one."""
+    spoon rolls about its own axis to ``DUMP_ROLL`` and back; a tool point measured off the spoon,
+    or over its grip, falls back on the nominal one."""
     tool = (0.09, 0.0, 0.0225)
     inside = torch.tensor([[0.5, 0.15, 0.03]])
     mem = {"grasp_spoon": _record(tool)}
@@ -132,10 +132,12 @@ def test_the_dump_rolls_the_spoon_about_its_point_over_the_target_bowl():
     rolls = [float(torch.acos((quat_to_matrix(x.quat)[0, :, 1] @ quat_to_matrix(w[1].quat)[0, :, 1]).clamp(-1, 1)))
              for x in w]
     assert max(rolls) == pytest.approx(DUMP_ROLL, abs=1e-3)
+    near = {"grasp_spoon": _record((0.0, 0.0, -0.003))}  # a registered reconstruction's ``top``, over the grip
     far = {"grasp_spoon": _record((0.0, 0.3, 0.0))}
     nominal = {"grasp_spoon": StepRecord("grasp_spoon", *([torch.zeros(1, 3), torch.tensor([[0.0, 1.0, 0.0, 0.0]])] * 2),
                                          torch.ones(1, dtype=torch.bool))}
     torch.testing.assert_close(dump_motion(inside, inside, far)[0].pos, dump_motion(inside, inside, nominal)[0].pos)
+    torch.testing.assert_close(dump_motion(inside, inside, near)[0].pos, dump_motion(inside, inside, nominal)[0].pos)
 
 
 def test_flared_layout_fills_the_bowl_in_layers_inside_its_wall_and_refuses_a_fill_too_big():

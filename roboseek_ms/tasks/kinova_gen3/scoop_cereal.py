@@ -101,7 +101,10 @@ NOMINAL_TOOL = (0.09, 0.0, 0.0225)
 """m: where the spoon's bowl point is in the TCP frame when none was measured, or the measured one
 lies further than ``TOOL_REACH`` from the TCP: ahead along the TCP's x, below it (the library spoon
 held at its grasp)."""
-TOOL_REACH = 0.15  # m: a measured tool point further than this from the TCP is not on the held spoon
+TOOL_REACH, TOOL_MIN = 0.15, 0.04
+"""m: a measured tool point further than ``TOOL_REACH`` from the TCP is not on the held spoon, and
+one nearer than ``TOOL_MIN`` is not its bowl (the library spoon's lies 9 cm ahead of its grasp): a
+registered reconstruction has no ``scoop`` and answers it with its ``top``, over the grip."""
 
 
 def _unit_xy(v: torch.Tensor) -> torch.Tensor:
@@ -127,14 +130,15 @@ def lift_transition(previous, tcp_p, tcp_q, pos, quat, memory) -> list[Waypoint]
 
 def tool_offset(memory: dict, like: torch.Tensor) -> torch.Tensor:
     """[N, 3] the spoon's bowl point in the TCP frame: the one grasp_spoon measured, where it lies
-    within ``TOOL_REACH`` of the TCP, else ``NOMINAL_TOOL``."""
+    between ``TOOL_MIN`` and ``TOOL_REACH`` from the TCP, else ``NOMINAL_TOOL``."""
     g = memory.get("grasp_spoon")
     if g is None:
         raise KeyError("scoop and dump act with the spoon grasped by grasp_spoon: no grasp_spoon in the episode's memory")
     t = torch.tensor(NOMINAL_TOOL, dtype=like.dtype).expand(len(like), 3).clone()
     if g.tool_offset is not None:
         m = g.tool_offset.to(like)
-        t = torch.where(torch.linalg.norm(m, dim=-1, keepdim=True) <= TOOL_REACH, m, t)
+        d = torch.linalg.norm(m, dim=-1, keepdim=True)
+        t = torch.where((d <= TOOL_REACH) & (d >= TOOL_MIN), m, t)
     return t
 
 
@@ -293,11 +297,12 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
     arm (the planner, 10 of 10 proxy-real trials, 46-57 cm off)."""
     RENDER_CAMERA = ([0.1, -0.95, 0.7], [0.5, 0.0, 0.08])
     DERIVED_KEYPOINTS = {"spoon": ("rest",), "cereal_bowl": (), "bowl": ()}
-    KEYPOINT_ALIASES = {"spoon": {"grasp": ("grasp", "center")},
+    KEYPOINT_ALIASES = {"spoon": {"grasp": ("grasp", "center"), "scoop": ("scoop", "top")},
                         "cereal_bowl": {"inside": ("inside", "center")}, "bowl": {"inside": ("inside", "center")}}
     """A reconstructed package has ``top`` and ``center`` only: a method that registers one reads the
-    spoon's grasp at its ``center`` and a bowl's inside at its ``center``; the spoon's bowl point the
-    task finds on the package's surface (:meth:`_model_keypoints`)."""
+    spoon's grasp at its ``center``, a bowl's inside at its ``center``, and the spoon's bowl point at
+    its ``top`` (over the grip: ``TOOL_MIN`` then falls back on ``NOMINAL_TOOL``; the env's own
+    ``scoop`` on such a package comes from its surface, :meth:`_model_keypoints`)."""
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", placement_jitter: tuple = PLACE_JITTER,
                  cereal: GranularSpec = CEREAL, place_spoon: bool = False, **kwargs):
