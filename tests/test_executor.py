@@ -317,3 +317,28 @@ def test_a_push_end_past_what_stops_the_hand_ends_once_the_hand_is_blocked():
     r = run_waypoints(arm, [ex.Waypoint(end, DOWN, ex.CLOSED, 0.005, 50, stall=8)], arm,
                       torch.ones(1, dtype=torch.bool), budget=200)
     assert float(torch.linalg.norm(arm.p - end)) <= 0.005
+
+
+def test_a_registered_package_without_the_keypoint_leaves_the_priors_point(env):
+    """A reconstructed package has ``top`` and ``center`` only; a step whose keypoint it cannot
+    name (Barbecue's tool point ``bristles`` had no alias: the whole evaluation stopped with
+    "package 'basting_brush' has none of the keypoints ['bristles']") keeps the prior's lifted
+    point, and the perception record says why."""
+    import numpy as np
+
+    from roboseek_ms.execute.episode import KeypointSource
+    from roboseek_ms.perception.registration import PackageModel
+
+    env.reset(seed=0)
+    u = env.unwrapped
+    step = u.step_by_name("grasp_banana")
+    robot = robot_view(env, 0)
+    pts = np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3))
+    model = PackageModel("banana", pts, {"top": np.zeros(3), "center": np.zeros(3)}, 0.1)
+    plain = KeypointSource(_oracle(env, pixel_noise=0.0))
+    src = KeypointSource(_oracle(env, pixel_noise=0.0), models={"banana": model}, aliases={})
+    p0, _ = plain(robot, step, {})
+    p1, _ = src(robot, step, {})
+    reg = src.perceived["grasp_banana"][0]["registration"]
+    assert reg["used"] is False and "none of the keypoints ['grasp']" in reg["failed"], reg
+    np.testing.assert_allclose(p1.numpy(), p0.numpy(), atol=3e-3)  # two depth reads

@@ -114,8 +114,13 @@ class KeypointSource:
             row = {"uv": np.asarray(uv).tolist(), "prior_point": np.asarray(prior).tolist(),
                    "wrong_part": bool(getattr(self.pointer, "last_wrong", False))}
             model = self.models.get(step.object)
-            if model is not None:
-                names = self.aliases.get(step.object, {}).get(step.keypoint, (step.keypoint,))
+            names = self.aliases.get(step.object, {}).get(step.keypoint, (step.keypoint,))
+            if model is not None and not model.has_keypoint(names):
+                # the package cannot say where this keypoint is (a reconstruction has top and centre
+                # only; a task's derived or tool keypoint may have no alias there): the prior's point stays
+                row["registration"] = {"used": False, "failed": f"package {model.name!r} has none of the keypoints "
+                                                                f"{list(names)}; it has {sorted(model.keypoints)}"}
+            elif model is not None:
                 try:
                     reg = register(model, view, prior, names)
                 except PerceptionFailure as e:  # nothing to register against: the prior's point stays

@@ -68,6 +68,9 @@ class PackageModel:
         extent = max(float(np.linalg.norm(c - k[:2], axis=-1).max()) for k in kps.values()) if kps else 0.3
         return cls(pkg["name"], pts, kps, extent)
 
+    def has_keypoint(self, names) -> bool:
+        return any(n in self.keypoints for n in names)
+
     def keypoint(self, names) -> np.ndarray:
         for n in names:
             if n in self.keypoints:
