@@ -131,6 +131,8 @@ def test_tables_are_regenerated_from_the_store_alone(tmp_path):
     assert t2[(TASK, "proxy-real w/o DR")]["roboseek"].startswith("missing")
     assert t2[("RoboSeek-PourMilk-v1", "proxy-real")]["paper"] == "90 %"
     assert t2[("RoboSeek-PourMilk-v1", "proxy-real")]["roboseek"].startswith("missing")
+    # Pour Milk is built, only not run here: the table says so, not that the task is not built
+    assert t2[("RoboSeek-PourMilk-v1", "proxy-real")]["roboseek"] == "missing: no trials of this task and robot in the store"
     f5 = {(r["method"], r["step"]): r for r in csv.DictReader(open(out / "fig5.csv"))}
     assert (f5[("roboseek", "grasp_banana")]["successes"], f5[("roboseek", "grasp_banana")]["trials"]) == ("3", "4")
     assert (f5[("planner", "open_drawer")]["successes"], f5[("planner", "grasp_banana")]["successes"]) == ("4", "1")

@@ -19,6 +19,7 @@ import math
 from pathlib import Path
 
 from roboseek_ms.eval.store import Store
+from roboseek_ms.tasks.registry import task_ids
 
 Z95 = 1.959963984540054
 
@@ -112,8 +113,9 @@ def table2(cells: list[dict]) -> tuple[list[str], list[list], list[dict]]:
             p = None if paper is None else paper[j]
             found = _by(cells, task=task, robot=robot, method="roboseek", world=world, variant=variant)
             if not found:
-                why = ("missing: the task is not built yet" if not _by(cells, task=task, robot=robot)
-                       else f"missing: no roboseek {world} / {variant} trials")
+                why = (f"missing: no roboseek {world} / {variant} trials" if _by(cells, task=task, robot=robot)
+                       else "missing: no trials of this task and robot in the store" if task in task_ids()
+                       else "missing: the task is not built yet")
                 rows.append([task, robot, col, why, "", _paper(p), "", "", "", ""])
             for c in found:
                 lo, hi = wilson(c["k"], c["n"])
