@@ -11,7 +11,12 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from roboseek_ms.rewardgen.runtime import Quantity
 from roboseek_ms.utils.geometry import quat_angle
+
+TCP_POS = Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
+                   read=lambda e, _: e.agent.tcp_pose.p)
+"""The TCP's position, a quantity every task's reward state (``REWARD_STATE``) offers."""
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, OPEN, Waypoint, line, step_motion, stroke
 from roboseek_ms.tasks.objects import surface_points
 from roboseek_ms.tasks.predicates import coverage, segment_bins, under_face, upright
-from roboseek_ms.tasks.rewards import distance_to_points
+from roboseek_ms.tasks.rewards import TCP_POS, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import quat_to_matrix, yaw_quat
@@ -156,8 +156,7 @@ REWARD_STATE = (
              read=lambda e, _: e.skewers_moved()),
     Quantity("brush_from_start", "[N]", "m", "how far the brush is from where the episode laid it on the table",
              read=lambda e, _: e.brush_from_start()),
-    Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
-             read=lambda e, _: e.agent.tcp_pose.p),
+    TCP_POS,
 )
 """What a reward of Barbecue may read (:mod:`roboseek_ms.rewardgen.runtime`)."""
 

@@ -13,7 +13,7 @@ from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, Waypoint, approach_axis, line
 from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, DrawerTask, surface_points
-from roboseek_ms.tasks.rewards import distance_to_box, distance_to_points
+from roboseek_ms.tasks.rewards import TCP_POS, distance_to_box, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import quat_mul, yaw_quat
@@ -71,8 +71,7 @@ REWARD_STATE = (
              read=lambda e, _: e.banana_in_drawer),
     Quantity("banana_to_tray", "[N]", "m", "from the banana's centre line to the tray's box (0 inside)",
              read=lambda e, _: e.banana_to_tray()),
-    Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
-             read=lambda e, _: e.agent.tcp_pose.p),
+    TCP_POS,
     Quantity("part_pos", "[N, 3]", "m", "the part's origin in the world frame", PARTS,
              read=lambda e, a: _part(e, a).pose.p),
 )

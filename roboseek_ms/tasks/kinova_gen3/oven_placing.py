@@ -14,7 +14,7 @@ from roboseek_ms.tasks.assets import build_asset
 from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import CLOSED, GRIP_STEPS, OPEN, Waypoint, arc, line
 from roboseek_ms.tasks.objects import DoorModel, DoorTask, surface_points
-from roboseek_ms.tasks.rewards import distance_to_box, distance_to_points
+from roboseek_ms.tasks.rewards import TCP_POS, distance_to_box, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_to_matrix, yaw_quat
@@ -146,8 +146,7 @@ REWARD_STATE = (
              read=lambda e, _: e.bread_in_oven),
     Quantity("bread_to_cavity", "[N]", "m", "from the bread's centre to the oven's cavity box (0 inside)",
              read=lambda e, _: e.bread_to_cavity()),
-    Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
-             read=lambda e, _: e.agent.tcp_pose.p),
+    TCP_POS,
     Quantity("part_pos", "[N, 3]", "m", "the part's origin in the world frame", PARTS,
              read=lambda e, a: _part(e, a).pose.p),
 )

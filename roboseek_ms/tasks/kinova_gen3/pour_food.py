@@ -28,7 +28,7 @@ from roboseek_ms.tasks.granular import GranularFill, GranularSpec
 from roboseek_ms.tasks.motion import CLOSED, Waypoint, line
 from roboseek_ms.tasks.objects import surface_points
 from roboseek_ms.tasks.predicates import fraction, points_in_cylinder, spilled, tilt, upright
-from roboseek_ms.tasks.rewards import distance_to_points
+from roboseek_ms.tasks.rewards import TCP_POS, distance_to_points
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.utils.geometry import axis_angle_to_quat, quat_mul, quat_to_matrix, yaw_quat
@@ -186,8 +186,7 @@ REWARD_STATE = (
              read=lambda e, _: e.food_fractions()["in_pan"]),
     Quantity("food_spilled", "[N]", "fraction", "the share of the pieces in neither the pan nor on the plate",
              read=lambda e, _: e.food_fractions()["spilled"]),
-    Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
-             read=lambda e, _: e.agent.tcp_pose.p),
+    TCP_POS,
 )
 """What a reward of Pour Food may read (:mod:`roboseek_ms.rewardgen.runtime`)."""
 

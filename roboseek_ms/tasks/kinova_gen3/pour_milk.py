@@ -24,7 +24,7 @@ from roboseek_ms.tasks.granular import GranularFill, GranularSpec
 from roboseek_ms.tasks.motion import CLOSED, Waypoint, line
 from roboseek_ms.tasks.objects import surface_points
 from roboseek_ms.tasks.predicates import fraction, points_in_cylinder, spilled, tilt, upright
-from roboseek_ms.tasks.rewards import distance_to_points
+from roboseek_ms.tasks.rewards import TCP_POS, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_to_matrix, yaw_quat
@@ -160,8 +160,7 @@ REWARD_STATE = (
              read=lambda e, _: e.milk_fractions()["spilled"]),
     Quantity("cup_tilt", "[N]", "rad", "the cup's axis from the vertical (0: upright)",
              read=lambda e, _: e.cup_tilt()),
-    Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
-             read=lambda e, _: e.agent.tcp_pose.p),
+    TCP_POS,
 )
 """What a reward of Pour Milk may read (:mod:`roboseek_ms.rewardgen.runtime`)."""
 

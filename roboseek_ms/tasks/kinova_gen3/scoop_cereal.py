@@ -29,7 +29,7 @@ from roboseek_ms.tasks.granular import GranularFill, GranularSpec
 from roboseek_ms.tasks.motion import CLOSED, OPEN, Waypoint, line, pitched, scoop, step_motion, tcp_for_tool
 from roboseek_ms.tasks.objects import surface_points
 from roboseek_ms.tasks.predicates import count, fraction, points_in_cylinder, points_in_spoon, spilled, upright
-from roboseek_ms.tasks.rewards import distance_to_points
+from roboseek_ms.tasks.rewards import TCP_POS, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_to_matrix, yaw_quat
@@ -229,8 +229,7 @@ REWARD_STATE = (
              read=lambda e, _: e.cereal_spilled()),
     Quantity("spoon_from_start", "[N]", "m", "how far the spoon is from where the episode laid it on the table",
              read=lambda e, _: e.spoon_from_start()),
-    Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
-             read=lambda e, _: e.agent.tcp_pose.p),
+    TCP_POS,
 )
 """What a reward of Scoop Cereal may read (:mod:`roboseek_ms.rewardgen.runtime`)."""
 

@@ -15,7 +15,7 @@ from roboseek_ms.tasks.base import RoboSeekTaskEnv, TaskSpec
 from roboseek_ms.tasks.motion import APPROACH_BACKOFF, APPROACH_PIECES, CLOSED, GRIP_STEPS, OPEN, RELEASE_HEIGHT, Waypoint, line
 from roboseek_ms.tasks.objects import HANDLE_ALIASES, DrawerModel, DrawerTask, surface_points
 from roboseek_ms.tasks.predicates import on_disc, to_disc
-from roboseek_ms.tasks.rewards import distance_to_points
+from roboseek_ms.tasks.rewards import TCP_POS, distance_to_points
 from roboseek_ms.tasks.scene import build_tabletop
 from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_slerp, quat_to_matrix, yaw_quat
@@ -225,8 +225,7 @@ REWARD_STATE = (
              "low on it", read=lambda e, _: e.banana_on_plate),
     Quantity("banana_to_plate", "[N]", "m", "from the banana's centre to the plate's disc, horizontally (0 over "
              "it)", read=lambda e, _: e.banana_to_plate()),
-    Quantity("tcp_pos", "[N, 3]", "m", "the TCP's position in the world frame (z up, the table top at z = 0)",
-             read=lambda e, _: e.agent.tcp_pose.p),
+    TCP_POS,
     Quantity("part_pos", "[N, 3]", "m", "the part's origin in the world frame", PARTS,
              read=lambda e, a: _part(e, a).pose.p),
 )
