@@ -95,7 +95,8 @@ def main(argv=None) -> int:
         roboseek("benchmark", "--out", str(bench), "--tasks", env_id, "--robots", robot, "--methods", *methods,
                  "--worlds", *worlds, "--packages-dir", str(run / "packages"), "--attention", str(run / "attention.json"),
                  "--trials", str(a.trials), "--seed", str(a.seed), "--workers", str(a.workers), "--no-progress")
-        rows[task] = {"env": env_id, "robot": robot, "pipeline_min": round(report.get("wall_time_s", float("nan")) / 60, 1),
+        wall = report.get("wall_time_s")  # None: the run wrote no report (it stopped after its attention file)
+        rows[task] = {"env": env_id, "robot": robot, "pipeline_min": None if wall is None else round(wall / 60, 1),
                       "this_run_s": round(time.time() - t0, 1)}
     roboseek("benchmark", "--tables-only", "--out", str(bench))
     with Store(bench / STORE_NAME) as store:
@@ -112,7 +113,7 @@ def main(argv=None) -> int:
         ratio = "-" if not rs or not pl or not pl[0] else f"{(rs[0] / rs[1]) / (pl[0] / pl[1]):.2f}"
         paper = PAPER_REAL.get((task, r["robot"]))
         print(f"| {task} | {r['robot']} | {fmt(rs)} | {'-' if paper is None else f'{paper} %'} | {fmt(pl)} | {ratio} "
-              f"| {fmt(r['roboseek/sim'])} | {r['pipeline_min']} |")
+              f"| {fmt(r['roboseek/sim'])} | {'-' if r['pipeline_min'] is None else r['pipeline_min']} |")
     (a.out / "table1.json").write_text(json.dumps(rows, indent=1))
     print(f"\nwrote {a.out / 'table1.json'} and the tables in {bench}")
     return 0
