@@ -22,7 +22,11 @@ PROGRAMS = Path(__file__).with_name("programs")
 TASK_PROGRAMS = {"RoboSeek-DrawerPlacing-v1": PROGRAMS / "drawer_placing.py",
                  "RoboSeek-OvenPlacing-v1": PROGRAMS / "oven_placing.py",
                  "RoboSeek-PourMilk-v1": PROGRAMS / "pour_milk.py",
-                 "RoboSeek-MicrowavePlacing-v1": PROGRAMS / "microwave_placing.py"}
+                 "RoboSeek-MicrowavePlacing-v1": PROGRAMS / "microwave_placing.py",
+                 "RoboSeek-PourFood-v1": PROGRAMS / "pour_food.py",
+                 "RoboSeek-Barbecue-v1": PROGRAMS / "barbecue.py",
+                 "RoboSeek-DrawerPickOut-v1": PROGRAMS / "drawer_pick_out.py",
+                 "RoboSeek-ScoopCereal-v1": PROGRAMS / "scoop_cereal.py"}
 ARGS = ("ee_pos", "ee_rot", "kp", "frame", "gripper")
 GRIPPER = ("open", "closed")
 ENDS = (None, "close", "open")

@@ -77,8 +77,38 @@ TASK_WORKSPACE = {
     # box the bar lay anywhere across the base's front and the door's arc 30 cm to its left
     "RoboSeek-MicrowavePlacing-v1": {"down": ((0.14, -0.43, 0.0), (0.27, -0.27, 0.04)),
                                      "front_across": ((0.32, -0.30, 0.02), (0.52, -0.10, 0.22))},
+    # Pour Food (the task's description): the pan at (0.55, 0.05) +- 3 cm, its handle's root 0.135 m
+    # nearer the base, the lid's knob over the pan's middle; the plate at (0.45, -0.25) +- 3 cm. The
+    # knob and the plate are both perceived pointing down, so they get a box each (by step name):
+    # drawn from one `down` box the plate could lie under the pan, and the pour lead anywhere
+    "RoboSeek-PourFood-v1": {"grasp_lid": ((0.50, 0.0, 0.05), (0.60, 0.10, 0.14)),
+                             "top_down_across": ((0.37, -0.03, 0.01), (0.47, 0.13, 0.07)),
+                             "pour_food": ((0.40, -0.30, 0.0), (0.50, -0.20, 0.04))},
+    # Barbecue: the brush's grasp on its handle 27 mm up at (0.36, -0.34) +- 3 cm (the task-agnostic
+    # box starts at 0.35 m out); the food's top over the grill at (0.55, 0) +- 3 cm, the skewers
+    # +-2 cm / +-3 cm more on its rack, at a height the description does not give (a wide range)
+    "RoboSeek-Barbecue-v1": {"top_down_across": ((0.32, -0.38, 0.015), (0.40, -0.30, 0.045)),
+                             "down": ((0.50, -0.06, 0.05), (0.60, 0.06, 0.20))},
+    # Drawer Pick-Out (Piper): the handle 0.47 m out with the drawer shut (the task's handle_x), its
+    # approach pitched 0.47 rad down, below the front panel's top (0.18-0.22 m), +-1.5 cm / +-3 cm;
+    # the banana lying along the drawer in the gap between the opened panel (the handle at 0.25 m)
+    # and the carcass; the plate at (0.20, -0.28) +- 2 cm: nearer the base than the task-agnostic boxes. The frames'
+    # yaw too: the cabinet turns +-0.08 rad and the banana +-0.15 more along the drawer, where the
+    # top_down_across rule's +-90 degrees leaned the item grasp sideways, out of the Piper's reach
+    "RoboSeek-DrawerPickOut-v1": {"front": ((0.45, -0.04, 0.06), (0.49, 0.04, 0.18), 0.1),
+                                  "top_down_across": ((0.30, -0.08, 0.03), (0.44, 0.08, 0.14), 0.25),
+                                  "down": ((0.16, -0.32, 0.0), (0.24, -0.24, 0.03))},
+    # Scoop Cereal: the spoon's grip 27 mm up at (0.36, -0.34) +- 2 cm; the cereal bowl at (0.50,
+    # -0.12) and the target bowl at (0.50, 0.15), +- 3 cm each, their `inside` a few cm up: both
+    # perceived pointing down, so a box each by step name (one `down` box would put them anywhere,
+    # on top of each other)
+    "RoboSeek-ScoopCereal-v1": {"top_down_across": ((0.33, -0.37, 0.015), (0.39, -0.31, 0.045)),
+                                "scoop": ((0.46, -0.16, 0.01), (0.54, -0.08, 0.05)),
+                                "dump": ((0.46, 0.11, 0.01), (0.54, 0.19, 0.05))},
 }
-"""Per task, boxes replacing ``WORKSPACE``'s (by orientation rule) where its layout lies outside."""
+"""Per task, boxes replacing ``WORKSPACE``'s where its layout lies outside: keyed by orientation
+rule, or by a step's name (that step's box, before its rule's: two perceived keypoints of one rule
+that lie apart, the two bowls of Scoop Cereal)."""
 SIDE_YAW = 0.6
 """rad: a side grasp's approach direction about the base's x axis (the base-to-object line over
 the side box)."""
@@ -126,10 +156,11 @@ def obs_dim(num_keypoints: int, dof: int = 7) -> int:
     return 8 + dof + 9 * num_keypoints
 
 
-def _rule_frame(rule: str, b: int, gen: torch.Generator) -> torch.Tensor:
-    """[b, 3, 3] frames as perception's rule makes them (z the approach, x across)."""
+def _rule_frame(rule: str, b: int, gen: torch.Generator, yaw_range: float | None = None) -> torch.Tensor:
+    """[b, 3, 3] frames as perception's rule makes them (z the approach, x across); ``yaw_range``:
+    rad either side of the rule's middle yaw, replacing the rule's own (a task's layout box)."""
     if rule == "front":
-        yaw = (torch.rand(b, generator=gen) * 2 - 1) * FRONT_YAW
+        yaw = (torch.rand(b, generator=gen) * 2 - 1) * (FRONT_YAW if yaw_range is None else yaw_range)
         z = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros(b)], -1)
         y = torch.tensor([0.0, 0.0, 1.0]).expand(b, 3)
         frame = torch.stack([torch.linalg.cross(y, z), y, z], -1)
@@ -137,11 +168,15 @@ def _rule_frame(rule: str, b: int, gen: torch.Generator) -> torch.Tensor:
     if rule in ("front_across", "side"):  # a level approach, the fingers closing level, the TCP's
         # x down (perception.geometry.front_across_quat and side_quat, without the tilt; a side's
         # approach follows the base-to-object line, drawn within SIDE_YAW)
-        yaw = (torch.rand(b, generator=gen) * 2 - 1) * (FRONT_YAW if rule == "front_across" else SIDE_YAW)
+        half = (FRONT_YAW if rule == "front_across" else SIDE_YAW) if yaw_range is None else yaw_range
+        yaw = (torch.rand(b, generator=gen) * 2 - 1) * half
         z = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros(b)], -1)
         x = torch.tensor([0.0, 0.0, -1.0]).expand(b, 3)
         return torch.stack([x, torch.linalg.cross(z, x), z], -1)
-    yaw = (torch.rand(b, generator=gen) * 2 - 1) * (math.pi / 2) if rule == "top_down_across" else torch.zeros(b)
+    half = (math.pi / 2 if rule == "top_down_across" else None) if yaw_range is None else yaw_range
+    # no draw for a rule without yaw (``down``): the generator's stream stays the one the existing
+    # tasks' policies were trained on
+    yaw = torch.zeros(b) if half is None else (torch.rand(b, generator=gen) * 2 - 1) * half
     c, s = torch.cos(yaw), torch.sin(yaw)
     x = torch.stack([c, s, torch.zeros(b)], -1)
     z = torch.tensor([0.0, 0.0, -1.0]).expand(b, 3)
@@ -165,15 +200,18 @@ def tilted(frame: torch.Tensor, rule: str, tilt: float) -> torch.Tensor:
 
 def sample_scene(program, steps, b: int, gen: torch.Generator, workspace: dict | None = None) -> tuple[dict, dict]:
     """Keypoints of ``b`` scenes (module docstring): positions [b, 3] and frames [b, 3, 3] by name.
-    ``workspace``: boxes by orientation rule replacing ``WORKSPACE``'s."""
+    ``workspace``: boxes by orientation rule or by step name replacing ``WORKSPACE``'s (a step's
+    own box first); a box's optional third entry is its frames' yaw range (rad either side)."""
     boxes = {**WORKSPACE, **(workspace or {})}
     by_step = {s.name: s for s in steps}
     pose: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
     for s in steps:  # in the task's order: a derived step's frame step comes first
         if s.frame is None:
-            lo, hi = (torch.tensor(v, dtype=torch.float32) for v in boxes[s.orient])
+            box = boxes.get(s.name, boxes[s.orient])
+            lo, hi = (torch.tensor(v, dtype=torch.float32) for v in box[:2])
+            yaw = float(box[2]) if len(box) > 2 else None
             pose[s.name] = (lo + (hi - lo) * torch.rand(b, 3, generator=gen),
-                            tilted(_rule_frame(s.orient, b, gen), s.orient, float(getattr(s, "tilt", 0.0))))
+                            tilted(_rule_frame(s.orient, b, gen, yaw), s.orient, float(getattr(s, "tilt", 0.0))))
         else:
             fp, fr = pose[s.frame]
             off_p = torch.as_tensor(s.offset[0], dtype=torch.float32)
