@@ -490,3 +490,227 @@ def test_the_policy_input_is_as_wide_as_the_robots_arm():
                           torch.zeros(dof), torch.ones(dof))
         assert obs.shape == (2, obs_dim(1, dof))
     assert obs_dim(1, 6) != obs_dim(1, 7)
+
+
+# ---------------------------------------------------------------- the four later programs
+def _steps(*rows):
+    return [TaskStep(name, "x", "k", grip, reward=lambda e: 0, success=lambda e: 0, orient=orient, frame=frame,
+                     offset=offset, tilt=tilt) for name, grip, orient, frame, offset, tilt in rows]
+
+
+def _later_steps(env_id):
+    """The step tables (names, gripper modes, perception rules, nominal offsets) of the tasks'
+    modules, without building an env."""
+    if env_id == "RoboSeek-PourFood-v1":
+        from roboseek_ms.tasks.kinova_gen3.pour_food import LID_OFFSET
+        return _steps(("grasp_lid", "open_then_close", "down", None, None, 0.0),
+                      ("remove_lid", "release", "down", "grasp_lid", LID_OFFSET, 0.0),
+                      ("grasp_pan", "open_then_close", "top_down_across", None, None, 0.0),
+                      ("pour_food", "closed", "down", None, None, 0.0))
+    if env_id == "RoboSeek-Barbecue-v1":
+        return _steps(("grasp_brush", "open_then_close", "top_down_across", None, None, 0.0),
+                      ("brush_skewers", "closed", "down", None, None, 0.0))
+    if env_id == "RoboSeek-DrawerPickOut-v1":
+        from roboseek_ms.tasks.piper.drawer_pick_out import HANDLE_TILT, IDENTITY, pull_offset
+        return _steps(("grasp_handle", "open_then_close", "front", None, None, HANDLE_TILT),
+                      ("open_drawer", "closed", "down", "grasp_handle", (pull_offset(0.22), IDENTITY), 0.0),
+                      ("grasp_item", "open_then_close", "top_down_across", None, None, 0.0),
+                      ("place_item", "release", "down", None, None, 0.0))
+    return _steps(("grasp_spoon", "open_then_close", "top_down_across", None, None, 0.0),
+                  ("scoop", "closed", "down", None, None, 0.0), ("dump", "closed", "down", None, None, 0.0))
+
+
+def _later_scene(env_id, b=1, seed=0):
+    from baselines.iker.world import TASK_WORKSPACE, sample_scene
+
+    steps = _later_steps(env_id)
+    prog = load_program(program_for(env_id), [s.name for s in steps], env_id)
+    return prog, steps, *sample_scene(prog, steps, b, torch.Generator().manual_seed(seed), TASK_WORKSPACE[env_id])
+
+
+@pytest.mark.parametrize("env_id, closes, opens", [
+    ("RoboSeek-PourFood-v1", ["lid_grasp", "pan_grasp"], ["lid_lower"]),
+    ("RoboSeek-Barbecue-v1", ["brush_grasp"], []),
+    ("RoboSeek-DrawerPickOut-v1", ["handle_grasp", "banana_grasp"], ["lower"]),
+    ("RoboSeek-ScoopCereal-v1", ["spoon_grasp"], []),
+])
+def test_the_later_shipped_programs_cover_every_step_of_their_tasks(tmp_path, env_id, closes, opens):
+    steps = [s.name for s in _later_steps(env_id)]
+    prog = load_program(program_for(env_id), steps, env_id)
+    assert {s.step for s in prog.stages} == set(steps)
+    assert set(prog.keypoints.values()) == set(steps)  # every step's keypoint is looked at
+    assert [s.name for s in prog.stages if s.end == "close"] == closes
+    assert [s.name for s in prog.stages if s.end == "open"] == opens
+    text = program_for(env_id).read_text()
+    assert "before any roboseek figure was seen" in text and "mimics the code IKER's VLM writes" in text
+    last = prog.stages[-1].name
+    bad = _write(tmp_path, text.replace(f"def done_{last}(", f"def done_{last}_x("), "bad.py")
+    with pytest.raises(ProgramError, match=f"bad.py: function 'done_{last}' missing"):
+        load_program(bad, steps, env_id)
+
+
+def test_the_pour_food_tip_turns_the_pan_about_the_hand_its_far_side_down_over_the_plate():
+    env_id = "RoboSeek-PourFood-v1"
+    prog, _, kp, frame = _later_scene(env_id)
+    ns = _program_names(program_for(env_id))
+    st, closed = prog.stage("tip"), torch.zeros(1)
+    start = ns["pour_start"](kp)
+
+    def at(a, axis=None):
+        rot = ns["pour_rot"](kp, torch.tensor([float(a)]))
+        if axis is not None:  # the same angle about another axis
+            level = ns["pour_rot"](kp, torch.zeros(1))
+            rot = torch.stack([ns["turned_about"](level[..., :, i], axis, torch.tensor([float(a)])) for i in range(3)], -1)
+        return start, rot
+
+    assert bool(prog.stage("to_pour").done(*at(0.0), kp, frame, closed))  # the tip starts where to_pour ends
+    angles = [0.0, 0.3, 0.6, 0.9, ns["POUR_ANGLE"]]
+    rewards = [float(st.reward(*at(a), kp, frame, closed)) for a in angles]
+    assert rewards == sorted(rewards) and rewards[-1] - rewards[0] > 0.5, rewards
+    assert bool(st.done(*at(angles[-1]), kp, frame, closed)) and not bool(st.done(*at(0.6), kp, frame, closed))
+    sideways = ns["heading"](kp)  # rolled about the handle instead of tipped forward
+    assert float(st.reward(*at(0.9, sideways), kp, frame, closed)) < rewards[3]
+    p, r = at(angles[-1])
+    rim = p + ns["RIM"] * r[..., :, 0]
+    assert torch.linalg.norm((rim - kp["plate"])[:, :2]) < 0.01  # the far rim over the plate, above it
+    assert 0.03 < float(rim[0, 2] - kp["plate"][0, 2]) < 0.08
+    assert not bool(prog.stage("hold").done(*at(angles[-1]), kp, frame, closed))
+
+
+def test_the_barbecue_passes_stroke_the_bristles_along_the_sticks_just_over_the_food():
+    env_id = "RoboSeek-Barbecue-v1"
+    prog, _, kp, frame = _later_scene(env_id)
+    ns = _program_names(program_for(env_id))
+    rot = frame["food"]  # pointing down, the TCP's x along the sticks
+    off = rot[0] @ torch.tensor(ns["BRISTLES"])
+    closed = torch.zeros(1)
+    lines = []
+    for k in range(4):
+        start, end = ns["pass_ends"](kp, frame, k)
+        lines.append(float((start - kp["food"])[0, 1]))
+        st = prog.stage(f"pass_{k + 1}")
+        ts = [0.0, 0.25, 0.5, 0.75, 1.0]
+        rewards = [float(st.reward(start + t * (end - start) - off, rot, kp, frame, closed)) for t in ts]
+        assert rewards == sorted(rewards) and rewards[-1] - rewards[0] > 0.08, (k, rewards)
+        assert bool(st.done(end - off, rot, kp, frame, closed)) and not bool(st.done(start - off, rot, kp, frame, closed))
+        mid = start + 0.5 * (end - start) - off
+        high = mid + torch.tensor([0.0, 0.0, 0.02])  # 2 cm higher: oils nothing
+        assert float(st.reward(high, rot, kp, frame, closed)) < rewards[2]
+        # the bristles' face hovers a few millimetres over the food's top
+        assert 0.008 < float((start - kp["food"])[0, 2]) < 0.015
+        assert abs(float(((end - start)[0, 0]))) == pytest.approx(2 * ns["HALF_STROKE"], abs=1e-4)
+    assert sorted(lines) == pytest.approx(list(ns["PASSES"]), abs=1e-4)
+    ends = [ns["pass_ends"](kp, frame, k) for k in range(4)]
+    assert all(float((e - s)[0, 0]) * (-1) ** k > 0 for k, (s, e) in enumerate(ends))  # back and forth
+
+
+def test_the_piper_item_grasp_leans_away_from_the_base_in_the_half_turn_it_reaches():
+    env_id = "RoboSeek-DrawerPickOut-v1"
+    prog, _, kp, frame = _later_scene(env_id, b=8, seed=2)
+    ns = _program_names(program_for(env_id))
+    want = ns["banana_rot"](kp, frame)
+    up = torch.tensor([0.0, 0.0, 1.0])
+    z = want[..., :, 2]
+    assert torch.allclose(torch.acos((-z * up).sum(-1)), torch.full((8,), ns["LEAN"]), atol=1e-4)
+    assert ((z[:, :2] * kp["banana"][:, :2]).sum(-1) > 0).all()  # away from the robot's base
+    assert torch.allclose(torch.det(want), torch.ones(8), atol=1e-5)
+    st, opened = prog.stage("banana_grasp"), torch.ones(8)
+    p = ns["banana_grasp_point"](kp, frame)
+    assert prog.stage("banana_grasp").done(p, want, kp, frame, opened).all()
+    turned = want.clone()
+    turned[..., :, 0:2] = -turned[..., :, 0:2]  # the other half-turn about the approach
+    assert (st.reward(p, turned, kp, frame, opened) < st.reward(p, want, kp, frame, opened)).all()
+    # the pull: along the line from the closed to the opened handle, not off it
+    pull, closed = prog.stage("pull"), torch.zeros(8)
+    h0, h1, f = kp["handle"], kp["handle_open"], frame["handle"]
+    rewards = [pull.reward(h0 + t * (h1 - h0), f, kp, frame, closed) for t in (0.0, 0.5, 1.0)]
+    assert (rewards[0] < rewards[1]).all() and (rewards[1] < rewards[2]).all()
+    side = h0 + 0.5 * (h1 - h0) + torch.tensor([0.0, 0.05, 0.0])
+    assert (pull.reward(side, f, kp, frame, closed) < rewards[1]).all()
+
+
+def test_the_scoop_dips_the_spoon_in_front_of_the_bowls_middle_and_the_dump_rolls_it_over_the_target():
+    env_id = "RoboSeek-ScoopCereal-v1"
+    prog, _, kp, frame = _later_scene(env_id)
+    ns = _program_names(program_for(env_id))
+    h = ns["heading"](kp)
+    entry, end = ns["entry"](kp), ns["drag_end"](kp)
+    assert float(((kp["cereal"] - entry) * h).sum()) == pytest.approx(ns["SCOOP_BACK"], abs=1e-4)  # short of the middle
+    assert float(((end - entry) * h).sum()) > 0.05  # the drag goes on, away from the robot
+    floor = float(kp["cereal"][0, 2]) - ns["INSIDE_OVER_FLOOR"]
+    assert float(entry[0, 2]) > floor and float(end[0, 2]) > floor  # the spoon's bowl stays over the floor
+    spoon = torch.tensor(ns["SPOON"])
+
+    def tcp_for(point, rot):
+        return point - rot[0] @ spoon, rot
+
+    dip = prog.stage("dip")
+    closed = torch.zeros(1)
+    assert bool(dip.done(*tcp_for(entry, ns["hand_rot"](kp, ns["DIP"])), kp, frame, closed))
+    assert not bool(dip.done(*tcp_for(entry, ns["hand_rot"](kp, 0.0)), kp, frame, closed))  # level is no dip
+    roll, point = prog.stage("roll"), ns["dump_point"](kp)
+    angles = [0.0, 0.4, 0.8, 1.2, ns["DUMP_ROLL"]]
+    rewards = [float(roll.reward(*tcp_for(point, ns["hand_rot"](kp, ns["LIFT_TILT"], torch.tensor([a]))),
+                                 kp, frame, closed)) for a in angles]
+    assert rewards == sorted(rewards) and rewards[-1] - rewards[0] > 0.5, rewards
+    rolled = tcp_for(point, ns["hand_rot"](kp, ns["LIFT_TILT"], torch.tensor([angles[-1]])))
+    assert bool(roll.done(*rolled, kp, frame, closed))
+    half = tcp_for(point, ns["hand_rot"](kp, ns["LIFT_TILT"], torch.tensor([0.8])))
+    assert not bool(roll.done(*half, kp, frame, closed))
+    assert not bool(prog.stage("hold").done(*rolled, kp, frame, closed))
+    assert bool(prog.stage("lower").done(*tcp_for(point, ns["hand_rot"](kp, ns["LIFT_TILT"])), kp, frame, closed))
+
+
+def test_the_later_training_scenes_lay_keypoints_apart_and_put_the_tool_motions_within_reach():
+    """IKER's keypoint world for the four later tasks: a box per step where two perceived
+    keypoints share a rule (the bowls, the knob and the plate), the Piper's banana along the drawer;
+    the pan's tip, the spoon's dip and roll, the bristles' stroke and the leaning banana grasp
+    reached by the robot's IK in drawn scenes."""
+    from baselines.iker.world import ik_starts
+    from roboseek_ms.agents import agent_class
+    from roboseek_ms.agents.model import robot_model
+
+    b = 12
+    poses = {}
+    _, _, kp, frame = _later_scene("RoboSeek-ScoopCereal-v1", b, seed=4)
+    assert (torch.linalg.norm((kp["target"] - kp["cereal"])[:, :2], dim=-1) > 0.17).all()  # bowls 17 cm across
+    ns = _program_names(program_for("RoboSeek-ScoopCereal-v1"))
+    spoon = torch.tensor(ns["SPOON"])
+    for name, point, rot in (("dip", ns["entry"](kp), ns["hand_rot"](kp, ns["DIP"])),
+                             ("roll", ns["dump_point"](kp),
+                              ns["hand_rot"](kp, ns["LIFT_TILT"], torch.full((b,), ns["DUMP_ROLL"])))):
+        poses[name] = ("kinova_gen3", point - (rot @ spoon), rot)
+    _, _, kp, frame = _later_scene("RoboSeek-PourFood-v1", b, seed=4)
+    assert (torch.linalg.norm((kp["plate"] - kp["knob"])[:, :2], dim=-1) > 0.2).all()
+    ns = _program_names(program_for("RoboSeek-PourFood-v1"))
+    poses["tip"] = ("kinova_gen3", ns["pour_start"](kp), ns["pour_rot"](kp, torch.full((b,), ns["POUR_ANGLE"])))
+    _, _, kp, frame = _later_scene("RoboSeek-Barbecue-v1", b, seed=4)
+    ns = _program_names(program_for("RoboSeek-Barbecue-v1"))
+    end = ns["pass_ends"](kp, frame, 0)[1]
+    poses["stroke"] = ("kinova_gen3", end - (frame["food"] @ torch.tensor(ns["BRISTLES"])), frame["food"])
+    _, _, kp, frame = _later_scene("RoboSeek-DrawerPickOut-v1", b, seed=4)
+    along = frame["banana"][..., :, 0]
+    assert (along[:, 0].abs() > math.cos(0.3)).all()  # the banana lies along the drawer
+    ns = _program_names(program_for("RoboSeek-DrawerPickOut-v1"))
+    poses["banana"] = ("piper", ns["banana_grasp_point"](kp, frame), ns["banana_rot"](kp, frame))
+    for name, (uid, pos, rot) in poses.items():
+        model = robot_model(uid)
+        rest = torch.as_tensor(agent_class(uid).keyframes["rest"].qpos[: model.chain.dof], dtype=torch.float32)
+        q = ik_starts(model.chain, model.lower, model.upper, rest, pos, rot, iters=400)
+        t = model.chain.forward(q.double())
+        err = torch.linalg.norm(t[:, :3, 3].float() - pos, dim=-1)
+        cos = ((t[:, :3, :3].float() * rot).sum((-1, -2)) - 1) / 2
+        assert (err < 0.01).all() and (cos > math.cos(0.1)).all(), (name, err, cos)
+
+
+def test_a_steps_own_box_and_a_yaw_range_shape_its_training_keypoints():
+    from baselines.iker.world import sample_scene
+
+    steps = _later_steps("RoboSeek-ScoopCereal-v1")
+    prog = load_program(program_for("RoboSeek-ScoopCereal-v1"), [s.name for s in steps], "RoboSeek-ScoopCereal-v1")
+    boxes = {"down": ((0.3, 0.3, 0.0), (0.3, 0.3, 0.0)), "dump": ((0.6, -0.2, 0.1), (0.6, -0.2, 0.1)),
+             "top_down_across": ((0.4, 0.0, 0.0), (0.4, 0.0, 0.0), 0.0)}
+    kp, frame = sample_scene(prog, steps, 6, torch.Generator().manual_seed(0), boxes)
+    assert torch.allclose(kp["cereal"], torch.tensor([0.3, 0.3, 0.0]).expand(6, 3))  # the rule's box
+    assert torch.allclose(kp["target"], torch.tensor([0.6, -0.2, 0.1]).expand(6, 3))  # the step's own
+    assert torch.allclose(frame["spoon"][..., :, 0], torch.tensor([1.0, 0.0, 0.0]).expand(6, 3), atol=1e-6)

@@ -9,9 +9,9 @@ up top-down by its handle, coming down from high over it, lift it, and stroke it
 millimetres over the food, 5 cm either side of the food's middle along the sticks, in four passes
 across them, back and forth; the bristles about 7 cm ahead of the hand along the brush and 2 cm
 below it, their face about 9 mm under what the camera sees of them; the step table's names,
-gripper modes and keypoint names), the way the VLM is asked to, and frozen before any roboseek
-figure was seen. It is loaded by ``baselines.iker.program`` into a namespace holding only
-``torch`` and the names defined here.
+gripper modes and keypoint names), the way the VLM is asked to, and frozen
+before any roboseek figure was seen. It is loaded by ``baselines.iker.program`` into a namespace
+holding only ``torch`` and the names defined here.
 
 Conventions as in ``drawer_placing.py``: ``kp[name]`` [N, 3] and ``frame[name]`` [N, 3, 3]
 (columns x, y, z; z the approach), ``ee_pos`` [N, 3], ``ee_rot`` [N, 3, 3] (the TCP: z where the

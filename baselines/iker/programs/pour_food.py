@@ -8,9 +8,9 @@ the robot, a plate beside it; lift the lid off by its knob and set it down besid
 pan top-down at the handle's root, carry it high, turn it so that it points across the line from
 the robot to the plate, tip it forward about the hand, its far rim about 26 cm along the handle
 from the hand, hold, tip it back; the step table's names, gripper modes, keypoint names and the
-lid's set-down offset), the way the VLM is asked to, and frozen before any roboseek figure was
-seen. It is loaded by ``baselines.iker.program`` into a namespace holding only ``torch`` and the
-names defined here.
+lid's set-down offset), the way the VLM is asked to, and frozen
+before any roboseek figure was seen. It is loaded by ``baselines.iker.program`` into a namespace
+holding only ``torch`` and the names defined here.
 
 Conventions as in ``drawer_placing.py``: ``kp[name]`` [N, 3] and ``frame[name]`` [N, 3, 3]
 (columns x, y, z; z the approach), ``ee_pos`` [N, 3], ``ee_rot`` [N, 3, 3] (the TCP: z where the
