@@ -492,3 +492,48 @@ def test_the_frozen_drawer_pick_out_program_pulls_the_drawer_and_lets_the_item_g
     assert res.success, res.debug
     moved = transform_keypoints(pose(res), kp, pr.movable, pr.T_now)[1]
     assert np.allclose(moved, plate + [0.0, 0.0, 0.04], atol=2e-3)
+
+
+# ---------------------------------------------------------------- Scoop Cereal's program
+def test_the_frozen_scoop_cereal_program_tips_the_held_spoon_into_the_cereal_and_over_the_empty_bowl():
+    """Hand-made: the spoon lying on the table, its grip 2.7 cm up, its bowl 9 cm on along x and
+    2 cm lower; the cereal bowl's inside at (0.50, -0.12), the empty bowl's at (0.50, 0.15).
+    Stage 1's sub-goal puts the hand on the grip; stage 3 carries the held spoon's bowl into the
+    cereal short of the middle, tipped down; stage 7 tips it steeply over the empty bowl."""
+    from baselines.rekep.method import PROGRAM_FOR_TASK
+
+    assert PROGRAM_FOR_TASK["RoboSeek-ScoopCereal-v1"] == "scoop_cereal"
+    prog = load_program(program_dir("scoop_cereal"))
+    assert [s.judged_step for s in prog.stages] == ["grasp_spoon"] + ["scoop"] * 4 + ["dump"] * 3
+    assert [s.grasp_keypoint for s in prog.stages] == [0] + [-1] * 7
+    assert [s.release_keypoint for s in prog.stages] == [-1] * 8  # the spoon stays held
+    assert [(k["object"], k.get("tool", False)) for k in prog.keypoints] == [
+        ("spoon", False), ("spoon", True), ("cereal_bowl", False), ("bowl", False)]
+    assert all(len(s.path) >= 1 for s in prog.stages[1:])  # every stage after the grasp keeps holding
+    assert "before any roboseek or" in (program_dir("scoop_cereal") / "README.md").read_text()
+    grip, cereal, target = np.array([0.36, -0.34, 0.027]), np.array([0.50, -0.12, 0.03]), np.array([0.50, 0.15, 0.03])
+    kp = np.array([grip, grip + [0.09, 0.0, -0.02], cereal, target])
+    budget = SolverBudget(subgoal_maxfun=400, local_maxiter=80)
+    pr = _problem(tcp_pos=np.array([0.40, -0.10, 0.30]), keypoints=kp, movable=np.zeros(4, bool),
+                  subgoal_constraints=prog.stages[0].subgoal, is_grasp_stage=True)
+    res = SubgoalSolver(FreeReach(), budget).solve(pr)
+    assert res.success, res.debug
+    assert np.linalg.norm(res.pos - grip) <= 1e-3
+    prog.grasp_state["spoon"] = True
+    held = np.array([True, True, False, False])
+    for stage, cond in ((2, lambda m: m[1][2] <= m[0][2] - 0.05 + 1e-3 and
+                         np.linalg.norm(m[1] - (cereal + [-0.035, 0.0, -0.005])) <= 1e-3),
+                        (6, lambda m: m[1][2] <= m[0][2] - 0.06 + 1e-3 and
+                         np.linalg.norm(m[1] - (target + [0.0, 0.0, 0.06])) <= 0.011)):
+        st = prog.stages[stage]
+        pr = Problem(kp[0] + [0.0, 0.0, 0.12], DOWN, kp + [0.0, 0.0, 0.12] * held[:, None], held,
+                     subgoal_constraints=st.subgoal, path_constraints=st.path)
+        res = SubgoalSolver(FreeReach(), budget).solve(pr)
+        assert res.success, (stage, res.debug)
+        moved = transform_keypoints(pose(res), pr.keypoints, held, pr.T_now)
+        assert cond(moved), (stage, moved)
+        assert np.allclose(moved[2:], kp[2:])  # the bowls stay where they are
+        level = pr.keypoints  # the spoon as it was carried, level: neither sub-goal holds there
+        assert max(f(level[0], level) for f in st.subgoal) > 0.0
+    prog.grasp_state["spoon"] = False  # the spoon dropped: every later stage's path constraint fails
+    assert all(s.path[0](kp[0], kp) > 0.0 for s in prog.stages[1:])

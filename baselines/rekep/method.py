@@ -56,7 +56,7 @@ from roboseek_ms.tasks.steps import TaskStep
 PROGRAM_FOR_TASK = {"RoboSeek-DrawerPlacing-v1": "drawer_placing", "RoboSeek-OvenPlacing-v1": "oven_placing",
                     "RoboSeek-MicrowavePlacing-v1": "microwave_placing", "RoboSeek-PourMilk-v1": "pour_milk",
                     "RoboSeek-Barbecue-v1": "barbecue", "RoboSeek-PourFood-v1": "pour_food",
-                    "RoboSeek-DrawerPickOut-v1": "drawer_pick_out"}
+                    "RoboSeek-DrawerPickOut-v1": "drawer_pick_out", "RoboSeek-ScoopCereal-v1": "scoop_cereal"}
 ACTION_STEPS_PER_ITER = 5
 """Waypoints executed per re-plan (ReKep's ``action_steps_per_iter``)."""
 GRASP_DEPTH = 0.03
