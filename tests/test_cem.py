@@ -462,3 +462,78 @@ def test_a_refinement_carries_over_only_where_its_gain_stands_out_of_the_scenes_
     # banana's surface, both grasps holding) is not kept
     assert not carries_over(base, [b + 0.02 for b in base])
     assert carries_over(base, [b + 0.06 for b in base])
+
+
+def test_a_refinement_that_leaves_the_next_step_worse_off_is_not_kept():
+    from roboseek_ms.loop.refine_task import harms_next
+
+    base = [1.62, 1.60, 1.63, 1.61, 1.58]
+    # Microwave Placing's push after a refined pull: the door left where the pull put it
+    assert harms_next(base, [0.97, 0.99, 0.96, 1.6, 0.98], 0.05)
+    # a small drop, or one inside the scenes' spread, is not held against the refinement
+    assert not harms_next(base, [b - 0.02 for b in base], 0.05)
+    assert not harms_next(base, [1.62, 1.60, 1.63, 1.61, 0.9], 0.05)
+    assert not harms_next(base, [b + 0.3 for b in base], 0.05)
+    assert not harms_next([], [], 0.05)
+
+
+def _fake_task(monkeypatch, next_after_refined: list[float]):
+    """refine_task over a two-step task whose CEM, validation and next step are stand-ins: the
+    first step's refinement wins in CEM's scene and in every validation scene; the next step's
+    returns after it are ``next_after_refined`` (1.0 after the unrefined keypoint)."""
+    from types import SimpleNamespace
+
+    from roboseek_ms.loop import refine_task as rt
+
+    step_a = SimpleNamespace(name="pull", perceived=False, frame="grasp", offset=((0.1, 0.0, 0.0), (1.0, 0, 0, 0)),
+                             gripper="closed")
+    step_b = SimpleNamespace(name="push", perceived=False, frame="pull", offset=((0.0, 0.1, 0.0), (1.0, 0, 0, 0)),
+                             gripper="closed")
+    steps = {"pull": step_a, "push": step_b}
+    u = SimpleNamespace(step_names=["pull", "push"], task_steps=[step_a, step_b], step_by_name=lambda n: steps[n])
+    env = SimpleNamespace(unwrapped=u)
+    frame = (torch.zeros(1, 3), torch.tensor([[1.0, 0, 0, 0]]))
+    memory = {"grasp": SimpleNamespace(frame=lambda: frame), "pull": SimpleNamespace(frame=lambda: frame)}
+
+    class Source:
+        def __init__(self):
+            self.residuals, self.offsets = {}, {"pull": step_a.offset, "push": step_b.offset}
+
+        def __call__(self, robot, step, memory):
+            return torch.tensor([self.offsets[step.name][0]]), frame[1]
+
+    start = SimpleNamespace(restore=lambda env: None, memory=memory)
+    monkeypatch.setattr(rt, "nominal_source", lambda *a, **k: Source())
+    monkeypatch.setattr(rt, "sim_pointer", lambda *a, **k: None)
+    monkeypatch.setattr(rt, "prepare_step_start", lambda *a, **k: start)
+    monkeypatch.setattr(rt, "robot_view", lambda *a, **k: None)
+    space = SimpleNamespace(cov=torch.eye(3))
+
+    def refine_step(env, start, space0, basis_p, basis_q, cfg, reacher, pool, progress=True):
+        rep = {"return_prior": 1.0, "return_final": 2.0, "return_basis": 1.0, "mean_prior": [0, 0, 0],
+               "mean_final": [0, 0, 0], "success_prior": 1.0, "success_final": 1.0, "iterations": 1, "rollouts": 1,
+               "wall_time_s": 0.0}
+        return SimpleNamespace(report=rep, in_basis=[0.2, 0.0, 0.0], result=SimpleNamespace(space=space))
+
+    monkeypatch.setattr(rt, "refine_step", refine_step)
+    monkeypatch.setattr(rt, "validate", lambda env, step, source, refined, reacher, seeds: ([1.0] * 5, [2.0] * 5))
+    told = []
+
+    def next_step_returns(env, step, source, refined, reacher, seeds):
+        told.append(step.name)
+        return ("push", [1.0] * 5, list(next_after_refined)) if step.name == "pull" else (None, [], [])
+
+    monkeypatch.setattr(rt, "next_step_returns", next_step_returns)
+    entries, _ = rt.refine_task(env, ["pull"], CEMConfig(m=4, n=1, k=2, max_iters=1), reacher=None, progress=False)
+    return entries["pull"], told
+
+
+def test_refine_task_keeps_a_refinement_only_where_the_next_step_does_not_lose(monkeypatch):
+    kept, told = _fake_task(monkeypatch, [1.0, 1.02, 0.99, 1.0, 1.01])
+    assert told == ["pull"]
+    assert kept["accepted"] and kept["offset"]["position"] == [0.2, 0.0, 0.0]
+    assert kept["validation"]["next_step"] == "push" and kept["validation"]["next_return_refined"] == pytest.approx(1.004)
+    dropped, _ = _fake_task(monkeypatch, [0.3, 0.31, 0.29, 0.3, 0.3])
+    assert not dropped["accepted"]
+    assert dropped["offset"]["position"] == [0.1, 0.0, 0.0], "the nominal offset stays"
+    assert dropped["validation"]["next_return_refined"] == pytest.approx(0.3)

@@ -365,3 +365,25 @@ def test_step_memo_reads_one_state_and_nothing_outside_step(sim_env):
         u._memo = None
     np.testing.assert_allclose(again.numpy(), (p_now - 1.0).numpy(), atol=1e-6)
     u.set_drawer_opening(0.0)
+
+
+def test_the_next_step_is_rolled_out_after_the_unrefined_and_the_refined_keypoint(sim_env):
+    """CEM's check that a kept refinement leaves the next step no worse off runs that step for real:
+    after the handle grasp, the nominal pull opens the drawer; after a grasp that closes 8 cm short
+    of the handle (its 'refinement'), the same pull opens it less."""
+    import copy
+
+    from roboseek_ms.execute.reachers import load_reacher
+    from roboseek_ms.execute.robot import robot_view
+    from roboseek_ms.loop.refine_task import next_step_returns, nominal_source, sim_pointer
+
+    u = sim_env.unwrapped
+    source = nominal_source(sim_env, sim_pointer(sim_env, 0.0, 0.0, 0))
+    refined = copy.deepcopy(source)
+    refined.residuals["grasp_handle"] = [0.0, 0.0, -0.08]  # back along the grasp's approach
+    reacher = load_reacher(robot_view(sim_env).facts, "ik")
+    name, base, final = next_step_returns(sim_env, u.step_by_name("grasp_handle"), source, refined, reacher, [1])
+    assert name == "open_drawer" and len(base) == len(final) == 1
+    assert base[0] > 0.1, "the nominal grasp and pull open the drawer (its reward: the opening, m)"
+    assert final[0] < base[0] - 0.05
+    assert next_step_returns(sim_env, u.step_by_name("close_drawer"), source, refined, reacher, [1]) == (None, [], [])

@@ -342,3 +342,44 @@ def test_scripted_solution_succeeds_on_19_of_20_seeds():
     results = {seed: fresh_scripted_solution(seed) for seed in range(20)}
     failed = {s: r for s, r in results.items() if not r["success"]}
     assert len(failed) <= 1, failed
+
+
+def test_a_pull_keypoint_moved_along_the_arc_turns_the_hand_with_it_and_the_push_finds_the_hinge():
+    """CEM refines open_door's position only. Moved further along the door's arc, the pull's
+    orientation must turn with it (:func:`pull_quat`): the push reads the hinge off the two records'
+    positions and the turn between their orientations, and a pull 6 cm along the arc with the
+    nominal turn put that hinge far off (measured: push_door 0/10 in proxy-real, 6/10 with the
+    nominal pull, seeds 20000-20009)."""
+    from roboseek_ms.execute.runner import StepRecord
+    from roboseek_ms.tasks.piper.microwave_placing import (_handle_quat, _plan_hinge, _turn, door_from_records,
+                                                           heading_turn, nominal_pull_offset, pull_quat)
+    from roboseek_ms.utils.geometry import quat_mul, yaw_quat
+
+    # the handle grasp in the world: the plan's frame turned by a yaw and moved
+    yaw, at = 0.4, torch.tensor([[0.35, -0.2, 0.15]], dtype=torch.float64)
+    Y = yaw_quat(torch.tensor([yaw], dtype=torch.float64))
+    g_q = quat_mul(Y, _handle_quat())
+    R_g = quat_to_matrix(g_q)
+    R0 = quat_to_matrix(_handle_quat())[0]
+    hinge = at[0] + quat_to_matrix(Y)[0] @ _plan_hinge()
+    (op, oq) = nominal_pull_offset()
+    nominal_p = at + (R_g @ torch.tensor(op, dtype=torch.float64)[:, None])[..., 0]
+    nominal_q = quat_mul(g_q, torch.tensor([oq], dtype=torch.float64))
+    # at the nominal offset the orientation is the offset's own
+    q = pull_quat(nominal_p, nominal_q, at, g_q)
+    assert torch.allclose(q.abs(), nominal_q.abs(), atol=1e-9) and float((q * nominal_q).sum().abs()) > 1 - 1e-9
+    # 0.2 rad further along the arc about the plan's hinge: the hand turns 0.2 rad more
+    for extra in (0.2, -0.3):
+        R = quat_to_matrix(Y)[0] @ _turn(PULL_TARGET + extra) @ quat_to_matrix(Y)[0].T
+        moved = hinge + R @ (at[0] - hinge)
+        q = pull_quat(moved[None], nominal_q, at, g_q)
+        # (the door opens about -z: the hand's heading turns by minus the door's angle)
+        assert abs(float(heading_turn(nominal_q, q)[0]) + extra) < 1e-6
+        assert abs(float(heading_turn(g_q, q)[0]) + PULL_TARGET + extra) < 1e-6
+        # and the push's hinge from the two records is the plan's
+        rec = lambda p, qq: StepRecord("x", p, qq, p, qq, torch.ones(1, dtype=torch.bool))
+        door = door_from_records({"grasp_handle": rec(at, g_q), "open_door": rec(moved[None], q)}, moved[None])
+        assert torch.linalg.norm(door["hinge"][0, :2] - hinge[:2]) < 1e-6
+        # with the nominal turn kept, the hinge it reads is centimetres off
+        bad = door_from_records({"grasp_handle": rec(at, g_q), "open_door": rec(moved[None], nominal_q)}, moved[None])
+        assert torch.linalg.norm(bad["hinge"][0, :2] - hinge[:2]) > 0.03

@@ -13,7 +13,11 @@ For each step, from where the refined earlier steps leave the scene (``seed``'s 
   refined mean is kept as the new offset.
 A step keeps its refinement only where CEM's mean beats the basis by ``min_gain`` on CEM's return,
 in CEM's scene and then in validation scenes (:func:`carries_over`): a residual from a flat
-landscape does not carry over to other scenes, or to the real robot.
+landscape does not carry over to other scenes, or to the real robot. In those scenes the next
+step must not do worse after the refined keypoint than after the unrefined one
+(:func:`harms_next`): CEM judges a step on its own return, and Microwave Placing's pull, refined
+to open the door further (0.73 -> 0.96 rad), left the push after it to miss the door (push_door
+0/10 in proxy-real against 6/10 after the unrefined pull, seeds 20000-20009).
 """
 
 from __future__ import annotations
@@ -67,6 +71,42 @@ def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher
         base.append(float(r0 - weight * g0))
         final.append(float(r1 - weight * g1))
     return base, final
+
+
+def next_step_returns(env, step, source: KeypointSource, refined: KeypointSource, reacher,
+                      seeds) -> tuple[str | None, list, list]:
+    """The next task step's return after ``step`` ran with the unrefined (``source``) and with the
+    refined keypoint, one pair per scene (``seeds``), the next step's own keypoint unrefined in
+    both: (its name, returns after unrefined, after refined). A refinement judged on its own
+    step's return alone can leave the next step worse off (:func:`harms_next`); (None, [], [])
+    where ``step`` is the task's last."""
+    u = env.unwrapped
+    names = u.step_names
+    i = names.index(step.name)
+    if i + 1 >= len(names):
+        return None, [], []
+    nxt = u.step_by_name(names[i + 1])
+    weight = 1.0 if nxt.gripper == "open_then_close" else 0.0
+    base, final = [], []
+    for v in seeds:
+        for src, out in ((source, base), (refined, final)):
+            start = prepare_step_start(env, nxt.name, v, reacher, src)
+            start.restore(env)
+            p, _ = src(robot_view(env, v), nxt, start.memory)
+            ((r, _, g),) = rollout_candidates(env, start, reacher, p[:1], [0], 0.0, v)
+            out.append(float(r - weight * g))
+    return nxt.name, base, final
+
+
+def harms_next(base: list[float], final: list[float], min_gain: float, z: float = 2.0) -> bool:
+    """Whether a refinement leaves the next step worse off over the validation scenes (paired):
+    the next step's return falls by ``min_gain`` or more on average, and by at least ``z``
+    standard errors (a drop inside the scenes' spread is not held against it)."""
+    d = np.asarray(final, dtype=float) - np.asarray(base, dtype=float)
+    if d.size == 0:
+        return False
+    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
+    return float(d.mean()) <= -min_gain and float(d.mean()) <= -z * se
 
 
 MIN_GAIN = 0.05
@@ -144,7 +184,16 @@ def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, p
             validation = {"seeds": seeds, "return_unrefined": float(np.mean(b)), "return_refined": float(np.mean(f)),
                           "per_scene_unrefined": b, "per_scene_refined": f,
                           "rule": "mean paired gain >= min_gain and >= 2 standard errors"}
-            if not carries_over(b, f, min_gain):
+            kept = carries_over(b, f, min_gain)
+            if kept:  # the next step, after the unrefined and after the refined keypoint
+                nxt, nb, nf = next_step_returns(env, step, source, refined, reacher, seeds)
+                if nxt is not None:
+                    validation.update(next_step=nxt, next_return_unrefined=float(np.mean(nb)),
+                                      next_return_refined=float(np.mean(nf)), next_per_scene_unrefined=nb,
+                                      next_per_scene_refined=nf,
+                                      next_rule="the next step's mean paired loss < min_gain or < 2 standard errors")
+                    kept = not harms_next(nb, nf, min_gain)
+            if not kept:
                 accepted = False
                 if entry["source"] == "perceived":
                     entry["residual_in_keypoint_frame"] = [0.0, 0.0, 0.0]
