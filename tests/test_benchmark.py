@@ -195,6 +195,33 @@ def test_ablation_cells_run_roboseek_alone_with_the_variants_actuators(tmp_path)
     assert len(hashes) == 4  # each variant's files and reacher are in its hash
 
 
+def test_roboseek_drives_with_the_actuators_its_attention_file_names_unless_told_otherwise(tmp_path):
+    """The default reacher is the attention file's: the per-step actuators a `--reacher actuator`
+    pipeline trained (and CEM rolled out), IK for a file without them; resolved before hashing,
+    so a cell's hash is the one the reacher named outright gives."""
+    from roboseek_ms.eval.methods import RoboSeekMethod
+
+    acts, ik_only = _attention(tmp_path / "acts.json", "full"), _attention(tmp_path / "ik.json", actuators=False)
+
+    def cell(attention, **kw):
+        cfg = BenchmarkCmd(out=tmp_path, tasks=(TASK,), methods=("planner", "roboseek"), attention=attention, **kw)
+        return {c.key.method: c for c in plan(cfg, log=lambda *_: None)}
+
+    assert cell(acts)["roboseek"].cmd.reacher == "actuator"
+    assert cell(ik_only)["roboseek"].cmd.reacher == "ik"
+    assert cell(acts, reacher="ik")["roboseek"].cmd.reacher == "ik"
+    assert cell(acts)["roboseek"].key.config_hash == cell(acts, reacher="actuator")["roboseek"].key.config_hash
+    assert cell(ik_only)["roboseek"].key.config_hash == cell(ik_only, reacher="ik")["roboseek"].key.config_hash
+    assert cell(acts)["planner"].key.config_hash == cell(acts, reacher="ik")["planner"].key.config_hash
+    # the method itself, as `roboseek eval` builds it
+    m = RoboSeekMethod(attention=acts)
+    m.prepare(TASK, "kinova_gen3", ["grasp_handle", "open_drawer", "grasp_banana", "place_banana", "close_drawer"])
+    assert m.reacher_kind == "actuator" and set(m.step_actuators) == {"grasp_handle"}
+    m = RoboSeekMethod(attention=ik_only)
+    m.prepare(TASK, "kinova_gen3", ["grasp_handle", "open_drawer", "grasp_banana", "place_banana", "close_drawer"])
+    assert m.reacher_kind == "ik" and m.step_actuators == {}
+
+
 def test_quick_without_attention_skips_roboseek_with_a_line(tmp_path):
     lines = []
     cells = plan(BenchmarkCmd(out=tmp_path, quick=True), log=lines.append)

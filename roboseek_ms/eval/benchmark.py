@@ -21,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from roboseek_ms.eval.methods import load_method, method_names
+from roboseek_ms.eval.methods import load_method, method_names, resolve_reacher
 from roboseek_ms.keypoints.attention_file import read_attention_variant
 from roboseek_ms.eval.store import STORE_NAME, VARIANTS, CellKey, StepInfo, Store, config_hash, file_sha256
 from roboseek_ms.eval.tables import write_tables
@@ -83,7 +83,9 @@ class BenchmarkCmd:
     """The attention files of ``--actuator-variant no-te`` pipeline runs (the no-te variant's cells)."""
     packages_dir: Path | None = None
     """Reconstructed packages for the sim world."""
-    reacher: str = "ik"
+    reacher: str = "attention"
+    """roboseek's reacher in the full variant's cells: attention (each attention file's per-step
+    actuators where it names them, else IK), ik, auto or actuator."""
     checkpoint: Path | None = None
     pixel_noise: float = 4.0
     wrong_part_prob: float = 0.1
@@ -203,7 +205,7 @@ def method_config(cfg: BenchmarkCmd, task: str, method: str, world: str, variant
     """The canonical config a cell's hash is taken over (files by their sha256, never by path)."""
     robot = robot or task_class(task).SUPPORTED_ROBOTS[0]
     attention = cfg.variant_attention(variant, task, robot) if method == "roboseek" else None
-    conf = {"method": method, "attention_sha256": file_sha256(attention), "reacher": cell_reacher(cfg, variant),
+    conf = {"method": method, "attention_sha256": file_sha256(attention), "reacher": cell_reacher(cfg, variant, attention),
             "checkpoint_sha256": file_sha256(cfg.checkpoint), "registration": cfg.registration,
             "pixel_noise": cfg.pixel_noise, "wrong_part_prob": cfg.wrong_part_prob,
             "robot_gap": cfg.robot_gap if world == "proxy-real" else None,
@@ -215,9 +217,11 @@ def method_config(cfg: BenchmarkCmd, task: str, method: str, world: str, variant
     return conf
 
 
-def cell_reacher(cfg: BenchmarkCmd, variant: str) -> str:
-    """An ablation's cells are driven by its actuators; the full variant's by --reacher."""
-    return "actuator" if variant in ABLATIONS else cfg.reacher
+def cell_reacher(cfg: BenchmarkCmd, variant: str, attention: Path | None = None) -> str:
+    """An ablation's cells are driven by its actuators; the full variant's by --reacher, resolved
+    against the cell's attention file (``"attention"``: its actuators where it names them, else
+    IK; the same name, and so the same config hash, as the reacher given outright)."""
+    return "actuator" if variant in ABLATIONS else resolve_reacher(cfg.reacher, attention)
 
 
 def plan(cfg: BenchmarkCmd, log=print) -> list[CellPlan]:
@@ -251,7 +255,7 @@ def plan(cfg: BenchmarkCmd, log=print) -> list[CellPlan]:
                         conf = method_config(cfg, task, method, world, variant, robot)
                         cmd = EvalCmd(env=task, robot=robot, method=method, world=world, trials=cfg.resolved("trials"),
                                       seed=cfg.seed, attention=attention, packages_dir=cfg.packages_dir,
-                                      reacher=cell_reacher(cfg, variant), checkpoint=cfg.checkpoint,
+                                      reacher=cell_reacher(cfg, variant, attention), checkpoint=cfg.checkpoint,
                                       pixel_noise=cfg.pixel_noise, wrong_part_prob=cfg.wrong_part_prob,
                                       robot_gap=cfg.robot_gap, registration=cfg.registration, progress=False)
                         cells.append(CellPlan(CellKey(task, robot, method, world, variant, config_hash(conf)), conf, cmd))

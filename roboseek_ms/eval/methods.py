@@ -47,6 +47,19 @@ class Method(Protocol):
     def run_trial(self, robot: RobotView, steps: Sequence[TaskStep], pointer, hooks: TrialHooks) -> dict: ...
 
 
+FROM_ATTENTION = "attention"
+"""The roboseek method's default reacher: what the attention file was refined with (below)."""
+
+
+def resolve_reacher(kind: str, attention: Path | None) -> str:
+    """``kind`` where it names a reacher; ``"attention"``: ``actuator`` where the attention file
+    names per-step actuators (``roboseek pipeline --reacher actuator`` trained them and CEM rolled
+    them out), else ``ik`` (what the pipeline's default ran)."""
+    if kind != FROM_ATTENTION:
+        return kind
+    return "actuator" if read_attention_actuators(attention) else "ik"
+
+
 def nominal_offsets(steps: Sequence[TaskStep]) -> dict:
     return {s.name: s.offset for s in steps if s.offset is not None}
 
@@ -57,12 +70,13 @@ class RoboSeekMethod:
     names the reconstructed packages) read off the package registered into the trial's point
     cloud, moved by the step's CEM residual; each derived
     step's keypoint from CEM's refined offset (or the task's nominal where the attention file has
-    none); the executor driven by ``reacher``. Offline (``roboseek pipeline``) it writes the
+    none); the executor driven by ``reacher`` (by default the attention file's: its per-step
+    actuators where it names them, else IK; :func:`resolve_reacher`). Offline (``roboseek pipeline``) it writes the
     attention file this reads."""
 
     name = "roboseek"
 
-    def __init__(self, attention: Path | None = None, reacher: str = "ik", checkpoint: Path | None = None,
+    def __init__(self, attention: Path | None = None, reacher: str = FROM_ATTENTION, checkpoint: Path | None = None,
                  registration: bool = True, **_):
         self.attention, self.reacher_kind, self.checkpoint = attention, reacher, checkpoint
         self.registration = registration
@@ -74,6 +88,7 @@ class RoboSeekMethod:
 
     def prepare(self, env_id: str, robot: str, step_names: Sequence[str]) -> dict:
         self.residuals, self.offsets = read_attention(self.attention, list(step_names))
+        self.reacher_kind = resolve_reacher(self.reacher_kind, self.attention)
         self.step_actuators = read_attention_actuators(self.attention) if self.reacher_kind != "ik" else {}
         unknown = sorted(set(self.step_actuators) - set(step_names))
         if unknown:

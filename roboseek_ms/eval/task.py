@@ -53,8 +53,10 @@ class EvalCmd:
     """Attention file (``roboseek pipeline``'s): per-step residuals and derived offsets (roboseek)."""
     packages_dir: Path | None = None
     """Reconstructed packages for the sim world."""
-    reacher: str = "ik"
-    """ik (scripted IK), auto (the actuator inside its training spaces, IK elsewhere) or actuator."""
+    reacher: str = "attention"
+    """roboseek's reacher: attention (the default: the attention file's per-step actuators where it
+    names them, else IK), ik (scripted IK), auto (the actuator inside its training spaces, IK
+    elsewhere) or actuator. The baselines drive their own (IK)."""
     checkpoint: Path | None = None
     prior_file: Path | None = None
     """Pointing answers per step (Embodied-R1's ``<point>[[x, y]]</point>``) instead of the VLM stand-in."""
