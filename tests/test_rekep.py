@@ -231,7 +231,8 @@ def test_the_benchmark_cell_of_rekep_follows_its_program_content(tmp_path):
     assert ReKepMethod(program=d).config_digest(task) == conf["method_files_sha256"]  # by content
     (d / "stage2_subgoal_constraints.txt").write_text((d / "stage2_subgoal_constraints.txt").read_text().replace("0.15", "0.12"))
     assert ReKepMethod(program=d).config_digest(task) != conf["method_files_sha256"]
-    assert ReKepMethod().config_digest("RoboSeek-ScoopCereal-v1") is None  # no program for that task
+    assert ReKepMethod().config_digest("RoboSeek-ScoopCereal-v1") not in (None, conf["method_files_sha256"])
+    assert ReKepMethod().config_digest("RoboSeek-Nothing-v1") is None  # no program for that task
 
 
 # ---------------------------------------------------------------- Oven Placing's program
