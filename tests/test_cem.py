@@ -467,12 +467,14 @@ def test_a_refinement_carries_over_only_where_its_gain_stands_out_of_the_scenes_
 def test_a_refinement_that_leaves_the_next_step_worse_off_is_not_kept():
     from roboseek_ms.loop.refine_task import harms_next
 
-    base = [1.62, 1.60, 1.63, 1.61, 1.58]
-    # Microwave Placing's push after a refined pull: the door left where the pull put it
-    assert harms_next(base, [0.97, 0.99, 0.96, 1.6, 0.98], 0.05)
-    # a small drop, or one inside the scenes' spread, is not held against the refinement
+    base = [1.5708] * 5
+    # Microwave Placing's push after a refined pull (its pipeline run): at the door's stop in three
+    # validation scenes, shut in two; two standard errors of that loss (0.76) exceed its mean (0.62)
+    assert harms_next(base, [1.5708, 0.028, 1.5708, 1.5708, 0.0], 0.05)
+    # the next step failing in one scene of five is a loss too
+    assert harms_next(base, [1.5708, 1.5708, 1.5708, 1.5708, 0.9], 0.05)
+    # a drop below min_gain, or a gain, is not held against the refinement
     assert not harms_next(base, [b - 0.02 for b in base], 0.05)
-    assert not harms_next(base, [1.62, 1.60, 1.63, 1.61, 0.9], 0.05)
     assert not harms_next(base, [b + 0.3 for b in base], 0.05)
     assert not harms_next([], [], 0.05)
 

@@ -98,15 +98,15 @@ def next_step_returns(env, step, source: KeypointSource, refined: KeypointSource
     return nxt.name, base, final
 
 
-def harms_next(base: list[float], final: list[float], min_gain: float, z: float = 2.0) -> bool:
+def harms_next(base: list[float], final: list[float], min_gain: float) -> bool:
     """Whether a refinement leaves the next step worse off over the validation scenes (paired):
-    the next step's return falls by ``min_gain`` or more on average, and by at least ``z``
-    standard errors (a drop inside the scenes' spread is not held against it)."""
+    the next step's return falls by ``min_gain`` or more on average. Unlike keeping a refinement
+    (:func:`carries_over`), dropping one asks for no significance: the unrefined keypoint is the
+    safe side, and the loss that matters is the next step failing in a scene or two (measured:
+    Microwave Placing's refined pull left the push at the door's stop in three validation scenes and
+    shut in two, a mean loss of 0.62 rad that two standard errors, 0.76, would have let through)."""
     d = np.asarray(final, dtype=float) - np.asarray(base, dtype=float)
-    if d.size == 0:
-        return False
-    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
-    return float(d.mean()) <= -min_gain and float(d.mean()) <= -z * se
+    return d.size > 0 and float(d.mean()) <= -min_gain
 
 
 MIN_GAIN = 0.05
@@ -191,7 +191,7 @@ def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, p
                     validation.update(next_step=nxt, next_return_unrefined=float(np.mean(nb)),
                                       next_return_refined=float(np.mean(nf)), next_per_scene_unrefined=nb,
                                       next_per_scene_refined=nf,
-                                      next_rule="the next step's mean paired loss < min_gain or < 2 standard errors")
+                                      next_rule="the next step's mean paired loss < min_gain")
                     kept = not harms_next(nb, nf, min_gain)
             if not kept:
                 accepted = False
