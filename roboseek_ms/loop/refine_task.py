@@ -54,12 +54,16 @@ def nominal_source(env, pointer, registration: bool = False) -> KeypointSource:
                           models=models, aliases=u.KEYPOINT_ALIASES)
 
 
+def judged_return(step, reward: float, reach_gap: float) -> float:
+    """A rollout's return as validation judges it: the task reward, less the reach gap on grasps."""
+    return float(reward - (1.0 if step.gripper == "open_then_close" else 0.0) * reach_gap)
+
+
 def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher, seeds) -> tuple[list, list]:
     """CEM's return of the unrefined (``source``) and the refined keypoint of ``step`` in other
     scenes (``seeds``: each reset, its earlier steps run by ``source``), one per scene: a
     refinement CEM found in one scene is kept only where it carries over to others
     (:func:`carries_over`)."""
-    weight = 1.0 if step.gripper == "open_then_close" else 0.0
     base, final = [], []
     for v in seeds:
         start = prepare_step_start(env, step.name, v, reacher, source)
@@ -68,8 +72,8 @@ def validate(env, step, source: KeypointSource, refined: KeypointSource, reacher
         p0, _ = source(robot, step, start.memory)
         p1, _ = refined(robot, step, start.memory)
         (r0, _, g0), (r1, _, g1) = rollout_candidates(env, start, reacher, torch.cat([p0, p1]), [0, 1], 0.0, v)
-        base.append(float(r0 - weight * g0))
-        final.append(float(r1 - weight * g1))
+        base.append(judged_return(step, r0, g0))
+        final.append(judged_return(step, r1, g1))
     return base, final
 
 
@@ -86,7 +90,6 @@ def next_step_returns(env, step, source: KeypointSource, refined: KeypointSource
     if i + 1 >= len(names):
         return None, [], []
     nxt = u.step_by_name(names[i + 1])
-    weight = 1.0 if nxt.gripper == "open_then_close" else 0.0
     base, final = [], []
     for v in seeds:
         for src, out in ((source, base), (refined, final)):
@@ -94,7 +97,7 @@ def next_step_returns(env, step, source: KeypointSource, refined: KeypointSource
             start.restore(env)
             p, _ = src(robot_view(env, v), nxt, start.memory)
             ((r, _, g),) = rollout_candidates(env, start, reacher, p[:1], [0], 0.0, v)
-            out.append(float(r - weight * g))
+            out.append(judged_return(nxt, r, g))
     return nxt.name, base, final
 
 

@@ -162,13 +162,6 @@ def heading_turn(q0: torch.Tensor, q1: torch.Tensor) -> torch.Tensor:
     return torch.atan2(a0[:, 0] * a1[:, 1] - a0[:, 1] * a1[:, 0], (a0 * a1).sum(-1))
 
 
-def _turn_about_z(angle: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """[N, 4] the turns by ``angle`` [N] rad about the world's vertical."""
-    z = torch.zeros(angle.shape[0], 3, dtype=like.dtype, device=like.device)
-    z[:, 2] = 1.0
-    return axis_angle_to_quat(z, angle.to(like))
-
-
 def pull_quat(pos: torch.Tensor, quat: torch.Tensor, frame_pos: torch.Tensor, frame_quat: torch.Tensor,
               tilt: float = HANDLE_TILT, hinge=NOMINAL_HINGE) -> torch.Tensor:
     """open_door's orientation [N, 4] at its keypoint ``pos``: ``quat`` (the grasp frame's turned
@@ -187,7 +180,7 @@ def pull_quat(pos: torch.Tensor, quat: torch.Tensor, frame_pos: torch.Tensor, fr
     along = torch.atan2(v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0], (v0 * v1).sum(-1))
     extra = along - heading_turn(fq, quat)
     extra = torch.atan2(torch.sin(extra), torch.cos(extra))
-    return quat_mul(_turn_about_z(extra, pos), quat)
+    return quat_mul(yaw_quat(extra.to(quat)), quat)
 
 
 def door_from_records(memory: dict, pos: torch.Tensor) -> dict[str, torch.Tensor]:
