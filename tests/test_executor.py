@@ -1,6 +1,8 @@
 """The long-horizon executor: waypoints and gripper logic per mode, safe transitions, the boundary
 (the robot's view and nothing else), a whole run of Drawer Placing from perception, step starts."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -342,3 +344,69 @@ def test_a_registered_package_without_the_keypoint_leaves_the_priors_point(env):
     reg = src.perceived["grasp_banana"][0]["registration"]
     assert reg["used"] is False and "none of the keypoints ['grasp']" in reg["failed"], reg
     np.testing.assert_allclose(p1.numpy(), p0.numpy(), atol=3e-3)  # two depth reads
+
+
+def test_a_fixtures_registration_carries_to_a_later_step_whose_own_does_not_pass(env, monkeypatch):
+    """Oven Placing's ``inside`` is hidden behind the arm at place_bread (its registration passed
+    in 0 of 10 proxy-real trials, the prior's lifted point 0.3-0.7 m off in 8), while grasp_handle's
+    registration of the closed oven passed in 8: a fixture (an articulated package, its root fixed)
+    keeps its first passing registration for the keypoints of its root link. A keypoint on a
+    moving link, or a package that is not a fixture, is not carried."""
+    import numpy as np
+
+    import roboseek_ms.execute.episode as episode
+    from roboseek_ms.execute.episode import KeypointSource
+    from roboseek_ms.perception.camera import PerceptionFailure
+    from roboseek_ms.perception.registration import PackageModel, Registration
+
+    env.reset(seed=0)
+    u = env.unwrapped
+    step = u.step_by_name("grasp_banana")
+    robot = robot_view(env, 0)
+    prior, _ = KeypointSource(_oracle(env, pixel_noise=0.0))(robot, step, {})
+    prior = prior[0].numpy().astype(float)
+    pts = np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3))
+    kps = {"grasp": np.zeros(3), "door": np.array([0.0, 0.0, 0.05])}
+    pose = np.eye(4)
+    pose[:3, 3] = prior + [0.004, 0.0, 0.0]  # 4 mm from the seen surface: the check passes
+    calls = []
+
+    def fake_register(model, view, seed_point, names):
+        calls.append(names)
+        if len(calls) == 1:
+            return Registration(pose, 0.9, 0.002, 0.0)
+        raise PerceptionFailure("the arm hides it")
+
+    monkeypatch.setattr(episode, "register", fake_register)
+    for fixture, root, carried in ((True, {"grasp"}, True), (False, {"grasp"}, False), (True, {"door"}, False)):
+        calls.clear()
+        model = PackageModel("banana", pts, kps, 0.1, fixture=fixture, root_keypoints=frozenset(root))
+        src = KeypointSource(_oracle(env, pixel_noise=0.0), models={"banana": model}, aliases={})
+        p1, _ = src(robot, step, {})
+        first = src.perceived["grasp_banana"][0]["registration"]
+        assert first["used"] is True and "carried_from" not in first, first
+        np.testing.assert_allclose(p1[0].numpy(), pose[:3, 3], atol=1e-5)
+        p2, _ = src(robot, replace(step, name="again"), {})
+        later = src.perceived["again"][0]["registration"]
+        assert later["used"] is False and "the arm hides it" in later["failed"], later
+        if carried:
+            assert later["carried_from"] == "grasp_banana", later
+            np.testing.assert_allclose(p2[0].numpy(), pose[:3, 3], atol=1e-5)
+        else:
+            assert "carried_from" not in later, (fixture, root, later)
+            np.testing.assert_allclose(p2[0].numpy(), prior, atol=3e-3)  # the prior's lifted point stays
+
+
+def test_a_reconstructed_articulated_package_is_a_fixture_whose_root_keypoints_are_named(tmp_path):
+    from roboseek_ms.perception.registration import PackageModel
+    from roboseek_ms.reconstruct.objects import make_object
+    from roboseek_ms.reconstruct.package import write_package
+
+    for category, fixture in (("oven", True), ("banana", False)):
+        d = write_package(make_object(category, 0), tmp_path / category)
+        m = PackageModel.from_package(d, n=500)
+        assert m.fixture is fixture, category
+        if category == "oven":
+            assert "inside" in m.root_keypoints and "handle" not in m.root_keypoints, m.root_keypoints
+        else:
+            assert m.root_keypoints == frozenset(m.keypoints) - {"center_top"}, (m.root_keypoints, m.keypoints)

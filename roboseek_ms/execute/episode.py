@@ -4,6 +4,9 @@
 perceived step's keypoint is the pointing prior's pixel on this trial's task camera image, lifted
 with the robot's own (noisy) depth and (slightly wrong) calibration, its orientation from the
 point cloud around it, moved by the step's residual (learned by CEM, in the keypoint's frame). A
+registered reconstructed package, where one is given, says where the keypoint is on the whole object;
+a fixture's registration (an articulated package, root fixed) carries to its later steps where their
+own does not pass (:attr:`KeypointSource.fixtures`). A
 derived step's keypoint is an offset in the frame where an earlier step's TCP ended
 (:mod:`roboseek_ms.tasks.steps`).
 
@@ -55,6 +58,12 @@ class KeypointSource:
     handle or a banana's top is on the surface the camera sees."""
     perceived: dict[str, list] = field(default_factory=dict)
     """Filled as the steps run: the pixel and the lifted point of each perceived step, per env."""
+    fixtures: dict[tuple[str, int], tuple[np.ndarray, str]] = field(default_factory=dict)
+    """(object, env) -> (pose [4, 4], step): the first registration of a fixture (an articulated
+    package, its root fixed in the scene) that passed the checks, and the step it was made at. A
+    later step on a keypoint of the fixture's root link whose own registration does not pass
+    reads its keypoint off this one: the oven's ``inside`` is hidden behind the arm and the bread
+    at place_bread, while grasp_handle saw the closed oven whole."""
 
     def __call__(self, robot: RobotView, step: TaskStep, memory: dict) -> tuple[torch.Tensor, torch.Tensor]:
         if step.perceived:
@@ -123,8 +132,8 @@ class KeypointSource:
             elif model is not None:
                 try:
                     reg = register(model, view, prior, names)
-                except PerceptionFailure as e:  # nothing to register against: the prior's point stays
-                    row["registration"] = {"used": False, "failed": str(e)}
+                except PerceptionFailure as err:  # nothing to register against: the prior's point stays
+                    row["registration"] = {"used": False, "failed": str(err)}
                 else:
                     k = reg.pose[:3, :3] @ model.keypoint(names) + reg.pose[:3, 3]
                     gap = float(np.linalg.norm(view_points(view) - k, axis=-1).min())
@@ -132,6 +141,14 @@ class KeypointSource:
                     row["registration"] = {"fitness": reg.fitness, "rmse": reg.rmse, "surface_gap_m": gap, "used": used}
                     if used:
                         p = k
+                        if model.fixture:
+                            self.fixtures.setdefault((step.object, e), (reg.pose, step.name))
+                earlier = self.fixtures.get((step.object, e))
+                if (not row["registration"]["used"] and earlier is not None
+                        and model.keypoint_name(names) in model.root_keypoints):
+                    T, made_at = earlier
+                    p = T[:3, :3] @ model.keypoint(names) + T[:3, 3]
+                    row["registration"]["carried_from"] = made_at
             q = orientation(step.orient, view, p, base, getattr(step, "tilt", 0.0))
             ps.append(p)
             qs.append(q)

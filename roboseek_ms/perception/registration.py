@@ -34,6 +34,11 @@ class PackageModel:
     keypoints: dict[str, np.ndarray]
     extent: float
     """The largest horizontal distance from a keypoint to the surface (m): how far to crop."""
+    fixture: bool = False
+    """An articulated package: the scene builds it with its root link fixed (``tasks/assets.py``),
+    so a registration of it holds for the rest of the episode, for the keypoints on that link."""
+    root_keypoints: frozenset = frozenset()
+    """The names of the keypoints on the root link (they do not move with the joints)."""
 
     def surface(self):
         """(KD-tree, normals) of ``points``, built once per model: every registration of it uses them."""
@@ -57,7 +62,7 @@ class PackageModel:
                 meshes.append(m)
         mesh = trimesh.util.concatenate(meshes)
         pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
-        kps = {}
+        kps, root = {}, pkg["links"][0]["name"]
         for name, kp in pkg.get("keypoints", {}).items():
             T = poses[kp["link"]]
             kps[name] = T[:3, :3] @ np.asarray(kp["position"], float) + T[:3, 3]
@@ -66,10 +71,15 @@ class PackageModel:
             kps["center_top"] = center_top(pts, kps["center"])
         c = pts[:, :2]
         extent = max(float(np.linalg.norm(c - k[:2], axis=-1).max()) for k in kps.values()) if kps else 0.3
-        return cls(pkg["name"], pts, kps, extent)
+        on_root = frozenset(n for n, kp in pkg.get("keypoints", {}).items() if kp["link"] == root)
+        return cls(pkg["name"], pts, kps, extent, fixture=bool(pkg.get("joints")), root_keypoints=on_root)
 
     def has_keypoint(self, names) -> bool:
         return any(n in self.keypoints for n in names)
+
+    def keypoint_name(self, names) -> str | None:
+        """The first of ``names`` the package has (None: none)."""
+        return next((n for n in names if n in self.keypoints), None)
 
     def keypoint(self, names) -> np.ndarray:
         for n in names:
