@@ -147,8 +147,8 @@ def test_the_robot_view_cannot_be_changed_or_pickled_and_hides_its_closures(env)
         pickle.dumps(robot)
     assert not hasattr(robot, "__dict__")
     public = [n for n in dir(robot) if not n.startswith("_")]
-    assert sorted(public) == ["camera", "command", "facts", "gripper_opening", "joint_positions", "num_envs",
-                              "tcp_pose", "time"]
+    assert sorted(public) == ["camera", "command", "facts", "gripper_opening", "joint_positions", "link_positions",
+                              "num_envs", "tcp_pose", "time"]
 
 
 def test_proprioception_is_noisy_and_the_tcp_comes_from_the_robots_own_fk(env):
@@ -371,7 +371,7 @@ def test_a_fixtures_registration_carries_to_a_later_step_whose_own_does_not_pass
     pose[:3, 3] = prior + [0.004, 0.0, 0.0]  # 4 mm from the seen surface: the check passes
     calls = []
 
-    def fake_register(model, view, seed_point, names):
+    def fake_register(model, view, seed_point, names, exclude=None):
         calls.append(names)
         if len(calls) == 1:
             return Registration(pose, 0.9, 0.002, 0.0)
@@ -410,3 +410,66 @@ def test_a_reconstructed_articulated_package_is_a_fixture_whose_root_keypoints_a
             assert "inside" in m.root_keypoints and "handle" not in m.root_keypoints, m.root_keypoints
         else:
             assert m.root_keypoints == frozenset(m.keypoints) - {"center_top"}, (m.root_keypoints, m.keypoints)
+
+
+def test_registration_leaves_the_arm_out_of_the_depth_by_the_robots_own_fk(env, monkeypatch):
+    """The hand that holds Barbecue's brush filled the crop around its bristles (fitness
+    0.06-0.20, no registration passed): spheres along the arm, from its links' origins by its
+    own FK on the encoders, are left out of the depth a registration uses."""
+    import numpy as np
+
+    import roboseek_ms.execute.episode as episode
+    from roboseek_ms.execute.episode import KeypointSource, arm_spheres
+    from roboseek_ms.perception.camera import PerceptionFailure
+    from roboseek_ms.perception.registration import PackageModel
+
+    env.reset(seed=0)
+    u = env.unwrapped
+    robot = robot_view(env, 0)
+    links = robot.link_positions()
+    assert links.shape[0] == 1 and links.shape[1] >= 8
+    tcp, _ = robot.tcp_pose()
+    np.testing.assert_allclose(links[0, -1].numpy(), tcp[0].numpy(), atol=3e-3)  # the chain ends at the TCP (encoder noise per read)
+    np.testing.assert_allclose(links[0, 0].numpy(), robot.facts.base_pos.numpy(), atol=1e-5)
+    spheres = arm_spheres(links, 0.05)
+    assert spheres.shape == (1, 4 * (links.shape[1] - 1) + 1, 4) and np.all(spheres[..., 3] == 0.05)
+    # every point of the arm's segments lies within a sphere's radius of one
+    seg = links[0, 3].numpy() * 0.3 + links[0, 4].numpy() * 0.7
+    assert np.linalg.norm(spheres[0, :, :3] - seg, axis=-1).min() <= 0.5 * np.linalg.norm(links[0, 4] - links[0, 3])
+    seen = []
+
+    def fake_register(model, view, seed_point, names, exclude=None):
+        seen.append(exclude)
+        raise PerceptionFailure("recorded")
+
+    monkeypatch.setattr(episode, "register", fake_register)
+    model = PackageModel("banana", np.zeros((10, 3)), {"grasp": np.zeros(3)}, 0.1)
+    step = u.step_by_name("grasp_banana")
+    KeypointSource(_oracle(env, pixel_noise=0.0), models={"banana": model}, aliases={})(robot, step, {})
+    KeypointSource(_oracle(env, pixel_noise=0.0), models={"banana": model}, aliases={}, self_filter=0.0)(robot, step, {})
+    np.testing.assert_allclose(seen[0], arm_spheres(links, 0.06)[0], atol=3e-3)
+    assert seen[1] is None
+
+
+def test_a_registration_with_the_arm_excluded_drops_the_points_inside_its_spheres():
+    """``register(exclude=...)`` crops the depth points within any sphere before ICP: with a cloud
+    that is only a sphere's worth of points, nothing is left to register."""
+    import numpy as np
+
+    from roboseek_ms.perception.camera import CameraView, PerceptionFailure
+    from roboseek_ms.perception.registration import PackageModel, register
+
+    h, w = 60, 80
+    K = np.array([[60.0, 0, w / 2], [0, 60.0, h / 2], [0, 0, 1]])
+    cam = np.eye(4)
+    cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
+    cam[:3, 3] = (0.5, 0.0, 0.5)
+    depth = np.full((h, w), 0.48, dtype=np.float32)  # a plate 2 cm above the table under the camera
+    view = CameraView(rgb=np.zeros((h, w, 3), np.uint8), depth=depth, K=K, cam_to_world=cam)
+    pts = np.random.default_rng(0).uniform(-0.05, 0.05, (400, 3)) * (1, 1, 0)
+    model = PackageModel("plate", pts, {"top": np.zeros(3)}, 0.1)
+    seed = np.array([0.5, 0.0, 0.02])
+    reg = register(model, view, seed, ("top",), crop=0.05)
+    assert reg.fitness > 0.5
+    with pytest.raises(PerceptionFailure, match="only 0 depth points"):
+        register(model, view, seed, ("top",), crop=0.05, exclude=np.array([[0.5, 0.0, 0.02, 0.08]]))

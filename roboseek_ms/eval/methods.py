@@ -18,6 +18,7 @@ so that the top-level ``baselines`` package plugs in and this package never impo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Protocol, Sequence
@@ -97,7 +98,8 @@ class RoboSeekMethod:
         cls = task_class(env_id)
         self.aliases = cls.KEYPOINT_ALIASES
         self.models = {} if packages is None else {
-            c: PackageModel.from_package(Path(packages) / c) for c in cls.SPEC.objects if (Path(packages) / c).exists()}
+            c: PackageModel.from_package(Path(packages) / c, derived=partial(cls.package_keypoints, c))
+            for c in cls.SPEC.objects if (Path(packages) / c).exists()}
         return {"attention": str(self.attention) if self.attention else None, "residuals": self.residuals,
                 "offsets": {k: list(map(list, v)) for k, v in self.offsets.items()}, "reacher": self.reacher_kind,
                 "registration": sorted(self.models) or None, "packages": packages,

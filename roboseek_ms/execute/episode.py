@@ -56,6 +56,10 @@ class KeypointSource:
     max_surface_gap: float = 0.02
     """Nor one whose keypoint lies further than this (m) from every depth point: a keypoint on a
     handle or a banana's top is on the surface the camera sees."""
+    self_filter: float = 0.06
+    """Radius (m) of the spheres along the arm (its links' origins by its own FK, three more on
+    each segment between them) whose depth points a registration leaves out: the hand that holds
+    Barbecue's brush filled the crop around its bristles (fitness 0.06-0.20, none passed). 0: off."""
     perceived: dict[str, list] = field(default_factory=dict)
     """Filled as the steps run: the pixel and the lifted point of each perceived step, per env."""
     fixtures: dict[tuple[str, int], tuple[np.ndarray, str]] = field(default_factory=dict)
@@ -117,6 +121,7 @@ class KeypointSource:
         views = robot.camera()
         base = robot.facts.base_pos.numpy().astype(float)
         ps, qs, rows = [], [], []
+        arm = arm_spheres(robot.link_positions(), self.self_filter) if self.self_filter > 0 and self.models else None
         for e, view in enumerate(views):
             uv = self.pointer.pixel(step, view, e)
             p = prior = snap_to_object(view, lift(uv, view), self.table_z)
@@ -131,7 +136,7 @@ class KeypointSource:
                                                                 f"{list(names)}; it has {sorted(model.keypoints)}"}
             elif model is not None:
                 try:
-                    reg = register(model, view, prior, names)
+                    reg = register(model, view, prior, names, exclude=None if arm is None else arm[e])
                 except PerceptionFailure as err:  # nothing to register against: the prior's point stays
                     row["registration"] = {"used": False, "failed": str(err)}
                 else:
@@ -160,6 +165,16 @@ class KeypointSource:
             d = torch.as_tensor(self.residuals[step.name], dtype=torch.float32).reshape(1, 3, 1)
             pos = pos + (quat_to_matrix(quat) @ d)[..., 0]
         return pos, quat
+
+
+def arm_spheres(links: torch.Tensor, radius: float, between: int = 3) -> np.ndarray:
+    """[N, P, 4] spheres (centre, radius) covering the arm: ``links`` [N, L, 3] (chain order) and
+    ``between`` points evenly on each segment between consecutive ones."""
+    p = links.double().cpu().numpy()
+    t = (np.arange(between + 1) / (between + 1))[None, None, :, None]
+    pts = (p[:, :-1, None] + t * (p[:, 1:, None] - p[:, :-1, None])).reshape(len(p), -1, 3)
+    pts = np.concatenate([pts, p[:, -1:]], 1)
+    return np.concatenate([pts, np.full(pts.shape[:2] + (1,), float(radius))], -1)
 
 
 def execute_task(robot: RobotView, steps: Sequence[TaskStep], keypoints: Callable, reacher,

@@ -3,8 +3,8 @@
 :func:`robot_view` wraps a task env into a :class:`RobotView`, the only thing the executor and a
 method get: the task camera's RGB-D (with the world's depth noise and holes, the intrinsics, and
 an extrinsic calibration that is off by the episode's drawn error), proprioception (arm joint
-positions with encoder noise, the gripper's opening, the TCP pose by the robot's own forward
-kinematics on those noisy joints), the time, and commands (arm and gripper). It has no path to the
+positions with encoder noise, the gripper's opening, the TCP pose and the arm's link origins by
+the robot's own forward kinematics on those noisy joints), the time, and commands (arm and gripper). It has no path to the
 env: no ``unwrapped``, no scene, no object poses, no keypoints, no predicates. Asking for any of
 them raises :class:`BoundaryError` naming what was asked for.
 
@@ -70,8 +70,8 @@ class RobotView:
     def __getattr__(self, name):
         if name in _PRIVILEGED or name.startswith("__"):
             raise BoundaryError(f"RobotView: {name!r} is beyond what the robot senses; a method sees the task camera "
-                                f"(camera()), joints (joint_positions()), the gripper (gripper_opening()), the TCP by "
-                                f"its own FK (tcp_pose()) and the time (time())")
+                                f"(camera()), joints (joint_positions()), the gripper (gripper_opening()), the TCP and "
+                                f"the links by its own FK (tcp_pose(), link_positions()) and the time (time())")
         raise AttributeError(f"RobotView has no {name!r}")
 
     def __setattr__(self, name, value):
@@ -93,6 +93,11 @@ class RobotView:
         """(pos [N, 3], quat [N, 4] wxyz) of the TCP, world frame, by the robot's own FK on the
         encoder readings."""
         return self._read("tcp")
+
+    def link_positions(self) -> torch.Tensor:
+        """[N, L, 3] world: the origins of the arm's links from the base to the TCP, in chain
+        order, by the robot's own FK on the encoder readings (to leave itself out of its depth)."""
+        return self._read("links")
 
     def camera(self) -> list[CameraView]:
         """The task camera now, one :class:`CameraView` per env, with the calibrated (not the
@@ -154,6 +159,9 @@ def robot_view(env, seed: int = 0, on_step=None) -> RobotView:
             return q.float()
         if what == "gripper":
             return agent.robot.get_qpos()[:, driven].cpu().float()
+        if what == "links":
+            links = model.chain.forward(q, all_links=True)
+            return (torch.stack([T[:, :3, 3] for T in links.values()], 1) @ base_R.T + facts.base_pos.double()).float()
         T = model.chain.forward(q)
         p = T[:, :3, 3] @ base_R.T + facts.base_pos.double()
         R = base_R @ T[:, :3, :3]

@@ -23,6 +23,7 @@ to open the door further (0.73 -> 0.96 rad), left the push after it to miss the 
 from __future__ import annotations
 
 import copy
+from functools import partial
 
 import numpy as np
 import torch
@@ -49,7 +50,8 @@ def nominal_source(env, pointer, registration: bool = False) -> KeypointSource:
     """The unrefined keypoints: ``pointer``'s perception (with ``registration``, of the sim world's
     own packages into its camera view) and the task's nominal offsets."""
     u = env.unwrapped
-    models = {c: PackageModel.from_package(d) for c, d in u.package_dirs.items()} if registration else {}
+    models = {c: PackageModel.from_package(d, derived=partial(type(u).package_keypoints, c))
+              for c, d in u.package_dirs.items()} if registration else {}
     return KeypointSource(pointer, offsets={s.name: s.offset for s in u.task_steps if s.offset is not None},
                           models=models, aliases=u.KEYPOINT_ALIASES)
 

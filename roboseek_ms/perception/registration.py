@@ -50,8 +50,15 @@ class PackageModel:
         return self._surface
 
     @classmethod
-    def from_package(cls, pkg_dir, qpos: dict | None = None, n: int = 6000, seed: int = 0) -> PackageModel:
+    def from_package(cls, pkg_dir, qpos: dict | None = None, n: int = 6000, seed: int = 0,
+                     derived=None) -> PackageModel:
+        """``derived(pkg) -> {name: (link, position, quat)}``: keypoints the package lacks, by the
+        task's rule from its geometry (``RoboSeekTaskEnv.package_keypoints``); the package's own win."""
         pkg = read_package(pkg_dir)
+        if derived is not None:
+            extra = {k: {"link": v[0], "position": np.asarray(v[1], float).tolist()} for k, v in derived(pkg).items()
+                     if k not in pkg["keypoints"]}
+            pkg = {**pkg, "keypoints": {**pkg["keypoints"], **extra}}
         poses = link_poses(pkg, None, qpos)
         meshes = []
         for link in pkg["links"]:

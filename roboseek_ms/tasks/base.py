@@ -388,7 +388,16 @@ class RoboSeekTaskEnv(StepsMixin, BaseEnv):
         return None
 
     def _model_keypoints(self, obj: str) -> dict:
-        """Keypoints an object model adds or overrides (link, position, quat)."""
+        """Keypoints an object model adds or overrides (link, position, quat); by default those
+        :meth:`package_keypoints` derives from the package's geometry."""
+        return self.package_keypoints(obj, self.packages[obj])
+
+    @classmethod
+    def package_keypoints(cls, obj: str, pkg: dict) -> dict:
+        """Keypoints a package lacks (a reconstruction has ``top`` and ``center`` only), derived from
+        its geometry alone by the task's rule: {name: (link, position [3] in the link's frame, quat
+        wxyz)}. No state of an episode enters, so a method that registers its own reconstruction
+        reads them off it too (``eval/methods.py``); the sim world's ground truth is the same rule's."""
         return {}
 
     def keypoint_names(self, obj: str) -> list[str]:

@@ -348,10 +348,10 @@ class BarbecueEnv(RoboSeekTaskEnv):
                            "brush_pos": br, "brush_yaw": br_yaw}
 
     # ------------------------------------------------------------------ keypoints
-    def _model_keypoints(self, obj: str) -> dict:
+    @classmethod
+    def package_keypoints(cls, obj: str, pkg: dict) -> dict:
         """A brush package without ``bristles`` (a reconstruction) gets them on its surface: the
         highest surface point within 5 mm (xy) of the bristles' face's middle."""
-        pkg = self.packages[obj]
         if obj != "basting_brush" or "bristles" in pkg["keypoints"]:
             return {}
         pts = surface_points(pkg).astype(float)

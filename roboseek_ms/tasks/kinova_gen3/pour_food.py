@@ -216,6 +216,36 @@ def reward_pour_food(s):
     return s.food_on_plate - s.food_spilled
 
 
+def pan_handle_and_lip(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(handle, lip) [3] each, in the frame of a pan's surface points ``pts`` [M, 3]: the handle's
+    root (1.1 cm out past the rim along the handle, at the median height of its surface there) and
+    the far rim's top across the pan from it. The handle runs from the round body toward the
+    surface point furthest from the centroid; the body's radius is half its width across that
+    direction, its centre that radius in from the far rim; the direction is then refined as the
+    mean of the points more than 2 cm outside the body. On the library pan: 1 mm from its own
+    ``handle`` keypoint (``tests/test_package_keypoints.py``)."""
+    c = pts.mean(0)
+    xy = pts[:, :2] - c[:2]
+    d = xy[np.argmax(np.linalg.norm(xy, axis=1))]
+    d = d / np.linalg.norm(d)
+    for _ in range(2):
+        e = np.array([-d[1], d[0]])
+        s, t = xy @ d, xy @ e
+        body = s <= np.percentile(s, 60)
+        r = (t[body].max() - t[body].min()) / 2
+        b = d * (s.min() + r) + e * (t[body].max() + t[body].min()) / 2
+        out = np.linalg.norm(xy - b, axis=1) > r + 0.02
+        d = (xy[out] - b).mean(0)
+        d = d / np.linalg.norm(d)
+    rel = xy - b
+    along, across = rel @ d, rel @ np.array([-d[1], d[0]])
+    ring = (along > r + 0.005) & (along < r + 0.025) & (np.abs(across) < 0.03)
+    z = float(np.median(pts[ring, 2])) if ring.any() else float(c[2])
+    root = c[:2] + b + d * (r + 0.011)
+    rim = c[:2] + b - d * r
+    return np.array([root[0], root[1], z]), np.array([rim[0], rim[1], float(pts[:, 2].max())])
+
+
 @register_env(ENV_ID, max_episode_steps=1200)
 class PourFoodEnv(RoboSeekTaskEnv):
     """
@@ -252,10 +282,12 @@ class PourFoodEnv(RoboSeekTaskEnv):
     TASK_CAMERA = ([0.1, -0.6, 0.85], [0.5, 0.02, 0.03])
     RENDER_CAMERA = ([0.05, -1.0, 0.8], [0.5, 0.02, 0.08])
     DERIVED_KEYPOINTS = {"pan": ("lip",), "pan_lid": ("lid_rest",), "plate": ()}
-    KEYPOINT_ALIASES = {"pan": {"handle": ("handle", "center")}, "pan_lid": {"knob": ("knob", "top")},
-                        "plate": {"center": ("center",)}}
+    KEYPOINT_ALIASES = {"pan_lid": {"knob": ("knob", "top")}, "plate": {"center": ("center",)}}
     """A reconstructed package has ``top`` and ``center`` only: a method that registers one reads the
-    knob at the lid's ``top`` and the handle at the pan's ``center``."""
+    knob at the lid's ``top``; the pan's ``handle`` and ``lip`` it finds on the pan's surface
+    (:meth:`package_keypoints`). The handle was aliased to the pan's ``center`` before: the
+    registrations that passed (4 of 10 proxy-real trials) sent the grasp to the middle of the pan,
+    88-247 mm from the handle."""
 
     def __init__(self, *args, robot_uids: str = "kinova_gen3", placement_jitter: tuple = PLACE_JITTER,
                  food: GranularSpec = FOOD, **kwargs):
@@ -386,6 +418,19 @@ class PourFoodEnv(RoboSeekTaskEnv):
         self.world_params["physics"] |= {"food_friction_scale": fs.tolist(), "food_mass_scale": ms.tolist()}
 
     # ------------------------------------------------------------------ keypoints
+    @classmethod
+    def package_keypoints(cls, obj: str, pkg: dict) -> dict:
+        """A pan package without ``handle`` or ``lip`` (a reconstruction) gets them from its surface
+        (:func:`pan_handle_and_lip`)."""
+        if obj != "pan":
+            return {}
+        kps = pkg["keypoints"]
+        if "handle" in kps and "lip" in kps:
+            return {}
+        handle, lip = pan_handle_and_lip(surface_points(pkg, n=4096).astype(float))
+        link, down = pkg["links"][0]["name"], np.array([0.0, 1.0, 0.0, 0.0])
+        return {k: (link, v, down) for k, v in (("handle", handle), ("lip", lip)) if k not in kps}
+
     def derived_keypoint(self, obj: str, name: str):
         """``lip``: the pan's far rim, across the pan from the handle (the tool point the pour places
         over the plate); ``lid_rest``: the TCP pose on the knob with the lid set down on the

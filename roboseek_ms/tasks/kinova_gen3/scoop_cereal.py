@@ -437,10 +437,10 @@ class ScoopCerealEnv(RoboSeekTaskEnv):
         self.world_params["physics"] |= {"cereal_friction_scale": fs.tolist(), "cereal_mass_scale": ms.tolist()}
 
     # ------------------------------------------------------------------ keypoints
-    def _model_keypoints(self, obj: str) -> dict:
+    @classmethod
+    def package_keypoints(cls, obj: str, pkg: dict) -> dict:
         """A spoon package without ``scoop`` (a reconstruction) gets it over its bowl's middle
         (:func:`spoon_bowl`), ``SPOON_TIP[1]`` over the bowl's bottom (the library's)."""
-        pkg = self.packages[obj]
         if obj != "spoon" or "scoop" in pkg["keypoints"]:
             return {}
         (x, y, z), _, _ = spoon_bowl(pkg)
