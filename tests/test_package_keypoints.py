@@ -28,7 +28,7 @@ def _as_reconstructed(names, tmp_path):
     return out
 
 
-def test_the_package_model_takes_derived_keypoints_the_package_lacks_and_keeps_its_own(tmp_path):
+def test_the_package_model_takes_the_tasks_derived_keypoints_over_its_own(tmp_path):
     from roboseek_ms.perception.registration import PackageModel
 
     d = _as_reconstructed(("banana",), tmp_path)["banana"]
@@ -37,7 +37,8 @@ def test_the_package_model_takes_derived_keypoints_the_package_lacks_and_keeps_i
     m = PackageModel.from_package(d, n=300, derived=derived)
     plain = PackageModel.from_package(d, n=300)
     np.testing.assert_allclose(m.keypoints["grasp"], [0.0, 0.0, 0.01])
-    np.testing.assert_allclose(m.keypoints["top"], plain.keypoints["top"])  # the package's own wins
+    np.testing.assert_allclose(m.keypoints["top"], [9.0, 9.0, 9.0])  # the rule's, as the sim world's ground truth
+    np.testing.assert_allclose(m.keypoints["center"], plain.keypoints["center"])
     assert "grasp" not in plain.keypoints and "grasp" in m.root_keypoints
 
 
@@ -85,3 +86,26 @@ def test_the_pans_handle_and_lip_are_found_on_its_surface_whichever_way_the_hand
     rim = np.asarray(pkg["keypoints"]["rim"]["position"], float)  # the far rim, +x, at its top
     want_lip = R @ np.array([rim[0], rim[1], pts[:, 2].max()])
     assert np.linalg.norm(lip - want_lip) < 0.005, (lip, want_lip)
+
+
+def test_roboseek_registers_the_piper_drawers_handle_where_the_sim_worlds_ground_truth_is(tmp_path):
+    """Drawer Pick-Out's handle keypoint lies ``GRASP_DEPTH`` past the bar along the pitched
+    approach; the method's registration model read the package's own point on the bar's face,
+    16 mm short (the Piper's handle grasp held in 1 of 10 proxy-real trials). The model now takes
+    the task's rule, which moves the package's handle by that depth."""
+    from roboseek_ms.eval.methods import RoboSeekMethod
+    from roboseek_ms.tasks.piper.drawer_pick_out import GRASP_DEPTH
+
+    env_id = "RoboSeek-DrawerPickOut-v1"
+    src = library_packages(("drawer_cabinet",))["drawer_cabinet"]
+    shutil.copytree(src, tmp_path / "packages" / "drawer_cabinet")
+    att = tmp_path / "attention.json"
+    att.write_text(json.dumps({"steps": {}, "packages": "packages"}))
+    m = RoboSeekMethod(attention=att, reacher="ik")
+    m.prepare(env_id, "piper", [])
+    from roboseek_ms.perception.registration import PackageModel
+
+    own = PackageModel.from_package(tmp_path / "packages" / "drawer_cabinet", n=300).keypoints["handle"]
+    moved = m.models["drawer_cabinet"].keypoints["handle"]
+    assert abs(np.linalg.norm(moved - own) - GRASP_DEPTH["handle"]) < 1e-6, (moved, own)
+    assert moved[0] > own[0]  # into the bar: the handle faces the robot, the approach runs along +x

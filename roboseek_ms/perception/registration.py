@@ -52,12 +52,12 @@ class PackageModel:
     @classmethod
     def from_package(cls, pkg_dir, qpos: dict | None = None, n: int = 6000, seed: int = 0,
                      derived=None) -> PackageModel:
-        """``derived(pkg) -> {name: (link, position, quat)}``: keypoints the package lacks, by the
-        task's rule from its geometry (``RoboSeekTaskEnv.package_keypoints``); the package's own win."""
+        """``derived(pkg) -> {name: (link, position, quat)}``: keypoints by the task's rule from the
+        package's geometry (``RoboSeekTaskEnv.package_keypoints``), added to the package's own or
+        taking their place, as the sim world's ground truth takes them."""
         pkg = read_package(pkg_dir)
         if derived is not None:
-            extra = {k: {"link": v[0], "position": np.asarray(v[1], float).tolist()} for k, v in derived(pkg).items()
-                     if k not in pkg["keypoints"]}
+            extra = {k: {"link": v[0], "position": np.asarray(v[1], float).tolist()} for k, v in derived(pkg).items()}
             pkg = {**pkg, "keypoints": {**pkg["keypoints"], **extra}}
         poses = link_poses(pkg, None, qpos)
         meshes = []

@@ -385,18 +385,32 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
         return next(j for j in self.packages["drawer_cabinet"]["joints"] if j["name"] == self.drawer_model.joint_name)
 
     # ------------------------------------------------------------------ keypoints
+    @staticmethod
+    def _drawer_keypoints(dm: DrawerModel) -> dict:
+        """The drawer model's keypoints, the handle's approach pitched ``HANDLE_TILT`` down (about
+        the bar, the TCP's x) and the keypoint ``GRASP_DEPTH`` past the bar along it."""
+        kps = dict(dm.keypoints)
+        for name in HANDLE_ALIASES:
+            if name in kps:
+                link, p, q = kps[name]
+                q = _turn_about(q, 0, HANDLE_TILT)
+                kps[name] = (link, p + GRASP_DEPTH["handle"] * _approach(q), q)
+        return kps
+
+    @classmethod
+    def package_keypoints(cls, obj: str, pkg: dict) -> dict:
+        """The drawer's keypoints as the sim world has them (:meth:`_drawer_keypoints`), so that a
+        method registering its reconstruction reads the handle's grasp where the sim world's ground
+        truth is: the package's own ``moving_front`` lies on the bar's face, 16 mm short of it
+        along the approach (measured: the registered handle 28 mm short in x in the sim world)."""
+        return cls._drawer_keypoints(DrawerModel(pkg)) if obj == "drawer_cabinet" else {}
+
     def _model_keypoints(self, obj: str) -> dict:
-        """The handle and the banana's grasp with the Piper's orientations: the handle's approach
-        pitched ``HANDLE_TILT`` down (about the bar, the TCP's x), the banana's leaning ``ITEM_TILT``
-        (about the TCP's y of a top-down grasp across it, the closing axis)."""
+        """The handle (:meth:`_drawer_keypoints`) and the banana's grasp with the Piper's
+        orientations: the banana's leaning ``ITEM_TILT`` (about the TCP's y of a top-down grasp
+        across it, the closing axis)."""
         if obj == "drawer_cabinet":
-            kps = dict(self.drawer_model.keypoints)
-            for name in HANDLE_ALIASES:
-                if name in kps:
-                    link, p, q = kps[name]
-                    q = _turn_about(q, 0, HANDLE_TILT)
-                    kps[name] = (link, p + GRASP_DEPTH["handle"] * _approach(q), q)
-            return kps
+            return self._drawer_keypoints(self.drawer_model)
         if obj == "banana":
             kp = self.packages["banana"]["keypoints"].get("grasp")
             if kp is None:
