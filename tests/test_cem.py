@@ -539,3 +539,49 @@ def test_refine_task_keeps_a_refinement_only_where_the_next_step_does_not_lose(m
     assert not dropped["accepted"]
     assert dropped["offset"]["position"] == [0.1, 0.0, 0.0], "the nominal offset stays"
     assert dropped["validation"]["next_return_refined"] == pytest.approx(0.3)
+
+
+def test_a_step_cem_cannot_perceive_in_its_scene_keeps_its_unrefined_keypoint_and_the_next_steps_go_on(monkeypatch):
+    """Drawer Pick-Out's pipeline stopped in CEM with "keypoint prior: pixel ... lies outside the
+    image" (the sim world's banana thrown out of a reconstructed tray): a step whose keypoint
+    cannot be perceived in CEM's scene is left unrefined, with the reason, and the steps after it
+    are refined; a validation scene where it cannot be perceived keeps no refinement."""
+    from roboseek_ms.loop import refine_task as rt
+    from roboseek_ms.perception.camera import PerceptionError
+
+    _fake_task(monkeypatch, [1.0] * 5)  # the stand-ins
+    real_start = rt.prepare_step_start
+    told = []
+
+    def start(env, name, *a, **k):
+        if name == "pull":
+            raise PerceptionError("keypoint prior: pixel (-193.12, 143.77) lies outside the 320x240 image")
+        return real_start(env, name, *a, **k)
+
+    monkeypatch.setattr(rt, "prepare_step_start", start)
+    # the env of _fake_task is built inside it; the same two-step task here
+    from types import SimpleNamespace
+
+    step_a = SimpleNamespace(name="pull", perceived=False, frame="grasp", offset=((0.1, 0.0, 0.0), (1.0, 0, 0, 0)),
+                             gripper="closed")
+    step_b = SimpleNamespace(name="push", perceived=False, frame="pull", offset=((0.0, 0.1, 0.0), (1.0, 0, 0, 0)),
+                             gripper="closed")
+    steps = {"pull": step_a, "push": step_b}
+    u = SimpleNamespace(step_names=["pull", "push"], task_steps=[step_a, step_b], step_by_name=lambda n: steps[n])
+    env = SimpleNamespace(unwrapped=u)
+    entries, refs = rt.refine_task(env, ["pull", "push"], CEMConfig(m=4, n=1, k=2, max_iters=1), reacher=None,
+                                   progress=False, on_step=lambda name, ref, entry: told.append((name, ref is None)))
+    assert told == [("pull", True), ("push", False)]
+    assert "lies outside the 320x240 image" in entries["pull"]["skipped"] and not entries["pull"]["accepted"]
+    assert entries["pull"]["offset"]["position"] == [0.1, 0.0, 0.0] and "pull" not in refs
+    assert entries["push"]["accepted"] and "skipped" not in entries["push"]
+    # a validation scene that cannot be perceived: the refinement is not kept, and the record says why
+    monkeypatch.setattr(rt, "prepare_step_start", real_start)
+
+    def bad_validate(*a, **k):
+        raise PerceptionError("keypoint prior: pixel (400.0, 10.0) lies outside the 320x240 image")
+
+    monkeypatch.setattr(rt, "validate", bad_validate)
+    entries, _ = rt.refine_task(env, ["push"], CEMConfig(m=4, n=1, k=2, max_iters=1), reacher=None, progress=False)
+    assert not entries["push"]["accepted"] and entries["push"]["offset"]["position"] == [0.0, 0.1, 0.0]
+    assert "lies outside" in entries["push"]["validation"]["error"]

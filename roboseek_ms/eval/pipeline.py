@@ -316,6 +316,9 @@ def run_pipeline(cfg: PipelineCmd) -> dict:
         stack.callback(pool.close)
 
         def done(name, ref, entry):
+            if ref is None:
+                print(f"[pipeline] cem {name}: not refined ({entry['skipped']})", flush=True)
+                return
             entry["history"] = str(save_history(ref.result, cem_dir / f"{name}.history.json"))
             entry["history_plot"] = str(plot_history(ref.result, cem_dir / f"{name}.history.png"))
             save_atomic(ref.report, cem_dir / f"{name}.json")
@@ -361,6 +364,9 @@ def summary(rep: dict) -> str:
     lines = [f"RoboSeek pipeline: {rep['task']} with {rep['robot']} ({rep['wall_time_s'] / 60:.1f} min; the method "
              f"sees the robot's camera and joints only)"]
     for s, c in rep.get("cem", {}).items():
+        if "skipped" in c:
+            lines.append(f"  cem {s:14s} ({c['source']}) not refined: {c['skipped']}")
+            continue
         lines.append(f"  cem {s:14s} ({c['source']}) return {c['return_prior']:7.3f} -> {c['return_final']:7.3f}"
                      + ("" if c.get("accepted", True) else "   (no better than unrefined: not kept)"))
     for w, e in rep.get("eval", {}).items():

@@ -11,6 +11,7 @@ from roboseek_ms.cem.pool import EnvSpec, RolloutPool, auto_workers
 from roboseek_ms.execute.reachers import REACHERS, load_reacher
 from roboseek_ms.execute.robot import robot_view
 from roboseek_ms.loop.refine_task import refine_task
+from roboseek_ms.perception.camera import PerceptionError
 from roboseek_ms.rewardgen.reward_file import use_reward_file
 from roboseek_ms.tasks.registry import check_env_id, make_task_env
 from roboseek_ms.tasks.world import check_world
@@ -111,6 +112,9 @@ def run_cem_cmd(cfg: CemCmd) -> dict:
             workers = pool.workers
     finally:
         env.close()
+    if cfg.step not in refs:
+        raise PerceptionError(f"cem {cfg.step!r}: nothing to refine from in the scene of seed {cfg.seed}: "
+                              f"{entries[cfg.step]['skipped']}")
     ref = refs[cfg.step]
     rep = {"command": "cem", **ref.report, **entries[cfg.step], "env": cfg.env, "robot": cfg.robot, "world": cfg.world,
            "reacher": cfg.reacher, "rollout_workers": workers, "steps_before": names[:-1], "rewards": rewards,

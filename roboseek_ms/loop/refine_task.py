@@ -34,6 +34,7 @@ from roboseek_ms.cem.refine import StepRefinement, refine_step
 from roboseek_ms.execute.episode import KeypointSource
 from roboseek_ms.execute.robot import robot_view, true_camera
 from roboseek_ms.keypoints.attention import GaussianSpace
+from roboseek_ms.perception.camera import PerceptionError
 from roboseek_ms.perception.pointing import OraclePointer
 from roboseek_ms.perception.registration import PackageModel
 from roboseek_ms.tasks.steps import step_keypoint_pose
@@ -133,6 +134,16 @@ def carries_over(base: list[float], final: list[float], min_gain: float = MIN_GA
     return float(d.mean()) >= min_gain and float(d.mean()) >= z * se
 
 
+def _unrefined(step, why: str) -> dict:
+    """The attention file's entry of a step CEM could not refine: its unrefined keypoint, and why."""
+    if step.perceived:
+        entry = {"source": "perceived", "residual_in_keypoint_frame": [0.0, 0.0, 0.0], "frame": None}
+    else:
+        entry = {"source": "derived", "frame": step.frame,
+                 "offset": {"position": list(step.offset[0]), "quat": list(step.offset[1])}}
+    return entry | {"accepted": False, "validation": None, "skipped": why}
+
+
 def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, pixel_noise: float = 4.0,
                 sigma0: float = 0.02, min_gain: float = MIN_GAIN, pool=None, progress: bool = True,
                 on_step=None, registration: bool = True,
@@ -150,17 +161,27 @@ def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, p
     entries, refinements = {}, {}
     for i, name in enumerate(steps):
         step = u.step_by_name(name)
-        start = prepare_step_start(env, name, seed, reacher, source)
-        start.restore(env)
-        robot = robot_view(env, seed)
-        memory = start.memory
-        basis_p, basis_q = source(robot, step, memory)
-        if step.perceived:
-            noisy = KeypointSource(sim_pointer(env, pixel_noise, 0.0, seed * 1000 + i))
-            mu0, _ = noisy(robot, step, memory)
-        else:
-            mu0 = basis_p
-            basis_p, basis_q = memory[step.frame].frame()  # the frame the offset lives in
+        try:
+            start = prepare_step_start(env, name, seed, reacher, source)
+            start.restore(env)
+            robot = robot_view(env, seed)
+            memory = start.memory
+            basis_p, basis_q = source(robot, step, memory)
+            if step.perceived:
+                noisy = KeypointSource(sim_pointer(env, pixel_noise, 0.0, seed * 1000 + i))
+                mu0, _ = noisy(robot, step, memory)
+            else:
+                mu0 = basis_p
+                basis_p, basis_q = memory[step.frame].frame()  # the frame the offset lives in
+        except PerceptionError as e:
+            # nothing to refine from in CEM's scene (the object left the camera's view: Drawer
+            # Pick-Out's banana, thrown out of a reconstructed tray too shallow for it): the step
+            # keeps its unrefined keypoint and the next steps are refined all the same
+            entry = _unrefined(step, f"{type(e).__name__}: {e}")
+            entries[name] = entry
+            if on_step is not None:
+                on_step(name, None, entry)
+            continue
         start.restore(env)
         space0 = GaussianSpace(mu0[0].double(), torch.eye(3, dtype=torch.float64) * sigma0 ** 2)
         ref = refine_step(env, start, space0, basis_p[0], basis_q[0], cfg, reacher, pool, progress=progress)
@@ -185,13 +206,25 @@ def refine_task(env, steps: list[str], cfg: CEMConfig, reacher, seed: int = 0, p
             else:
                 refined.offsets[name] = (entry["offset"]["position"], entry["offset"]["quat"])
             seeds = [seed + 1 + j for j in range(validation_scenes)]
-            b, f = validate(env, step, source, refined, reacher, seeds)
-            validation = {"seeds": seeds, "return_unrefined": float(np.mean(b)), "return_refined": float(np.mean(f)),
+            try:
+                b, f = validate(env, step, source, refined, reacher, seeds)
+            except PerceptionError as e:  # a validation scene where the step cannot be perceived
+                b, f = [], []
+                validation_error = f"{type(e).__name__}: {e}"
+            else:
+                validation_error = None
+            validation = {"seeds": seeds, "return_unrefined": float(np.mean(b)) if b else None,
+                          "return_refined": float(np.mean(f)) if f else None,
                           "per_scene_unrefined": b, "per_scene_refined": f,
-                          "rule": "mean paired gain >= min_gain and >= 2 standard errors"}
+                          "rule": "mean paired gain >= min_gain and >= 2 standard errors",
+                          **({"error": validation_error} if validation_error else {})}
             kept = carries_over(b, f, min_gain)
             if kept:  # the next step, after the unrefined and after the refined keypoint
-                nxt, nb, nf = next_step_returns(env, step, source, refined, reacher, seeds)
+                try:
+                    nxt, nb, nf = next_step_returns(env, step, source, refined, reacher, seeds)
+                except PerceptionError as e:  # the next step cannot be perceived after one of them
+                    nxt, kept = None, False
+                    validation["next_error"] = f"{type(e).__name__}: {e}"
                 if nxt is not None:
                     validation.update(next_step=nxt, next_return_unrefined=float(np.mean(nb)),
                                       next_return_refined=float(np.mean(nf)), next_per_scene_unrefined=nb,
