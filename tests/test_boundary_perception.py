@@ -171,3 +171,66 @@ def test_point_to_plane_icp_recovers_a_known_pose_and_repeats_it_exactly():
     far = np.eye(4)
     far[:3, 3] = [0.5, 0.0, 0.0]
     assert icp_point_to_plane(scene, model, normals, tree, 0.02, far)[1] == 0.0
+
+
+def _box_view(lo, hi, eye, look, size=(120, 160), f=150.0):
+    """A depth image of an axis-aligned box (lo, hi) from ``eye`` looking at ``look`` (ray-slab
+    intersections; pixels that miss it have no reading)."""
+    from roboseek_ms.perception.camera import CameraView
+
+    z = np.asarray(look, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = np.stack([x, np.cross(z, x), z], -1), eye
+    h, w = size
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    v, u = np.mgrid[0:h, 0:w]
+    d = np.stack([(u + 0.5 - w / 2) / f, (v + 0.5 - h / 2) / f, np.ones((h, w))], -1) @ T[:3, :3].T
+    with np.errstate(divide="ignore"):
+        t1, t2 = (lo - eye) / d, (hi - eye) / d
+    near, far = np.minimum(t1, t2).max(-1), np.maximum(t1, t2).min(-1)
+    depth = np.where((near <= far) & (near > 0), near, 0.0).astype(np.float32)  # d has camera z 1
+    return CameraView(np.zeros((h, w, 3), np.uint8), depth, K, T)
+
+
+def test_registration_pairs_the_view_with_the_near_side_of_a_thin_bar():
+    """A handle bar 12 mm thick seen from the front and above: paired with the whole closed
+    surface, the view's points of the bar's front face found its back face from one of four seeds
+    (the bar registered 12 mm toward the camera; the drawers' handles sat 5-11 mm toward it with
+    the exact geometry). With the surface the camera could see, every seed lands within 2 mm
+    (plain least squares here: the Cauchy weights alone mend this one case)."""
+    import trimesh
+
+    from roboseek_ms.perception.registration import PackageModel, register
+
+    ext = np.array([0.012, 0.10, 0.02])
+    box = trimesh.creation.box(ext)
+    pts, face = trimesh.sample.sample_surface(box, 4000, seed=0)
+    kp = np.array([-0.006, 0.0, 0.0])  # the front face's middle, toward the camera
+    where = np.array([0.5, 0.0, 0.2])
+    view = _box_view(where - ext / 2, where + ext / 2, np.array([0.2, 0.05, 0.35]), where)
+    errs = {}
+    for vis in (False, True):
+        m = PackageModel("bar", np.asarray(pts), {"handle": kp}, 0.06, normals=np.asarray(box.face_normals[face]))
+        errs[vis] = []
+        for off in ([-0.008, 0, 0], [0.008, 0.0, 0.0], [0, 0.01, 0.005], [-0.005, -0.01, 0]):
+            r = register(m, view, where + kp + off, ["handle"], table_z=-1.0, visibility=vis, robust=None)
+            errs[vis].append(float(np.linalg.norm(r.pose[:3, :3] @ kp + r.pose[:3, 3] - where - kp)))
+    assert max(errs[True]) < 0.002, errs
+    assert max(errs[False]) > 0.008, errs  # the flaw the visible surface mends, as it was
+
+
+def test_a_packages_model_has_outward_normals():
+    """The model's normals come from its collision parts' faces, turned outward: on the library
+    bread's top they point up, at its lowest points down."""
+    from roboseek_ms.perception.registration import PackageModel
+    from roboseek_ms.tasks.world import library_packages
+
+    m = PackageModel.from_package(library_packages(("bread",))["bread"], n=2000)
+    assert m.normals.shape == m.points.shape
+    np.testing.assert_allclose(np.linalg.norm(m.normals, axis=-1), 1.0, atol=1e-6)
+    z = m.points[:, 2]
+    assert np.median(m.normals[z >= np.quantile(z, 0.98), 2]) > 0.9
+    assert np.median(m.normals[z <= np.quantile(z, 0.02), 2]) < -0.9

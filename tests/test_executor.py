@@ -371,7 +371,7 @@ def test_a_fixtures_registration_carries_to_a_later_step_whose_own_does_not_pass
     pose[:3, 3] = prior + [0.004, 0.0, 0.0]  # 4 mm from the seen surface: the check passes
     calls = []
 
-    def fake_register(model, view, seed_point, names, exclude=None):
+    def fake_register(model, view, seed_point, names, exclude=None, **kw):
         calls.append(names)
         if len(calls) == 1:
             return Registration(pose, 0.9, 0.002, 0.0)
@@ -438,7 +438,7 @@ def test_registration_leaves_the_arm_out_of_the_depth_by_the_robots_own_fk(env, 
     assert np.linalg.norm(spheres[0, :, :3] - seg, axis=-1).min() <= 0.5 * np.linalg.norm(links[0, 4] - links[0, 3])
     seen = []
 
-    def fake_register(model, view, seed_point, names, exclude=None):
+    def fake_register(model, view, seed_point, names, exclude=None, **kw):
         seen.append(exclude)
         raise PerceptionFailure("recorded")
 

@@ -360,7 +360,6 @@ def test_a_pull_keypoint_moved_along_the_arc_turns_the_hand_with_it_and_the_push
     Y = yaw_quat(torch.tensor([yaw], dtype=torch.float64))
     g_q = quat_mul(Y, _handle_quat())
     R_g = quat_to_matrix(g_q)
-    R0 = quat_to_matrix(_handle_quat())[0]
     hinge = at[0] + quat_to_matrix(Y)[0] @ _plan_hinge()
     (op, oq) = nominal_pull_offset()
     nominal_p = at + (R_g @ torch.tensor(op, dtype=torch.float64)[:, None])[..., 0]

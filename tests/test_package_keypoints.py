@@ -109,3 +109,31 @@ def test_roboseek_registers_the_piper_drawers_handle_where_the_sim_worlds_ground
     moved = m.models["drawer_cabinet"].keypoints["handle"]
     assert abs(np.linalg.norm(moved - own) - GRASP_DEPTH["handle"]) < 1e-6, (moved, own)
     assert moved[0] > own[0]  # into the bar: the handle faces the robot, the approach runs along +x
+
+
+def test_roboseek_reads_the_microwaves_handle_where_the_library_worlds_ground_truth_is(tmp_path):
+    """The microwave's handle keypoint is raised up the bar and lies ``GRASP_DEPTH`` past it along
+    the pitched approach; the method's registration model had the package's own point, 7 mm short
+    in x and 10 mm low (measured with the exact geometry, library world). Placed at the
+    microwave's true pose, the model's handle is now the ground truth's."""
+    from roboseek_ms.eval.methods import RoboSeekMethod
+    from roboseek_ms.tasks.registry import make_task_env
+    from roboseek_ms.utils.geometry import quat_to_matrix
+
+    env_id = "RoboSeek-MicrowavePlacing-v1"
+    src = library_packages(("microwave",))["microwave"]
+    shutil.copytree(src, tmp_path / "packages" / "microwave")
+    att = tmp_path / "attention.json"
+    att.write_text(json.dumps({"steps": {}, "packages": "packages"}))
+    m = RoboSeekMethod(attention=att, reacher="ik")
+    m.prepare(env_id, "piper", [])
+    env = make_task_env(env_id, "piper", "library")
+    try:
+        env.reset(seed=3)
+        u = env.unwrapped
+        R = quat_to_matrix(u.microwave.pose.q)[0].numpy()
+        k = R @ m.models["microwave"].keypoints["handle"] + u.microwave.pose.p[0].numpy()
+        truth = u.keypoint_pose("microwave", "handle")[0][0].numpy()
+    finally:
+        env.close()
+    np.testing.assert_allclose(k, truth, atol=1e-4)

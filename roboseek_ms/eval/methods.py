@@ -78,9 +78,9 @@ class RoboSeekMethod:
     name = "roboseek"
 
     def __init__(self, attention: Path | None = None, reacher: str = FROM_ATTENTION, checkpoint: Path | None = None,
-                 registration: bool = True, **_):
+                 registration: bool = True, visibility: bool = True, **_):
         self.attention, self.reacher_kind, self.checkpoint = attention, reacher, checkpoint
-        self.registration = registration
+        self.registration, self.visibility = registration, visibility
         self.residuals: dict = {}
         self.offsets: dict = {}
         self.models: dict = {}
@@ -103,12 +103,13 @@ class RoboSeekMethod:
         return {"attention": str(self.attention) if self.attention else None, "residuals": self.residuals,
                 "offsets": {k: list(map(list, v)) for k, v in self.offsets.items()}, "reacher": self.reacher_kind,
                 "registration": sorted(self.models) or None, "packages": packages,
+                "visibility": self.visibility if self.models else None,
                 "step_actuators": dict(self.step_actuators) or None}
 
     def run_trial(self, robot: RobotView, steps: Sequence[TaskStep], pointer, hooks: TrialHooks) -> dict:
         reacher = load_reacher(robot.facts, self.reacher_kind, self.checkpoint, step_checkpoints=self.step_actuators)
         source = KeypointSource(pointer, dict(self.residuals), {**nominal_offsets(steps), **self.offsets},
-                                self.models, self.aliases)
+                                self.models, self.aliases, visibility=self.visibility)
         out = execute_task(robot, steps, source, reacher, after_step=hooks.after_step, before_step=hooks.before_step)
         return {"steps": out["steps"], "perceived": source.perceived}
 

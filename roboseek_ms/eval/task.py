@@ -69,6 +69,9 @@ class EvalCmd:
     registration: bool = True
     """roboseek: register the attention file's reconstructed packages into each trial's point
     cloud, seeded by the prior (--no-registration: the prior's lifted point alone)."""
+    visibility: bool = True
+    """roboseek: registration pairs the depth points with the package's surface the camera could
+    see (--no-visibility: with all of it, the registration before the sixteenth session)."""
     progress: bool = True
 
     def __post_init__(self):
@@ -115,7 +118,8 @@ class TaskTrials:
         try:
             u = self.env.unwrapped
             self.method = load_method(cfg.method, attention=cfg.attention, reacher=cfg.reacher,
-                                      checkpoint=cfg.checkpoint, registration=cfg.registration)
+                                      checkpoint=cfg.checkpoint, registration=cfg.registration,
+                                      visibility=cfg.visibility)
             self.prepared = self.method.prepare(cfg.env, cfg.robot, u.step_names)
             self.file_pointer = FilePointer(cfg.prior_file, u.step_names) if cfg.prior_file is not None else None
         except BaseException:

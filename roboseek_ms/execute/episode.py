@@ -60,6 +60,10 @@ class KeypointSource:
     """Radius (m) of the spheres along the arm (its links' origins by its own FK, three more on
     each segment between them) whose depth points a registration leaves out: the hand that holds
     Barbecue's brush filled the crop around its bristles (fitness 0.06-0.20, none passed). 0: off."""
+    visibility: bool = True
+    """Registrations pair the view's points with the model's surface the camera could see
+    (:func:`~roboseek_ms.perception.registration.visible_surface`). Off: with all of it, as before
+    the sixteenth session (``bench/registration_error.py`` compares the two)."""
     perceived: dict[str, list] = field(default_factory=dict)
     """Filled as the steps run: the pixel and the lifted point of each perceived step, per env."""
     fixtures: dict[tuple[str, int], tuple[np.ndarray, str]] = field(default_factory=dict)
@@ -136,7 +140,8 @@ class KeypointSource:
                                                                 f"{list(names)}; it has {sorted(model.keypoints)}"}
             elif model is not None:
                 try:
-                    reg = register(model, view, prior, names, exclude=None if arm is None else arm[e])
+                    reg = register(model, view, prior, names, exclude=None if arm is None else arm[e],
+                                   visibility=self.visibility)
                 except PerceptionFailure as err:  # nothing to register against: the prior's point stays
                     row["registration"] = {"used": False, "failed": str(err)}
                 else:

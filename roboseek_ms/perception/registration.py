@@ -39,6 +39,10 @@ class PackageModel:
     so a registration of it holds for the rest of the episode, for the keypoints on that link."""
     root_keypoints: frozenset = frozenset()
     """The names of the keypoints on the root link (they do not move with the joints)."""
+    normals: np.ndarray | None = None
+    """[M, 3] outward unit normals of ``points`` (their faces', turned away from their convex part's
+    centre). With them a registration pairs the view's points with the model's visible surface
+    only (:func:`visible_surface`); without them (a bare point set) with all of it."""
 
     def surface(self):
         """(KD-tree, normals) of ``points``, built once per model: every registration of it uses them."""
@@ -46,7 +50,7 @@ class PackageModel:
             from scipy.spatial import cKDTree
 
             tree = cKDTree(self.points)
-            self._surface = (tree, surface_normals(self.points, tree))
+            self._surface = (tree, surface_normals(self.points, tree) if self.normals is None else self.normals)
         return self._surface
 
     @classmethod
@@ -60,15 +64,21 @@ class PackageModel:
             extra = {k: {"link": v[0], "position": np.asarray(v[1], float).tolist()} for k, v in derived(pkg).items()}
             pkg = {**pkg, "keypoints": {**pkg["keypoints"], **extra}}
         poses = link_poses(pkg, None, qpos)
-        meshes = []
+        meshes, centres = [], []
         for link in pkg["links"]:
             T = poses[link["name"]]
             for rel in link["collision_parts"]:
                 m = trimesh.load(os.path.join(pkg["root"], rel), force="mesh")
                 m.apply_transform(T)
                 meshes.append(m)
+                centres.append(np.repeat(np.asarray(m.vertices, float).mean(0, keepdims=True), len(m.faces), 0))
         mesh = trimesh.util.concatenate(meshes)
-        pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+        pts, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
+        # a collision part is convex: its outward side is the one away from its centre, whatever
+        # the winding of the file's faces
+        nrm = np.asarray(mesh.face_normals[face], float)
+        flip = ((np.asarray(pts, float) - np.concatenate(centres)[face]) * nrm).sum(-1) < 0
+        nrm[flip] *= -1
         kps, root = {}, pkg["links"][0]["name"]
         for name, kp in pkg.get("keypoints", {}).items():
             T = poses[kp["link"]]
@@ -79,7 +89,8 @@ class PackageModel:
         c = pts[:, :2]
         extent = max(float(np.linalg.norm(c - k[:2], axis=-1).max()) for k in kps.values()) if kps else 0.3
         on_root = frozenset(n for n, kp in pkg.get("keypoints", {}).items() if kp["link"] == root)
-        return cls(pkg["name"], pts, kps, extent, fixture=bool(pkg.get("joints")), root_keypoints=on_root)
+        return cls(pkg["name"], pts, kps, extent, fixture=bool(pkg.get("joints")), root_keypoints=on_root,
+                   normals=nrm)
 
     def has_keypoint(self, names) -> bool:
         return any(n in self.keypoints for n in names)
@@ -131,19 +142,22 @@ def _normal(points: np.ndarray, at: np.ndarray, radius: float) -> np.ndarray | N
 
 def coarse_yaws(model: PackageModel, scene: np.ndarray, seed_point: np.ndarray, k: np.ndarray,
                 eye: np.ndarray, grid: int = 8) -> np.ndarray:
-    """Yaws to start ICP from: where the surface at the keypoint faces sideways (a cabinet's
-    front), the yaw that turns the model's outward normal there onto the scene's (toward the
-    camera), and two beside it; elsewhere (a top face) a grid."""
+    """Yaws to start ICP from: a grid, and where the surface at the keypoint faces sideways (a
+    cabinet's front) first the yaw that turns the model's outward normal there onto the scene's
+    (toward the camera) and two beside it. The grid stays beside them: a prior's point 1 cm in
+    front of the microwave's handle bar read the door's normal 40-55 degrees off, and all three
+    converged 9 cm along the door (measured, library world, 4 of 12 noisy seeds)."""
+    grid_yaws = np.linspace(-np.pi, np.pi, grid, endpoint=False)
     nm = _normal(model.points, k, 0.03)
     ns = _normal(scene, seed_point, 0.03)
     if nm is None or ns is None or abs(nm[2]) > 0.7 or abs(ns[2]) > 0.7:
-        return np.linspace(-np.pi, np.pi, grid, endpoint=False)
+        return grid_yaws
     if nm @ (k - model.points.mean(0)) < 0:
         nm = -nm
     if ns @ (eye - seed_point) < 0:
         ns = -ns
     a0 = np.arctan2(ns[1], ns[0]) - np.arctan2(nm[1], nm[0])
-    return np.array([a0, a0 - 0.25, a0 + 0.25])
+    return np.concatenate([[a0, a0 - 0.25, a0 + 0.25], grid_yaws])
 
 
 def voxel_means(points: np.ndarray, size: float) -> np.ndarray:
@@ -172,32 +186,86 @@ def surface_normals(points: np.ndarray, tree, radius: float = 0.02, max_nn: int 
     return n
 
 
+def visible_surface(model: PackageModel, view: CameraView, occlusion_tol: float):
+    """``mask(T)``: which of the model's points the view could see with the model placed by ``T``
+    [4, 4] (world -> model): their outward normals face the camera, they project into the image,
+    and they lie no more than ``occlusion_tol`` (m) behind the depth read at their pixel (a pixel
+    without a reading hides nothing).
+
+    Why: the model's surface is closed and its collision parts have inner faces, while the view
+    holds the near side only. Paired with the whole surface, the view's points of a thin part (a
+    drawer's handle bar, a door's panel) found the far face as often as the near one, and the
+    registered model sat part of the part's thickness toward the camera: measured with the exact
+    geometry (library world, no sensor error), the Piper drawer's handle 5-11 mm toward the camera
+    in 4 of 4 seeds."""
+    P, N = model.points, model.normals
+    Tc = view.cam_to_world
+    h, w = view.depth.shape
+
+    def mask(T: np.ndarray) -> np.ndarray:
+        R, t = T[:3, :3], T[:3, 3]
+        eye = R @ view.center + t
+        facing = ((eye - P) * N).sum(-1) > 0
+        pw = (P - t) @ R  # model -> world
+        pc = (pw - Tc[:3, 3]) @ Tc[:3, :3]
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.floor(view.K[0, 0] * pc[:, 0] / z + view.K[0, 2] - view.pixel_center + 0.5)
+            v = np.floor(view.K[1, 1] * pc[:, 1] / z + view.K[1, 2] - view.pixel_center + 0.5)
+        inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        ui, vi = np.where(inside, u, 0).astype(int), np.where(inside, v, 0).astype(int)
+        d = view.depth[vi, ui]
+        hidden = (d > 0) & (z > d + occlusion_tol)
+        return facing & inside & ~hidden
+
+    return mask
+
+
 def icp_point_to_plane(src: np.ndarray, tgt: np.ndarray, normals: np.ndarray, tree, max_dist: float,
-                       init: np.ndarray, max_iter: int = 30, tol: float = 1e-6) -> tuple[np.ndarray, float, float]:
+                       init: np.ndarray, max_iter: int = 30, tol: float = 1e-6,
+                       visible=None, robust: float | None = None) -> tuple[np.ndarray, float, float]:
     """Point-to-plane ICP of ``src`` onto ``tgt`` (with ``normals``, KD-tree ``tree``) from ``init``
     [4, 4] (src -> tgt): pairs nearest within ``max_dist``, a linearised least-squares step per
     iteration, until fitness and inlier RMSE change less than ``tol``. Returns (T, fitness: the
-    share of ``src`` paired, inlier RMSE). Written here in place of open3d's ``registration_icp``,
-    which gave another pose for the same inputs from run to run (a banana's keypoint 1 or 10 cm off)."""
+    share of ``src`` paired, inlier RMSE) of the iteration with the highest fitness (then the lowest
+    RMSE): amid clutter a step can lower the residual of its pairs while losing pairs, and Pour
+    Food's lid slid 3 cm off that way. ``visible(T) -> mask`` [len(tgt)]: the target points a
+    pose lets ``src`` pair with, taken anew at each iteration (:func:`visible_surface`).
+    ``robust``: Cauchy weights on the point-to-plane residuals, at ``robust * max_dist``. Written
+    here in place of open3d's ``registration_icp``, which gave another pose for the same inputs
+    from run to run (a banana's keypoint 1 or 10 cm off)."""
+    from scipy.spatial import cKDTree
     from scipy.spatial.transform import Rotation
 
     T = np.array(init, dtype=float)
 
     def pairs(T):
         q = src @ T[:3, :3].T + T[:3, 3]
-        d, j = tree.query(q, distance_upper_bound=max_dist)
+        if visible is None:
+            d, j = tree.query(q, distance_upper_bound=max_dist)
+        else:
+            idx = np.flatnonzero(visible(T))
+            if len(idx) < 6:
+                return q, np.zeros(len(q), int), np.zeros(len(q), bool), 0.0, 0.0
+            d, jj = cKDTree(tgt[idx]).query(q, distance_upper_bound=max_dist)
+            j = idx[np.minimum(jj, len(idx) - 1)]
         ok = np.isfinite(d)
         fit = float(ok.mean())
         rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else 0.0
         return q, j, ok, fit, rmse
 
     q, j, ok, fit, rmse = pairs(T)
+    best = (fit, -rmse, T)
     for _ in range(max_iter):
         if ok.sum() < 6:
             break
         p, t, n = q[ok], tgt[j[ok]], normals[j[ok]]
         A = np.hstack([np.cross(p, n), n])
-        x = np.linalg.lstsq(A, ((t - p) * n).sum(-1), rcond=None)[0]
+        b = ((t - p) * n).sum(-1)
+        if robust:  # Cauchy weights on the point-to-plane residual
+            w = np.sqrt(1.0 / (1.0 + (b / (robust * max_dist)) ** 2))
+            A, b = A * w[:, None], b * w
+        x = np.linalg.lstsq(A, b, rcond=None)[0]
         D = np.eye(4)
         D[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
         D[:3, 3] = x[3:]
@@ -205,17 +273,23 @@ def icp_point_to_plane(src: np.ndarray, tgt: np.ndarray, normals: np.ndarray, tr
         q, j, ok, fit2, rmse2 = pairs(T)
         done = abs(fit2 - fit) < tol and abs(rmse2 - rmse) < tol
         fit, rmse = fit2, rmse2
+        if (fit, -rmse) > best[:2]:
+            best = (fit, -rmse, T)
         if done:
             break
-    return T, fit, rmse
+    return best[2], best[0], -best[1]
 
 
 def register(model: PackageModel, view: CameraView, seed_point: np.ndarray, keypoint_names, max_dist: float = 0.01,
              table_z: float = 0.0, min_points: int = 50, crop: float | None = None,
-             exclude: np.ndarray | None = None) -> Registration:
+             exclude: np.ndarray | None = None, visibility: bool = True, robust: float | None = 0.3) -> Registration:
     """The package's pose in the world from the view's depth points around ``seed_point`` (the
     prior's lifted point, taken as the keypoint ``keypoint_names``) (module docstring).
-    ``exclude`` [P, 4]: spheres (centre, radius) whose points are left out (the robot's own links)."""
+    ``exclude`` [P, 4]: spheres (centre, radius) whose points are left out (the robot's own links).
+    ``visibility``: pair the view's points with the model's surface the view could see at each
+    ICP iteration's pose (:func:`visible_surface`; models with normals only). ``robust``: Cauchy
+    weights on the residuals at this share of each stage's distance (None: plain least squares):
+    the crop around Pour Food's lid holds the pan's rim, which pulled the lid 10 mm along."""
     pts = view_points(view)
     crop = min(model.extent + 0.03, 0.3) if crop is None else crop
     keep = (np.linalg.norm(pts[:, :2] - seed_point[:2], axis=-1) <= crop) & (pts[:, 2] > table_z + 0.003)
@@ -236,7 +310,9 @@ def register(model: PackageModel, view: CameraView, seed_point: np.ndarray, keyp
         T0[:3, :3], T0[:3, 3] = R, seed_point - R @ k
         init = np.linalg.inv(T0)  # scene (world) -> model
         for d in (4 * max_dist, max_dist):
-            init, fitness, rmse = icp_point_to_plane(scene, model.points, normals, tree, d, init)
+            vis = None if model.normals is None or not visibility else visible_surface(model, view, 2 * d)
+            init, fitness, rmse = icp_point_to_plane(scene, model.points, normals, tree, d, init, visible=vis,
+                                                     robust=robust)
         res = SimpleNamespace(transformation=init, fitness=fitness, inlier_rmse=rmse)
         cand = Registration(np.linalg.inv(res.transformation), float(res.fitness), float(res.inlier_rmse), float(a))
         if best is None or (cand.fitness, -cand.rmse) > (best.fitness, -best.rmse):

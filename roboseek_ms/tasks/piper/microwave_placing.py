@@ -563,22 +563,26 @@ class MicrowavePlacingEnv(DoorTask, RoboSeekTaskEnv):
                            "onigiri_yaw": oni_yaw, "plate_pos": plate}
 
     # ------------------------------------------------------------------ keypoints
-    def _model_keypoints(self, obj: str) -> dict:
+    @classmethod
+    def package_keypoints(cls, obj: str, pkg: dict) -> dict:
         """The handle and the onigiri's grasp with the Piper's orientations: pitched down
         (``HANDLE_TILT``, ``ONIGIRI_TILT``) about the closing axis (the TCP's y, level), the TCP
-        ``GRASP_DEPTH`` past the keypoint; the handle ``HANDLE_RAISE`` up its bar."""
+        ``GRASP_DEPTH`` past the keypoint; the handle ``HANDLE_RAISE`` up its bar. A class rule on
+        the package's geometry, so that a method registering its reconstruction reads the handle
+        where the sim world's ground truth has it (measured with the exact geometry: the
+        package's own ``handle`` lay 7 mm short in x and 10 mm low)."""
         if obj == "microwave":
-            kps = dict(self.door_model.keypoints)
+            kps = dict(DoorModel(pkg).keypoints)
             for name in ("handle", "moving_front"):
                 if name in kps:
                     link, p, q = kps[name]
-                    if "orientation" not in self.packages["microwave"]["keypoints"][name]:  # a reconstruction
+                    if "orientation" not in pkg["keypoints"][name]:  # a reconstruction
                         q = np.array([math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0])
                     q = _turn_about_y(q, HANDLE_TILT)
                     kps[name] = (link, p + np.array([0.0, 0.0, HANDLE_RAISE]) + GRASP_DEPTH["handle"] * _approach(q), q)
             return kps
         if obj == "onigiri":
-            kp = self.packages["onigiri"]["keypoints"].get("grasp")
+            kp = pkg["keypoints"].get("grasp")
             if kp is None:
                 return {}
             q = _turn_about_y(np.asarray(kp.get("orientation") or (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0), float),
