@@ -147,6 +147,19 @@ def test_both_worlds_build_reset_and_expose_the_four_steps(env):
         gym.make(ENV_ID, robot_uids="kinova_gen3", obs_mode="state_dict", sim_backend="physx_cpu")
 
 
+def test_the_capture_opens_the_drawer_as_far_as_the_task_pulls_it(env):
+    """A reconstruction's drawer travels as far as its capture saw it open (``reconstruct/
+    articulation.py``), and the method's sim world clips the pull to that travel: the capture must
+    open it to the judge's target, or roboseek's plan pulls short in proxy-real."""
+    from roboseek_ms.tasks.piper.drawer_pick_out import SPEC
+
+    u = env.unwrapped
+    opened = SPEC.capture["drawer_cabinet"]["qpos"]["drawer_joint"]
+    assert u.drawer_target == pytest.approx(0.22), "the library drawer's travel does not clip the target"
+    assert opened >= u.drawer_target
+    assert opened <= u.drawer_model.limits[1], "the capture opens the drawer within its own travel"
+
+
 def test_predicates_on_scripted_states(env):
     """Drawer shut / open, banana in / out, on the plate and let go: success only for the last."""
     u = env.unwrapped

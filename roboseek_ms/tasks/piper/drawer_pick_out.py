@@ -21,8 +21,13 @@ from roboseek_ms.tasks.steps import TaskStep
 from roboseek_ms.utils.geometry import axis_angle_to_quat, matrix_to_quat, quat_mul, quat_slerp, quat_to_matrix, yaw_quat
 
 ENV_ID = "RoboSeek-DrawerPickOut-v1"
+DRAWER_TARGET = 0.22
+"""m the drawer is pulled open (the judge's open_drawer: within 1 cm of it)."""
 SPEC = TaskSpec(ENV_ID, objects=("drawer_cabinet", "banana", "plate"), robots=("piper",),
-                capture={"drawer_cabinet": {"qpos": {"drawer_joint": 0.15}, "template": "drawer"}})
+                # the interaction capture opens the drawer as far as the task pulls it: the
+                # reconstruction's travel is the travel it saw (at 0.15 m the method's plan, clipped
+                # to that limit, pulled 15 cm against the judge's 21: open_drawer 0 of 10)
+                capture={"drawer_cabinet": {"qpos": {"drawer_joint": DRAWER_TARGET}, "template": "drawer"}})
 HANDLE_TILT = 0.47
 """rad the handle grasp's approach is pitched down from the horizontal (1.1 rad from vertical):
 the Piper reaches no horizontal approach at a drawer handle's height (tasks.md, 4.2)."""
@@ -297,7 +302,7 @@ class DrawerPickOutEnv(DrawerTask, RoboSeekTaskEnv):
                         "plate": {"center": ("center", "top")}}
     DERIVED_KEYPOINTS = {"drawer_cabinet": ("handle_open",), "banana": (), "plate": ()}
 
-    def __init__(self, *args, robot_uids: str = "piper", drawer_target: float = 0.22, handle_x: float = 0.47,
+    def __init__(self, *args, robot_uids: str = "piper", drawer_target: float = DRAWER_TARGET, handle_x: float = 0.47,
                  placement_jitter: tuple = (0.015, 0.03, 0.08), **kwargs):
         self.placement_jitter = tuple(map(float, placement_jitter))
         self.handle_x = float(handle_x)
