@@ -90,7 +90,7 @@ def measure(task: str, trials: int, seed0: int, world: str, seed_noise: float, r
                     errs[name][label].append(float(np.linalg.norm(k - truth)))
                     # roboseek's checks: a registration that does not pass leaves the prior's point
                     gap = float(np.linalg.norm(pts - k, axis=-1).min())
-                    used[name][label].append(reg.fitness >= gate.min_fitness and gap <= gate.max_surface_gap)
+                    used[name][label].append(gate.accepts(reg, gap))
     finally:
         env.close()
     return errs, used

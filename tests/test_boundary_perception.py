@@ -222,6 +222,38 @@ def test_registration_pairs_the_view_with_the_near_side_of_a_thin_bar():
     assert max(errs[False]) > 0.008, errs  # the flaw the visible surface mends, as it was
 
 
+def test_coverage_reads_the_models_side_of_the_match_that_clutter_does_not_lower():
+    """A small block beside a wide slab in the crop: most of the crop's points are the slab's, so
+    the registration's fitness is low, while the block's visible surface is covered by depth points
+    (coverage near 1); moved off by 3 cm, the block's model is not covered."""
+    import trimesh
+
+    from roboseek_ms.execute.episode import KeypointSource
+    from roboseek_ms.perception.registration import PackageModel, coverage, register
+
+    ext = np.array([0.04, 0.04, 0.03])
+    box = trimesh.creation.box(ext)
+    pts, face = trimesh.sample.sample_surface(box, 3000, seed=0)
+    where = np.array([0.5, 0.0, 0.05])
+    eye = np.array([0.2, 0.05, 0.45])
+    block = _box_view(where - ext / 2, where + ext / 2, eye, where)
+    slab = _box_view(np.array([0.42, -0.2, 0.0]), np.array([0.62, 0.2, 0.01]), eye, where)
+    both = np.where(block.depth > 0, block.depth, slab.depth)
+    view = type(block)(block.rgb, both, block.K, block.cam_to_world)
+    kp = np.array([0.0, 0.0, ext[2] / 2])
+    m = PackageModel("block", np.asarray(pts), {"top": kp}, 0.03, normals=np.asarray(box.face_normals[face]))
+    r = register(m, view, where + kp + [0.005, -0.004, 0.0], ["top"], table_z=-1.0, crop=0.1)
+    assert np.linalg.norm(r.pose[:3, :3] @ kp + r.pose[:3, 3] - where - kp) < 0.003
+    assert r.fitness < 0.25 and r.coverage > 0.9, (r.fitness, r.coverage)
+    from roboseek_ms.perception.geometry import view_points
+
+    near = view_points(view)
+    off = r.pose.copy()
+    off[:3, 3] += [0.0, 0.03, 0.0]
+    assert coverage(m, view, near, off, 0.01) < 0.5
+    assert not KeypointSource(None).accepts(r, 0.0), "the check is the fitness's: coverage is reported only"
+
+
 def test_a_packages_model_has_outward_normals():
     """The model's normals come from its collision parts' faces, turned outward: on the library
     bread's top they point up, at its lowest points down."""

@@ -49,7 +49,11 @@ class KeypointSource:
     aliases: dict[str, dict[str, tuple[str, ...]]] = field(default_factory=dict)
     """The task's names of its package keypoints (``KEYPOINT_ALIASES``)."""
     min_fitness: float = 0.25
-    """A registration that explains less of the scene than this is not trusted: the prior's point stays."""
+    """A registration that explains less of the scene than this is not trusted: the prior's point
+    stays. (A pass on the model's side of the match instead, its visible surface covered by depth
+    points at 0.8 or more, let Drawer Pick-Out's banana in the open tray through at fitness 0.10-0.19
+    and its keypoint then sat 49-197 mm off, against the prior point's 17-46 mm in 8 of the 10 trials; so
+    ``Registration.coverage`` is reported in the rows, not checked.)"""
     table_z: float = 0.0
     """The table's height (m), the robot's knowledge of its workspace: a prior's point lifted onto
     the table next to an object is moved onto the object (:func:`~roboseek_ms.perception.geometry.snap_to_object`)."""
@@ -119,6 +123,11 @@ class KeypointSource:
         return self._perceive(robot, replace(step, name=f"{step.name}:tool", object=obj, keypoint=kp, orient="down",
                                              tool=None, motion=None, transition=None))[0]
 
+    def accepts(self, reg, gap: float) -> bool:
+        """Whether a trial reads its keypoint off registration ``reg`` whose keypoint lies ``gap``
+        (m) from the nearest depth point."""
+        return reg.fitness >= self.min_fitness and gap <= self.max_surface_gap
+
     def _perceive(self, robot: RobotView, step: TaskStep) -> tuple[torch.Tensor, torch.Tensor]:
         if self.pointer is None:
             raise ValueError(f"step {step.name!r} is perceived and the keypoint source has no pointing prior")
@@ -147,8 +156,9 @@ class KeypointSource:
                 else:
                     k = reg.pose[:3, :3] @ model.keypoint(names) + reg.pose[:3, 3]
                     gap = float(np.linalg.norm(view_points(view) - k, axis=-1).min())
-                    used = reg.fitness >= self.min_fitness and gap <= self.max_surface_gap
-                    row["registration"] = {"fitness": reg.fitness, "rmse": reg.rmse, "surface_gap_m": gap, "used": used}
+                    used = self.accepts(reg, gap)
+                    row["registration"] = {"fitness": reg.fitness, "rmse": reg.rmse, "coverage": reg.coverage,
+                                           "surface_gap_m": gap, "used": used}
                     if used:
                         p = k
                         if model.fixture:

@@ -125,6 +125,11 @@ class Registration:
     """Share of the cropped scene points within the ICP distance of the registered model."""
     rmse: float
     seed_yaw: float
+    coverage: float | None = None
+    """Share of the model's surface the view could see there (:func:`visible_surface`; the whole
+    surface for a model without normals) that has a depth point of the crop within the ICP
+    distance: the model's side of the match, which clutter in the crop (a drawer's tray around the
+    banana in it) does not lower as it lowers ``fitness``."""
 
 
 def _yaw(a: float) -> np.ndarray:
@@ -317,4 +322,19 @@ def register(model: PackageModel, view: CameraView, seed_point: np.ndarray, keyp
         cand = Registration(np.linalg.inv(res.transformation), float(res.fitness), float(res.inlier_rmse), float(a))
         if best is None or (cand.fitness, -cand.rmse) > (best.fitness, -best.rmse):
             best = cand
+    best.coverage = coverage(model, view, near, best.pose, max_dist)
     return best
+
+
+def coverage(model: PackageModel, view: CameraView, points: np.ndarray, pose: np.ndarray, max_dist: float) -> float:
+    """:attr:`Registration.coverage` of ``model`` placed by ``pose`` [4, 4] (model -> world)
+    against the depth ``points`` [P, 3] (world)."""
+    from scipy.spatial import cKDTree
+
+    T = np.linalg.inv(pose)
+    seen = np.ones(len(model.points), bool) if model.normals is None else visible_surface(model, view, 2 * max_dist)(T)
+    if not seen.any():
+        return 0.0
+    world = model.points[seen] @ pose[:3, :3].T + pose[:3, 3]
+    d, _ = cKDTree(points).query(world, distance_upper_bound=max_dist)
+    return float(np.isfinite(d).mean())
