@@ -71,7 +71,8 @@ class EvalCmd:
     cloud, seeded by the prior (--no-registration: the prior's lifted point alone)."""
     visibility: bool = True
     """roboseek: registration pairs the depth points with the package's surface the camera could
-    see (--no-visibility: with all of it, the registration before the sixteenth session)."""
+    see (--no-visibility: with all of it, as before the sixteenth session; the residual weights and
+    the best-iteration rule stay)."""
     progress: bool = True
 
     def __post_init__(self):

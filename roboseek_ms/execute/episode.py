@@ -67,7 +67,8 @@ class KeypointSource:
     visibility: bool = True
     """Registrations pair the view's points with the model's surface the camera could see
     (:func:`~roboseek_ms.perception.registration.visible_surface`). Off: with all of it, as before
-    the sixteenth session (``bench/registration_error.py`` compares the two)."""
+    the sixteenth session, the residual weights and best-iteration rule kept
+    (``bench/registration_error.py`` compares them)."""
     perceived: dict[str, list] = field(default_factory=dict)
     """Filled as the steps run: the pixel and the lifted point of each perceived step, per env."""
     fixtures: dict[tuple[str, int], tuple[np.ndarray, str]] = field(default_factory=dict)
