@@ -439,16 +439,18 @@ def test_registration_leaves_the_arm_out_of_the_depth_by_the_robots_own_fk(env, 
     seen = []
 
     def fake_register(model, view, seed_point, names, exclude=None, **kw):
-        seen.append(exclude)
+        seen.append((exclude, kw.get("visibility")))
         raise PerceptionFailure("recorded")
 
     monkeypatch.setattr(episode, "register", fake_register)
     model = PackageModel("banana", np.zeros((10, 3)), {"grasp": np.zeros(3)}, 0.1)
     step = u.step_by_name("grasp_banana")
     KeypointSource(_oracle(env, pixel_noise=0.0), models={"banana": model}, aliases={})(robot, step, {})
-    KeypointSource(_oracle(env, pixel_noise=0.0), models={"banana": model}, aliases={}, self_filter=0.0)(robot, step, {})
-    np.testing.assert_allclose(seen[0], arm_spheres(links, 0.06)[0], atol=3e-3)
-    assert seen[1] is None
+    KeypointSource(_oracle(env, pixel_noise=0.0), models={"banana": model}, aliases={}, self_filter=0.0,
+                   visibility=False)(robot, step, {})
+    np.testing.assert_allclose(seen[0][0], arm_spheres(links, 0.06)[0], atol=3e-3)
+    assert seen[1][0] is None
+    assert [v for _, v in seen] == [True, False], "the source passes its visibility to the registration"
 
 
 def test_a_registration_with_the_arm_excluded_drops_the_points_inside_its_spheres():
