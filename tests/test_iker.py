@@ -84,14 +84,15 @@ def test_a_program_for_another_task_is_refused(tmp_path):
 
 def test_ppo_with_the_injected_program_reward_learns_a_one_step_reach_oracle_keypoints(tmp_path):
     """ORACLE keypoints (the training world's own, exact): PPO with the program's reward on the
-    ee-delta action space, 32,768 env steps. Measured: done in 0 % of 256 held-out episodes before,
-    30 % after."""
+    ee-delta action space, 65,536 env steps. Measured: done in 0 % of 256 held-out episodes before,
+    91-100 % after (training seeds 0-3). At 32,768 steps the run sat on the learning curve's knee,
+    and its outcome moved with the machine's floating point: 30 % on one machine, 6-12 % on the next."""
     from baselines.iker.train import TrainConfig, rollout, train_stage
     from baselines.iker.world import StageWorld
 
     prog = load_program(_write(tmp_path, REACH), ["grasp_banana"])
     stage = prog.stage("reach")
-    cfg = TrainConfig(steps_per_stage=32_768, num_envs=64, num_steps=16)
+    cfg = TrainConfig(steps_per_stage=65_536, num_envs=64, num_steps=16)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -101,9 +102,9 @@ def test_ppo_with_the_injected_program_reward_learns_a_one_step_reach_oracle_key
         after = float(rollout(held_out, policy)["done_any"].float().mean())
     finally:
         torch.set_num_threads(threads)
-    assert stats["env_steps"] == 32_768
+    assert stats["env_steps"] == 65_536
     assert before == 0.0
-    assert after >= 0.15, (before, after)
+    assert after >= 0.5, (before, after)
 
 
 def test_the_ee_delta_action_moves_the_tcp_as_commanded():
