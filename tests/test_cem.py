@@ -464,6 +464,19 @@ def test_a_refinement_carries_over_only_where_its_gain_stands_out_of_the_scenes_
     assert carries_over(base, [b + 0.06 for b in base])
 
 
+def _pull_push_env():
+    """A stand-in env of two derived steps: ``pull`` framed on a grasp, ``push`` framed on the pull."""
+    from types import SimpleNamespace
+
+    step_a = SimpleNamespace(name="pull", perceived=False, frame="grasp", offset=((0.1, 0.0, 0.0), (1.0, 0, 0, 0)),
+                             gripper="closed")
+    step_b = SimpleNamespace(name="push", perceived=False, frame="pull", offset=((0.0, 0.1, 0.0), (1.0, 0, 0, 0)),
+                             gripper="closed")
+    steps = {"pull": step_a, "push": step_b}
+    u = SimpleNamespace(step_names=["pull", "push"], task_steps=[step_a, step_b], step_by_name=lambda n: steps[n])
+    return SimpleNamespace(unwrapped=u)
+
+
 def test_a_refinement_that_leaves_the_next_step_worse_off_is_not_kept():
     from roboseek_ms.loop.refine_task import harms_next
 
@@ -487,19 +500,14 @@ def _fake_task(monkeypatch, next_after_refined: list[float]):
 
     from roboseek_ms.loop import refine_task as rt
 
-    step_a = SimpleNamespace(name="pull", perceived=False, frame="grasp", offset=((0.1, 0.0, 0.0), (1.0, 0, 0, 0)),
-                             gripper="closed")
-    step_b = SimpleNamespace(name="push", perceived=False, frame="pull", offset=((0.0, 0.1, 0.0), (1.0, 0, 0, 0)),
-                             gripper="closed")
-    steps = {"pull": step_a, "push": step_b}
-    u = SimpleNamespace(step_names=["pull", "push"], task_steps=[step_a, step_b], step_by_name=lambda n: steps[n])
-    env = SimpleNamespace(unwrapped=u)
+    env = _pull_push_env()
+    u = env.unwrapped
     frame = (torch.zeros(1, 3), torch.tensor([[1.0, 0, 0, 0]]))
     memory = {"grasp": SimpleNamespace(frame=lambda: frame), "pull": SimpleNamespace(frame=lambda: frame)}
 
     class Source:
         def __init__(self):
-            self.residuals, self.offsets = {}, {"pull": step_a.offset, "push": step_b.offset}
+            self.residuals, self.offsets = {}, {n: u.step_by_name(n).offset for n in ("pull", "push")}
 
         def __call__(self, robot, step, memory):
             return torch.tensor([self.offsets[step.name][0]]), frame[1]
@@ -560,15 +568,8 @@ def test_a_step_cem_cannot_perceive_in_its_scene_keeps_its_unrefined_keypoint_an
 
     monkeypatch.setattr(rt, "prepare_step_start", start)
     # the env of _fake_task is built inside it; the same two-step task here
-    from types import SimpleNamespace
 
-    step_a = SimpleNamespace(name="pull", perceived=False, frame="grasp", offset=((0.1, 0.0, 0.0), (1.0, 0, 0, 0)),
-                             gripper="closed")
-    step_b = SimpleNamespace(name="push", perceived=False, frame="pull", offset=((0.0, 0.1, 0.0), (1.0, 0, 0, 0)),
-                             gripper="closed")
-    steps = {"pull": step_a, "push": step_b}
-    u = SimpleNamespace(step_names=["pull", "push"], task_steps=[step_a, step_b], step_by_name=lambda n: steps[n])
-    env = SimpleNamespace(unwrapped=u)
+    env = _pull_push_env()
     entries, refs = rt.refine_task(env, ["pull", "push"], CEMConfig(m=4, n=1, k=2, max_iters=1), reacher=None,
                                    progress=False, on_step=lambda name, ref, entry: told.append((name, ref is None)))
     assert told == [("pull", True), ("push", False)]

@@ -88,21 +88,28 @@ def test_the_pans_handle_and_lip_are_found_on_its_surface_whichever_way_the_hand
     assert np.linalg.norm(lip - want_lip) < 0.005, (lip, want_lip)
 
 
+def _roboseek_with_library_package(tmp_path, env_id: str, robot: str, category: str):
+    """roboseek prepared on ``env_id`` with an attention file whose packages folder holds the
+    library's own ``category`` package (the exact geometry, as its registration model)."""
+    from roboseek_ms.eval.methods import RoboSeekMethod
+
+    shutil.copytree(library_packages((category,))[category], tmp_path / "packages" / category)
+    att = tmp_path / "attention.json"
+    att.write_text(json.dumps({"steps": {}, "packages": "packages"}))
+    m = RoboSeekMethod(attention=att, reacher="ik")
+    m.prepare(env_id, robot, [])
+    return m
+
+
 def test_roboseek_registers_the_piper_drawers_handle_where_the_sim_worlds_ground_truth_is(tmp_path):
     """Drawer Pick-Out's handle keypoint lies ``GRASP_DEPTH`` past the bar along the pitched
     approach; the method's registration model read the package's own point on the bar's face,
     16 mm short (the Piper's handle grasp held in 1 of 10 proxy-real trials). The model now takes
     the task's rule, which moves the package's handle by that depth."""
-    from roboseek_ms.eval.methods import RoboSeekMethod
     from roboseek_ms.tasks.piper.drawer_pick_out import GRASP_DEPTH
 
     env_id = "RoboSeek-DrawerPickOut-v1"
-    src = library_packages(("drawer_cabinet",))["drawer_cabinet"]
-    shutil.copytree(src, tmp_path / "packages" / "drawer_cabinet")
-    att = tmp_path / "attention.json"
-    att.write_text(json.dumps({"steps": {}, "packages": "packages"}))
-    m = RoboSeekMethod(attention=att, reacher="ik")
-    m.prepare(env_id, "piper", [])
+    m = _roboseek_with_library_package(tmp_path, env_id, "piper", "drawer_cabinet")
     from roboseek_ms.perception.registration import PackageModel
 
     own = PackageModel.from_package(tmp_path / "packages" / "drawer_cabinet", n=300).keypoints["handle"]
@@ -116,17 +123,11 @@ def test_roboseek_reads_the_microwaves_handle_where_the_library_worlds_ground_tr
     the pitched approach; the method's registration model had the package's own point, 7 mm short
     in x and 10 mm low (measured with the exact geometry, library world). Placed at the
     microwave's true pose, the model's handle is now the ground truth's."""
-    from roboseek_ms.eval.methods import RoboSeekMethod
     from roboseek_ms.tasks.registry import make_task_env
     from roboseek_ms.utils.geometry import quat_to_matrix
 
     env_id = "RoboSeek-MicrowavePlacing-v1"
-    src = library_packages(("microwave",))["microwave"]
-    shutil.copytree(src, tmp_path / "packages" / "microwave")
-    att = tmp_path / "attention.json"
-    att.write_text(json.dumps({"steps": {}, "packages": "packages"}))
-    m = RoboSeekMethod(attention=att, reacher="ik")
-    m.prepare(env_id, "piper", [])
+    m = _roboseek_with_library_package(tmp_path, env_id, "piper", "microwave")
     env = make_task_env(env_id, "piper", "library")
     try:
         env.reset(seed=3)
