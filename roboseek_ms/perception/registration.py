@@ -20,7 +20,7 @@ from types import SimpleNamespace
 import numpy as np
 import trimesh
 
-from roboseek_ms.perception.camera import CameraView, PerceptionError, PerceptionFailure
+from roboseek_ms.perception.camera import CameraView, PerceptionError, PerceptionFailure, project
 from roboseek_ms.perception.geometry import view_points
 from roboseek_ms.reconstruct.package import link_poses, read_package
 
@@ -204,19 +204,15 @@ def visible_surface(model: PackageModel, view: CameraView, occlusion_tol: float)
     geometry (library world, no sensor error), the Piper drawer's handle 5-11 mm toward the camera
     in 4 of 4 seeds."""
     P, N = model.points, model.normals
-    Tc = view.cam_to_world
     h, w = view.depth.shape
 
     def mask(T: np.ndarray) -> np.ndarray:
         R, t = T[:3, :3], T[:3, 3]
         eye = R @ view.center + t
         facing = ((eye - P) * N).sum(-1) > 0
-        pw = (P - t) @ R  # model -> world
-        pc = (pw - Tc[:3, 3]) @ Tc[:3, :3]
-        z = pc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.floor(view.K[0, 0] * pc[:, 0] / z + view.K[0, 2] - view.pixel_center + 0.5)
-            v = np.floor(view.K[1, 1] * pc[:, 1] / z + view.K[1, 2] - view.pixel_center + 0.5)
+        uv, z = project((P - t) @ R, view)  # model -> world -> pixels
+        # the pixel holding uv, as pixel_index rounds it (NaN behind the camera: not inside)
+        u, v = np.floor(uv[:, 0] - view.pixel_center + 0.5), np.floor(uv[:, 1] - view.pixel_center + 0.5)
         inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         ui, vi = np.where(inside, u, 0).astype(int), np.where(inside, v, 0).astype(int)
         d = view.depth[vi, ui]
